@@ -1,0 +1,352 @@
+"""Configuration of every service and of the whole stack, with defaults that reproduce the paper's
+section VI-B experiment in SI units (see docs/FIDELITY.md for each conversion and choice).
+
+Load from JSON or TOML with `load_config(path)` or from a mapping with `from_dict(StackConfig, data)`:
+unknown keys, wrong types, wrong lengths and impossible values raise ConfigError naming the field.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+import types
+import typing
+from dataclasses import MISSING, dataclass, field, fields, is_dataclass, replace
+from pathlib import Path
+from typing import Any, TypeVar
+
+from common.errors import ConfigError
+from common.model import VehicleParams
+
+T = TypeVar("T")
+
+ESTIMATOR_KINDS = ("kf", "mcc_kf", "gated_kf")
+MCC_DENOMINATORS = ("izanloo", "literal")
+FIX_MODES = ("3d", "2.5d")
+SERVICES = ("plant", "uwb", "estimator", "controller", "dashboard")
+
+
+def _positive(path: str, value: float) -> None:
+    if not math.isfinite(value) or value <= 0:
+        raise ConfigError(f"{path} must be a positive finite number, got {value!r}")
+
+
+def _nonneg(path: str, value: float) -> None:
+    if not math.isfinite(value) or value < 0:
+        raise ConfigError(f"{path} must be a finite number >= 0, got {value!r}")
+
+
+def _probability(path: str, value: float) -> None:
+    if not math.isfinite(value) or not 0.0 <= value <= 1.0:
+        raise ConfigError(f"{path} must be a probability in [0, 1], got {value!r}")
+
+
+def _finite_all(path: str, values: tuple[float, ...]) -> None:
+    if not all(math.isfinite(v) for v in values):
+        raise ConfigError(f"{path} must be finite, got {values!r}")
+
+
+@dataclass(frozen=True)
+class AnchorConfig:
+    """One UWB anchor: integer id and position (m, ENU)."""
+
+    id: int
+    position: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        _finite_all(f"anchor {self.id}.position", self.position)
+
+
+def _default_anchors() -> tuple[AnchorConfig, ...]:
+    # Six anchors around a 6 m x 6 m room at mixed heights (a non-coplanar set allows a 3D fix).
+    return (
+        AnchorConfig(0, (0.0, 0.0, 2.5)),
+        AnchorConfig(1, (6.0, 0.0, 0.4)),
+        AnchorConfig(2, (6.0, 6.0, 2.5)),
+        AnchorConfig(3, (0.0, 6.0, 0.4)),
+        AnchorConfig(4, (3.0, -0.5, 1.6)),
+        AnchorConfig(5, (3.0, 6.5, 1.2)),
+    )
+
+
+@dataclass(frozen=True)
+class OcclusionEvent:
+    """At time t (s) set anchor `anchor_id` occluded (or clear it)."""
+
+    t: float
+    anchor_id: int
+    occluded: bool = True
+
+    def __post_init__(self) -> None:
+        _nonneg("occlusion event t", self.t)
+
+
+@dataclass(frozen=True)
+class UwbConfig:
+    anchors: tuple[AnchorConfig, ...] = field(default_factory=_default_anchors)
+    rate_hz: float = 20.0                  # Pozyx positioning rate
+    range_noise_std: float = 0.05          # m, line-of-sight two-way-ranging noise
+    range_dropout: float = 0.01            # probability a LOS range is missing
+    nlos_bias: float = 0.6                 # m, positive excess path when occluded
+    nlos_spread: float = 0.3               # m, extra std when occluded
+    nlos_dropout: float = 0.3              # extra probability an occluded range is missing
+    nlos_heavy_tail: bool = False          # Student-t (3 dof) excess instead of Gaussian
+    occluded: tuple[int, ...] = ()         # anchors occluded from t = 0
+    occlusion_schedule: tuple[OcclusionEvent, ...] = (OcclusionEvent(27.0, 2),)
+    fix_mode: str = "3d"                   # "3d", or "2.5d" with the altitude known
+    known_altitude: float = 1.0            # m, used by the 2.5d fix
+    fix_fail_prob: float = 0.03            # probability the firmware misses a fix (late computation)
+    zero_on_failure: bool = True           # Pozyx publishes a failed fix as (0, 0, 0)
+    median_window: int = 0                 # moving median over the last k fixes; 0 = off (paper: 5)
+    max_residual: float = 1.0              # m, a fix whose residual RMS exceeds this failed
+
+    def __post_init__(self) -> None:
+        if len(self.anchors) == 0:
+            raise ConfigError("uwb.anchors must list at least one anchor")
+        ids = [a.id for a in self.anchors]
+        if len(set(ids)) != len(ids):
+            raise ConfigError(f"uwb.anchors has duplicate ids {ids}")
+        _positive("uwb.rate_hz", self.rate_hz)
+        _nonneg("uwb.range_noise_std", self.range_noise_std)
+        _probability("uwb.range_dropout", self.range_dropout)
+        _nonneg("uwb.nlos_bias", self.nlos_bias)
+        _nonneg("uwb.nlos_spread", self.nlos_spread)
+        _probability("uwb.nlos_dropout", self.nlos_dropout)
+        _probability("uwb.fix_fail_prob", self.fix_fail_prob)
+        _positive("uwb.max_residual", self.max_residual)
+        if self.fix_mode not in FIX_MODES:
+            raise ConfigError(f"uwb.fix_mode must be one of {FIX_MODES}, got {self.fix_mode!r}")
+        if self.median_window < 0:
+            raise ConfigError(f"uwb.median_window must be >= 0, got {self.median_window}")
+        for a in self.occluded:
+            if a not in ids:
+                raise ConfigError(f"uwb.occluded names anchor {a}, which is not among {ids}")
+        for ev in self.occlusion_schedule:
+            if ev.anchor_id not in ids:
+                raise ConfigError(f"uwb.occlusion_schedule names anchor {ev.anchor_id}, not among {ids}")
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    attitude_noise_std: float = 0.005      # rad, white noise on roll, pitch, yaw
+    rate_noise_std: float = 0.01           # rad/s
+    attitude_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rad
+
+    def __post_init__(self) -> None:
+        _nonneg("imu.attitude_noise_std", self.attitude_noise_std)
+        _nonneg("imu.rate_noise_std", self.rate_noise_std)
+        _finite_all("imu.attitude_bias", self.attitude_bias)
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    initial_position: tuple[float, float, float] = (3.0, 3.0, 1.0)  # m ENU (paper x0: x 3, y 3)
+    initial_yaw: float = 0.0               # rad
+    rate_hz: float = 100.0                 # truth and IMU publication rate
+    substeps: int = 10                     # integration steps per publication (10 -> 1 kHz)
+    accel_noise_std: float = 0.05          # m/s^2, white horizontal disturbance (air, thrust ripple)
+    attitude_noise_std: float = 0.02       # rad/s^2 per sqrt(Hz)-ish white angular-acceleration noise
+    imu: ImuConfig = field(default_factory=ImuConfig)
+
+    def __post_init__(self) -> None:
+        _finite_all("plant.initial_position", self.initial_position)
+        _finite_all("plant.initial_yaw", (self.initial_yaw,))
+        _positive("plant.rate_hz", self.rate_hz)
+        if self.substeps < 1:
+            raise ConfigError(f"plant.substeps must be >= 1, got {self.substeps}")
+        _nonneg("plant.accel_noise_std", self.accel_noise_std)
+        _nonneg("plant.attitude_noise_std", self.attitude_noise_std)
+
+
+PAPER_PROCESS_NOISE = (1.0, 1.0, 1.0, 1.0, 5.0, 2.0, 5.0, 2.0, 5.0, 2.0)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    kind: str = "mcc_kf"                   # "kf", "mcc_kf" or "gated_kf"
+    sigma: float = 3.0                     # MCC kernel size on the R^-1-weighted innovation norm
+    mcc_denominator: str = "izanloo"       # "izanloo" (denominator 1) or "literal" (eq. 13 as printed)
+    rate_hz: float = 20.0                  # one predict+update per UWB fix (h = 0.05 s)
+    process_noise: tuple[float, ...] = PAPER_PROCESS_NOISE  # diag Q, SI, per step
+    r_xy: float = 500e-6                   # m^2: the paper's 500 read as mm^2
+    r_attitude: float = (math.pi / 180.0) ** 2  # rad^2: the paper's 1 read as deg^2 (phi, theta, psi)
+    p0: float = 4.0                        # P0 = p0 I
+    initial_state: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 3.0, 0.0, 3.0, 0.0)
+    gate_probability: float = 0.997        # chi-square gate of the gated KF
+
+    def __post_init__(self) -> None:
+        if self.kind not in ESTIMATOR_KINDS:
+            raise ConfigError(f"estimator.kind must be one of {ESTIMATOR_KINDS}, got {self.kind!r}")
+        if self.mcc_denominator not in MCC_DENOMINATORS:
+            raise ConfigError(
+                f"estimator.mcc_denominator must be one of {MCC_DENOMINATORS}, got {self.mcc_denominator!r}")
+        _positive("estimator.sigma", self.sigma)
+        _positive("estimator.rate_hz", self.rate_hz)
+        if len(self.process_noise) != 10:
+            raise ConfigError(f"estimator.process_noise must have 10 entries, got {len(self.process_noise)}")
+        for i, q in enumerate(self.process_noise):
+            _nonneg(f"estimator.process_noise[{i}]", q)
+        _positive("estimator.r_xy", self.r_xy)
+        _positive("estimator.r_attitude", self.r_attitude)
+        _positive("estimator.p0", self.p0)
+        if len(self.initial_state) != 10:
+            raise ConfigError(f"estimator.initial_state must have 10 entries, got {len(self.initial_state)}")
+        _finite_all("estimator.initial_state", self.initial_state)
+        if not 0.0 < self.gate_probability < 1.0:
+            raise ConfigError(f"estimator.gate_probability must be in (0, 1), got {self.gate_probability}")
+
+    @property
+    def measurement_noise(self) -> tuple[float, float, float, float, float]:
+        """diag R over [phi, theta, psi, x, y]."""
+        return (self.r_attitude, self.r_attitude, self.r_attitude, self.r_xy, self.r_xy)
+
+
+PAPER_STATE_WEIGHTS = (1e-5, 1e-3, 1e-5, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    rate_hz: float = 20.0
+    q_state: tuple[float, ...] = PAPER_STATE_WEIGHTS          # diag of Q on the 10 states (eq. 18)
+    q_integral: tuple[float, float, float] = (1e-4, 1e-4, 1e-4)  # not in the paper: chosen by sweep
+    r_input: tuple[float, float, float] = (10.0, 10.0, 1.0)   # diag R (eq. 18)
+    u_max: tuple[float, float, float] = (0.1, 0.1, 2.0)       # rad, rad, rad/s
+    anti_windup: bool = False                                 # off reproduces the paper
+    reference: tuple[float, float, float] = (2.0, 4.0, 0.0)   # x m, y m, psi rad
+
+    def __post_init__(self) -> None:
+        _positive("controller.rate_hz", self.rate_hz)
+        if len(self.q_state) != 10:
+            raise ConfigError(f"controller.q_state must have 10 entries, got {len(self.q_state)}")
+        for i, q in enumerate(self.q_state):
+            _nonneg(f"controller.q_state[{i}]", q)
+        for i, q in enumerate(self.q_integral):
+            _nonneg(f"controller.q_integral[{i}]", q)
+        for i, r in enumerate(self.r_input):
+            _positive(f"controller.r_input[{i}]", r)
+        for i, u in enumerate(self.u_max):
+            _positive(f"controller.u_max[{i}]", u)
+        _finite_all("controller.reference", self.reference)
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """Emulated link of one service's subscription to one topic (Topic value, e.g. "uwb/fix")."""
+
+    service: str
+    topic: str
+    delay: float = 0.0     # s
+    jitter: float = 0.0    # s, std of a Gaussian added to the delay, truncated at 0
+    loss: float = 0.0      # probability
+
+    def __post_init__(self) -> None:
+        if self.service not in SERVICES:
+            raise ConfigError(f"link.service must be one of {SERVICES}, got {self.service!r}")
+        _nonneg(f"link {self.service}<-{self.topic}.delay", self.delay)
+        _nonneg(f"link {self.service}<-{self.topic}.jitter", self.jitter)
+        _probability(f"link {self.service}<-{self.topic}.loss", self.loss)
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    max_future: float = 1.0     # s: a stamp further ahead of the receiver's clock is rejected
+    max_age: float = 10.0       # s: a stamp older than this is rejected
+    health_period: float = 1.0  # s between ServiceHealth publications
+
+    def __post_init__(self) -> None:
+        _positive("bus.max_future", self.max_future)
+        _positive("bus.max_age", self.max_age)
+        _positive("bus.health_period", self.health_period)
+
+
+@dataclass(frozen=True)
+class StackConfig:
+    root: str = "uwbquad"
+    vehicle: str = "uav0"
+    seed: int = 0
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    uwb: UwbConfig = field(default_factory=UwbConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    links: tuple[LinkConfig, ...] = ()
+    bus: BusConfig = field(default_factory=BusConfig)
+
+    def __post_init__(self) -> None:
+        if self.seed < 0:
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
+
+
+def _convert(tp: Any, value: Any, path: str) -> Any:
+    origin = typing.get_origin(tp)
+    if is_dataclass(tp) and isinstance(tp, type):
+        return from_dict(tp, value, path)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{path} must be a list, got {type(value).__name__}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{path}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{path} must have {len(args)} entries, got {len(value)}")
+        return tuple(_convert(a, v, f"{path}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
+    if origin in (typing.Union, types.UnionType):
+        raise ConfigError(f"{path}: union types are not supported in configuration")
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path} must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{path} must be an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{path} must be a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path} must be a string, got {value!r}")
+        return value
+    raise ConfigError(f"{path}: unsupported configuration type {tp!r}")
+
+
+def from_dict(cls: type[T], data: Any, path: str = "") -> T:
+    """Build dataclass `cls` from a mapping; missing keys take defaults, unknown keys are refused."""
+    where = path or cls.__name__
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where} must be a table/object, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    known = {f.name: f for f in fields(cls)}  # type: ignore[arg-type]
+    unknown = set(data) - set(known)
+    if unknown:
+        raise ConfigError(f"{where}: unknown keys {sorted(unknown)}; known keys are {sorted(known)}")
+    kwargs = {}
+    for name, f in known.items():
+        if name in data:
+            kwargs[name] = _convert(hints[name], data[name], f"{path}.{name}" if path else name)
+        elif f.default is MISSING and f.default_factory is MISSING:
+            raise ConfigError(f"{where}.{name} is required")
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def load_config(path: str | Path) -> StackConfig:
+    """Read a StackConfig from a .json or .toml file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"configuration file {str(p)!r} does not exist")
+    text = p.read_text()
+    try:
+        data = tomllib.loads(text) if p.suffix == ".toml" else json.loads(text)
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"configuration file {str(p)!r} is not valid {p.suffix[1:] or 'JSON'}: {exc}") from None
+    return from_dict(StackConfig, data)
+
+
+def with_overrides(cfg: T, **changes: Any) -> T:
+    """A copy of a frozen config with fields replaced (validated again)."""
+    return replace(cfg, **changes)  # type: ignore[type-var]
