@@ -1,0 +1,59 @@
+"""Estimator service: fuses the UWB fix with the IMU attitude, predicting with the applied command."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from common.bus.base import Bus
+from common.config import EstimatorConfig
+from common.keys import Topic
+from common.messages import Command, Estimate, EstimatorCommand, ImuSample, UwbFix
+from common.model import VehicleParams
+from services.estimator.core import EstimatorCore
+
+log = logging.getLogger(__name__)
+
+
+class EstimatorService:
+    """One predict+update per UWB fix (the paper runs at the UWB rate); publishes the estimate with
+    its covariance and diagnostics. Switchable at run time between KF, MCC-KF and gated KF."""
+
+    def __init__(self, bus: Bus, cfg: EstimatorConfig, vehicle: VehicleParams | None = None):
+        self.bus = bus
+        self.core = EstimatorCore(cfg, vehicle)
+        self.attitude = np.zeros(3)
+        self.u = np.zeros(3)  # the command the plant is applying (it holds the latest one)
+        bus.subscribe(Topic.IMU, ImuSample, self._on_imu)
+        bus.subscribe(Topic.CMD, Command, self._on_cmd)
+        bus.subscribe(Topic.FIX, UwbFix, self._on_fix)
+        bus.subscribe(Topic.ESTIMATOR_CMD, EstimatorCommand, self._on_estimator_cmd)
+        self._report_state()
+
+    def _report_state(self) -> None:
+        self.bus.set_state(f"{self.core.kind} sigma={self.core.sigma:g}")
+
+    def _on_imu(self, imu: ImuSample) -> None:
+        self.attitude = np.asarray(imu.attitude)
+
+    def _on_cmd(self, cmd: Command) -> None:
+        self.u = np.asarray(cmd.u)
+
+    def _on_estimator_cmd(self, cmd: EstimatorCommand) -> None:
+        self.core.set_kind(cmd.kind, cmd.sigma)
+        if cmd.reset:
+            self.core.reset()
+        log.info("estimator now %s (sigma %g)%s", cmd.kind, cmd.sigma, ", reset" if cmd.reset else "")
+        self._report_state()
+
+    def _on_fix(self, fix: UwbFix) -> None:
+        # y = [phi, theta, psi, x, y]: attitude from the IMU, horizontal position from the fix.
+        y = np.array([self.attitude[0], self.attitude[1], self.attitude[2], fix.position[0], fix.position[1]])
+        out = self.core.step(fix.stamp, self.u, y)
+        d = out.diagnostics
+        self.bus.publish(Topic.ESTIMATE, Estimate(
+            stamp=fix.stamp, estimator=out.kind, state=out.state.tolist(),
+            covariance=out.covariance.ravel().tolist(), innovation=d.innovation.tolist(), nis=float(d.nis),
+            mcc_weight=float(d.mcc_weight), trace_p=float(d.trace_p), accepted=bool(d.accepted),
+            fix_stamp=fix.stamp))

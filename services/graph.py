@@ -1,0 +1,48 @@
+"""The service graph of one vehicle: which services exist and how each is built on a bus.
+
+Used by the deterministic simulation, the in-process zenoh stack, `uwbquad run` and `uwbquad up`, so
+every way of running builds the services the same way from the same StackConfig.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from common.bus.base import Bus
+from common.config import StackConfig
+from common.errors import ConfigError
+
+SERVICE_NAMES = ("plant", "uwb", "estimator", "controller")
+
+# Independent random streams, one per noise source, derived from (seed, stream index) so a service
+# gets the same stream whether it runs in-process, as a process, or on another machine.
+_STREAMS = {"plant": 0, "imu": 1, "uwb": 2}
+
+
+def stream(seed: int, name: str) -> np.random.Generator:
+    """The random stream `name` ("plant", "imu", "uwb") of run `seed`."""
+    return np.random.default_rng(np.random.SeedSequence([seed, _STREAMS[name]]))
+
+
+def build_service(name: str, bus: Bus, cfg: StackConfig) -> Any:
+    """Construct service `name` on `bus`; it subscribes and schedules its timers at once."""
+    # Imported here: each process imports only the service it runs.
+    if name == "plant":
+        from services.plant.service import PlantService
+
+        return PlantService(bus, cfg.plant, stream(cfg.seed, "plant"), stream(cfg.seed, "imu"))
+    if name == "uwb":
+        from services.uwb.service import UwbService
+
+        return UwbService(bus, cfg.uwb, stream(cfg.seed, "uwb"))
+    if name == "estimator":
+        from services.estimator.service import EstimatorService
+
+        return EstimatorService(bus, cfg.estimator, cfg.plant.vehicle)
+    if name == "controller":
+        from services.controller.service import ControllerService
+
+        return ControllerService(bus, cfg.controller, cfg.plant.vehicle)
+    raise ConfigError(f"unknown service {name!r}; services are {SERVICE_NAMES}")

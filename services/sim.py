@@ -1,0 +1,55 @@
+"""A headless closed-loop flight of the whole service graph on the deterministic transport."""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from common.bus.sim_bus import SimLoop
+
+from common.config import StackConfig
+from common.errors import ConfigError
+from common.keys import Keys, Topic
+from common.messages import Setpoint
+from services.graph import SERVICE_NAMES, build_service
+from services.recorder import FlightRecorder, summarize, write_csv
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SimResult:
+    data: np.ndarray               # FlightRecorder rows (see services.recorder.COLUMNS)
+    summary: dict[str, Any]
+    dropped: dict[str, dict[str, int]]  # per service: "topic/reason" -> count
+    services: dict[str, Any]
+
+
+def simulate(cfg: StackConfig, seconds: float = 60.0) -> SimResult:
+    """Fly cfg for `seconds` of simulated time; bit-for-bit repeatable for a given cfg (and seed)."""
+    if not seconds > 0:
+        raise ConfigError(f"seconds must be > 0, got {seconds!r}")
+    keys = Keys(cfg.root, cfg.vehicle)
+    loop = SimLoop(cfg.seed)
+    buses = {name: loop.bus(name, keys, links=cfg.links, bus_cfg=cfg.bus) for name in SERVICE_NAMES}
+    services = {name: build_service(name, buses[name], cfg) for name in SERVICE_NAMES}
+    recorder_bus = loop.bus("recorder", keys, bus_cfg=cfg.bus)
+    recorder = FlightRecorder(recorder_bus, cfg.controller.reference)
+    recorder_bus.publish(Topic.SETPOINT, Setpoint(stamp=0.0, reference=list(cfg.controller.reference)))
+    loop.run_until(seconds)
+    data = recorder.array()
+    dropped = {name: bus.drop_counts() for name, bus in buses.items()}
+    summary = summarize(data)
+    summary["dropped"] = dropped
+    return SimResult(data, summary, dropped, services)
+
+
+def write_outputs(result: SimResult, out: Path, cfg: StackConfig, seconds: float) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(result.data, out / "flight.csv")
+    summary = dict(result.summary, seconds=seconds, seed=cfg.seed, estimator=cfg.estimator.kind)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))

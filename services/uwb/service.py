@@ -1,0 +1,63 @@
+"""UWB service: virtual anchors ranging to the true tag, multilateration, Pozyx behaviours."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from common.bus.base import Bus
+from common.config import UwbConfig
+from common.errors import ConfigError
+from common.keys import Topic
+from common.messages import AnchorCommand, AnchorLayout, RangeSet, TruthState, UwbFix
+from services.uwb.core import UwbCore
+
+log = logging.getLogger(__name__)
+
+LAYOUT_PERIOD = 1.0  # s between AnchorLayout publications
+
+
+class UwbService:
+    """Publishes ranges and the fix at cfg.rate_hz from the latest true position; applies AnchorCommands."""
+
+    def __init__(self, bus: Bus, cfg: UwbConfig, rng: np.random.Generator):
+        self.bus = bus
+        self.core = UwbCore(cfg, rng)
+        self.tag: np.ndarray | None = None
+        bus.subscribe(Topic.TRUTH, TruthState, self._on_truth)
+        bus.subscribe(Topic.ANCHOR_CMD, AnchorCommand, self._on_anchor_cmd)
+        bus.every(1.0 / cfg.rate_hz, self._tick)
+        bus.every(LAYOUT_PERIOD, self._publish_layout, start=bus.now())
+
+    def _on_truth(self, truth: TruthState) -> None:
+        self.tag = np.asarray(truth.position)
+
+    def _on_anchor_cmd(self, cmd: AnchorCommand) -> None:
+        try:
+            self.core.set_anchor(cmd.anchor_id, occluded=cmd.occluded, nlos_bias=cmd.nlos_bias,
+                                 nlos_spread=cmd.nlos_spread, nlos_dropout=cmd.nlos_dropout,
+                                 heavy_tail=cmd.heavy_tail)
+        except ConfigError as exc:
+            log.warning("refused anchor command: %s", exc)
+            return
+        self._publish_layout(self.bus.now())
+
+    def _tick(self, t: float) -> None:
+        if self.tag is None:
+            return  # no truth yet: nothing to range to
+        out = self.core.step(t, self.tag)
+        self.bus.publish(Topic.RANGES, RangeSet(
+            stamp=t, anchor_ids=list(out.anchor_ids), ranges=[float(r) for r in out.ranges],
+            valid=[bool(v) for v in out.valid], nlos=[bool(v) for v in out.nlos]))
+        if out.fix is not None:
+            self.bus.publish(Topic.FIX, UwbFix(
+                stamp=t, position=[float(v) for v in out.fix], n_used=int(out.n_used),
+                residual_rms=float(out.residual_rms), filtered=bool(out.filtered)))
+
+    def _publish_layout(self, t: float) -> None:
+        s = self.core.anchor_states()
+        self.bus.publish(Topic.ANCHORS, AnchorLayout(
+            stamp=t, anchor_ids=[int(i) for i in s.ids], positions=[float(v) for v in np.ravel(s.positions)],
+            occluded=[bool(v) for v in s.occluded], nlos_bias=[float(v) for v in s.nlos_bias],
+            nlos_spread=[float(v) for v in s.nlos_spread], nlos_dropout=[float(v) for v in s.nlos_dropout]))
