@@ -11,7 +11,8 @@ from pathlib import Path
 from common.config import StackConfig, load_config
 from common.errors import UwbquadError
 
-SERVICE_CHOICES = ("plant", "uwb", "estimator", "controller", "dashboard")
+SERVICE_NAMES = ("plant", "uwb", "estimator", "controller")
+SERVICE_CHOICES = (*SERVICE_NAMES, "dashboard")
 
 
 def _config(path: str | None) -> StackConfig:
@@ -29,14 +30,23 @@ def _add_realtime_args(p: argparse.ArgumentParser) -> None:
 
 def _cmd_up(ns: argparse.Namespace) -> int:
     from services.launcher import up
+    from services.manifest import MachineManifest, load_manifest
 
-    cfg = _config(ns.config)
-    return up(cfg, Path(ns.config).resolve() if ns.config else None, listen=ns.listen, time_scale=ns.time_scale,
-              dashboard=not ns.no_dashboard, dashboard_host=ns.dashboard_host, dashboard_port=ns.dashboard_port)
+    if ns.machine:
+        machine = load_manifest(ns.machine)
+        config = ns.config or machine.config or None
+    else:
+        machine = MachineManifest(
+            name="this machine", services=SERVICE_NAMES, router_listen=ns.listen, dashboard=not ns.no_dashboard,
+            dashboard_host=ns.dashboard_host, dashboard_port=ns.dashboard_port, time_scale=ns.time_scale)
+        config = ns.config
+    cfg = _config(config)
+    return up(cfg, Path(config).resolve() if config else None, machine)
 
 
 def _cmd_run(ns: argparse.Namespace) -> int:
     from common.bus.zenoh_config import config_from_args
+
     from services.launcher import run_service
 
     run_service(ns.service, _config(ns.config), config_from_args(ns), time_scale=ns.time_scale, epoch=ns.epoch,
@@ -46,6 +56,7 @@ def _cmd_run(ns: argparse.Namespace) -> int:
 
 def _cmd_router(ns: argparse.Namespace) -> int:
     from common.bus.zenoh_config import config_from_args
+
     from services.launcher import run_router
 
     if not ns.listen:
@@ -102,6 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-dashboard", action="store_true")
     p.add_argument("--dashboard-host", default="127.0.0.1", help="interface the dashboard binds (default loopback)")
     p.add_argument("--dashboard-port", type=int, default=8080)
+    p.add_argument("--machine", help="a launch manifest (deploy/machines/*.toml): run only what it lists")
     p.set_defaults(func=_cmd_up)
 
     p = sub.add_parser("run", help="one service on a zenoh network")
@@ -109,8 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     _add_realtime_args(p)
     p.add_argument("--epoch", type=float, default=None,
-                   help="wall-clock time (s since 1970) at which bus time is 0; give every process the same "
-                        "value (uwbquad up does); default: this process's start")
+                   help="wall-clock time (s since 1970) at which bus time is 0; every process of a stack must "
+                        "share it (uwbquad up passes its own start); default 0, i.e. Unix time, which needs "
+                        "--time-scale 1")
     p.add_argument("--host", default="127.0.0.1", help="dashboard only: interface to bind")
     p.add_argument("--port", type=int, default=8080, help="dashboard only: HTTP port")
     add_zenoh_args(p, default_mode="client")

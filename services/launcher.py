@@ -3,6 +3,7 @@ stack on one machine (`up`: a router in this process, every service as its own O
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -10,17 +11,18 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
 import zenoh
-
 from common.bus.zenoh_bus import ZenohBus
 from common.bus.zenoh_config import make_config
+
 from common.config import StackConfig
+from common.errors import ConfigError
 from common.keys import Keys
 from services.graph import SERVICE_NAMES, build_service
+from services.manifest import MachineManifest
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +44,11 @@ def run_service(name: str, cfg: StackConfig, conf: zenoh.Config, *, time_scale: 
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
         _stop_on_signals(stop)
-    epoch = time.time() if epoch is None else epoch
+    if epoch is None:
+        if time_scale != 1.0:
+            raise ConfigError("--epoch is required with --time-scale other than 1, so that every process "
+                              "shares one bus clock")
+        epoch = 0.0  # bus time = Unix time: processes on NTP-synchronised machines agree
     keys = Keys(cfg.root, cfg.vehicle)
     with ZenohBus(name, keys, conf=conf, links=cfg.links, bus_cfg=cfg.bus, time_scale=time_scale,
                   epoch=epoch) as bus:
@@ -68,31 +74,37 @@ def run_router(conf: zenoh.Config, stop: threading.Event | None = None) -> None:
     log.info("router stopped")
 
 
-def up(cfg: StackConfig, config_path: Path | None, *, listen: str = "tcp/127.0.0.1:7447",
-       time_scale: float = 1.0, dashboard: bool = True, dashboard_host: str = "127.0.0.1",
-       dashboard_port: int = 8080, services: Sequence[str] = SERVICE_NAMES) -> int:
-    """The whole stack on this machine. Blocks until Ctrl-C; returns a process exit code."""
+def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest) -> int:
+    """Run what `machine` lists on this machine: a router in this process if it hosts one, and each
+    service (and the dashboard) as its own OS process. Blocks until Ctrl-C; returns an exit code."""
     stop = threading.Event()
     _stop_on_signals(stop)
-    epoch = time.time()
-    router_conf = make_config(mode="router", listen=[listen])
-    connect = listen.replace("0.0.0.0", "127.0.0.1")
+    whole_stack = set(machine.services) == set(SERVICE_NAMES)
+    if not whole_stack and machine.time_scale != 1.0:
+        raise ConfigError("a time scale other than 1 needs the whole stack on one machine (one shared epoch)")
+    # Bus time starts at 0 for a whole stack on one machine; across machines it is Unix time.
+    epoch = time.time() if whole_stack else 0.0
     children: dict[str, subprocess.Popen[bytes]] = {}
-    with zenoh.open(router_conf):
-        common = ["--connect", connect, "--time-scale", str(time_scale), "--epoch", repr(epoch)]
+    with contextlib.ExitStack() as stack:
+        if machine.router_listen:
+            stack.enter_context(zenoh.open(make_config(mode="router", listen=[machine.router_listen])))
+        common = ["--connect", machine.endpoint, "--time-scale", str(machine.time_scale), "--epoch", repr(epoch),
+                  "--log-level", logging.getLevelName(logging.getLogger().level)]
         if config_path is not None:
             common += ["--config", str(config_path)]
-        names = list(services) + (["dashboard"] if dashboard else [])
+        names = list(machine.services) + (["dashboard"] if machine.dashboard else [])
         for name in names:
-            extra = ["--host", dashboard_host, "--port", str(dashboard_port)] if name == "dashboard" else []
+            extra = (["--host", machine.dashboard_host, "--port", str(machine.dashboard_port)]
+                     if name == "dashboard" else [])
             cmd = [sys.executable, "-m", "services.cli", "run", name, *common, *extra]
             children[name] = subprocess.Popen(cmd, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-        print(f"uwbquad up: router on {listen}; services {', '.join(names)} (pids "
-              f"{', '.join(str(p.pid) for p in children.values())}); vehicle {cfg.vehicle} under {cfg.root}/")
-        if dashboard:
-            print(f"dashboard: http://{dashboard_host}:{dashboard_port}/   (Ctrl-C stops everything)")
-        else:
-            print("Ctrl-C stops everything")
+        where = f"router on {machine.router_listen}" if machine.router_listen else f"router at {machine.endpoint}"
+        print(f"uwbquad up ({machine.name}): {where}; running {', '.join(names) or 'nothing else'}; "
+              f"vehicle {cfg.vehicle} under {cfg.root}/")
+        if machine.dashboard:
+            host = "127.0.0.1" if machine.dashboard_host == "0.0.0.0" else machine.dashboard_host
+            print(f"dashboard: http://{host}:{machine.dashboard_port}/")
+        print("Ctrl-C stops everything", flush=True)
         code = 0
         while not stop.wait(0.2):
             dead = {n: p.returncode for n, p in children.items() if p.poll() is not None}
@@ -101,7 +113,7 @@ def up(cfg: StackConfig, config_path: Path | None, *, listen: str = "tcp/127.0.0
                 code = 1
                 break
         _terminate(children)
-    print("uwbquad up: stopped")
+    print("uwbquad up: stopped", flush=True)
     return code
 
 
