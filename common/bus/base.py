@@ -2,19 +2,33 @@
 
 Two transports implement it: `common.bus.zenoh_bus.ZenohBus` (real zenoh sessions, paced to the wall
 clock, optionally scaled) and `common.bus.sim_bus.SimBus` (an in-process discrete-event loop in
-simulated time). Both run the same receive path (`Bus._receive`): decode, validate, check stamp and
-sequence, count drops per topic and reason, apply the link's delay/jitter/loss, then call the
-subscriber's callback in the service's own thread of control. A callback never sees a bad message.
+simulated time). Both run the same receive path (`BusCore`): apply the link's loss and delay at
+receipt, then at delivery decode, validate, check stamp and sequence, count drops per topic and
+reason, and call the subscriber's callback in the service's own thread of control. A callback never
+sees a bad message, and nothing a payload or a callback does raises out of the transport.
+
+Counters (published in ServiceHealth every `BusConfig.health_period` s):
+- received: payloads that reached this bus's subscriptions (before link loss and validation);
+- published: messages this bus published (its health messages included);
+- dropped: "topic/reason" -> count, reason one of MessageError's reasons (garbage, wrong_type,
+  wrong_version, missing_field, unknown_field, bad_type, bad_shape, non_finite, bad_value) or
+  future_stamp, stale_stamp, duplicate_seq, out_of_order, callback_error, link_loss (emulated,
+  not an error), unknown_topic (a LinkCommand naming no topic), bus_closed (publish after close).
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any, TypeVar
 
-from common.messages import Message
+from common.bus.links import LinkTable
+from common.config import BusConfig, LinkConfig
+from common.errors import ConfigError, MessageError
+from common.keys import Keys, Topic
+from common.messages import LinkCommand, Message, ServiceHealth, decode, encode
 
 M = TypeVar("M", bound=Message)
 Callback = Callable[[Any], None]
@@ -22,23 +36,27 @@ TimerCallback = Callable[[float], None]
 
 log = logging.getLogger(__name__)
 
+LOG_INTERVAL = 5.0  # s of wall time between two log lines of one "topic/reason"
+TIMER = "timer"     # the "topic" under which failing timer callbacks are counted
+
 
 class Bus(ABC):
     """One service's view of the bus. `service` names it (plant, uwb, estimator, controller,
     dashboard, or a test's own name); link settings are keyed by (service, topic)."""
 
     service: str
+    state: str = ""
 
     @abstractmethod
     def now(self) -> float:
         """Bus time in s (simulated time, or scaled wall time)."""
 
     @abstractmethod
-    def publish(self, topic: Any, msg: Message, *, service: str | None = None) -> None:
+    def publish(self, topic: Topic | str, msg: Message, *, service: str | None = None) -> None:
         """Publish `msg` on `topic` (a common.keys.Topic); sets msg.seq and msg.boot."""
 
     @abstractmethod
-    def subscribe(self, topic: Any, msg_type: type[M], callback: Callable[[M], None],
+    def subscribe(self, topic: Topic | str, msg_type: type[M], callback: Callable[[M], None],
                   *, service: str | None = None) -> None:
         """Deliver valid `msg_type` messages on `topic` to `callback` (in the service's thread),
         through the link (self.service, topic). With service given for HEALTH/ALIVE topics, that
@@ -51,3 +69,204 @@ class Bus(ABC):
     @abstractmethod
     def drop_counts(self) -> dict[str, int]:
         """Dropped messages so far, keyed "topic/reason"."""
+
+    def set_state(self, state: str) -> None:
+        """Free-form state string carried by this service's ServiceHealth ("mcc_kf sigma=3")."""
+        self.state = state
+
+
+class Subscription:
+    """One subscription of one bus: its key expression, message type, callback and link, and the
+    last sequence number seen per (key, boot) of each publisher."""
+
+    __slots__ = ("active", "callback", "handle", "key", "last_seq", "link", "msg_type", "topic")
+
+    def __init__(self, topic: Topic, key: str, msg_type: type[Message], callback: Callback,
+                 link: Any) -> None:
+        self.topic = topic.value
+        self.key = key
+        self.msg_type = msg_type
+        self.callback = callback
+        self.link = link
+        self.last_seq: dict[tuple[str, int], int] = {}
+        self.active = True
+        self.handle: Any = None  # the transport's own subscriber object
+
+
+def _as_topic(topic: Topic | str) -> Topic:
+    try:
+        return Topic(topic)
+    except ValueError:
+        raise ConfigError(f"topic must be one of {[t.value for t in Topic]}, got {topic!r}") from None
+
+
+class BusCore(Bus):
+    """The transport-independent half of a bus: keys, sequence numbers, the receive path, drop
+    accounting, link table, LinkCommand handling and health publication.
+
+    A transport implements now(), every(), `_send(key, payload)` and `_declare(sub)`, and calls
+    `_arrive(sub)` when a payload reaches a subscription (it returns the link delay or None when the
+    link lost it) and `_deliver(sub, key, payload)` when it is due. It calls `_start()` once it can
+    publish and subscribe.
+    """
+
+    def __init__(self, service: str, keys: Keys, *, links: Iterable[LinkConfig], bus_cfg: BusConfig,
+                 link_seed: int, boot: int) -> None:
+        keys.key(Topic.HEALTH, service)  # validates the service name as a key segment
+        if not 0 <= boot < 2**31:
+            raise ConfigError(f"boot id must be in [0, 2**31), got {boot}")
+        self.service = service
+        self.keys = keys
+        self.bus_cfg = bus_cfg
+        self.boot = boot
+        self.links = LinkTable(service, link_seed, links)
+        self.state = ""
+        self.received = 0
+        self.published = 0
+        self.delivered = 0
+        self._seq: dict[str, int] = {}
+        self._pub_keys: dict[tuple[str, str | None], str] = {}
+        self._drops: dict[str, int] = {}
+        self._logged_at: dict[str, float] = {}
+        self._subs: list[Subscription] = []
+        self._max_future = bus_cfg.max_future
+        self._max_age = bus_cfg.max_age
+
+    def _start(self) -> None:
+        self.subscribe(Topic.LINK_CMD, LinkCommand, self._on_link_cmd)
+        self.every(self.bus_cfg.health_period, self._publish_health)
+
+    # Transport hooks.
+
+    @abstractmethod
+    def _send(self, key: str, payload: bytes) -> None:
+        """Put `payload` on `key`."""
+
+    @abstractmethod
+    def _declare(self, sub: Subscription) -> None:
+        """Start delivering payloads on sub.key to this bus."""
+
+    # Publishing.
+
+    def publish_key(self, topic: Topic | str, service: str | None = None) -> str:
+        """The key this bus publishes `topic` on (HEALTH: suffixed by `service`, default its own)."""
+        cache_key = (topic, service)  # a Topic and its value hash alike
+        key = self._pub_keys.get(cache_key)
+        if key is None:
+            t = _as_topic(topic)
+            if t is Topic.ALIVE:
+                raise ConfigError("ALIVE is a liveliness topic: it is declared by the bus, not published")
+            key = self.keys.key(t, (service or self.service) if t is Topic.HEALTH else None)
+            self._pub_keys[cache_key] = key
+        return key
+
+    def publish(self, topic: Topic | str, msg: Message, *, service: str | None = None) -> None:
+        key = self.publish_key(topic, service)
+        seq = self._seq.get(key, 0)
+        self._seq[key] = seq + 1
+        msg.seq = seq
+        msg.boot = self.boot
+        payload = encode(msg)
+        self.published += 1
+        self._send(key, payload)
+
+    # Subscribing and the receive path.
+
+    def subscribe(self, topic: Topic | str, msg_type: type[M], callback: Callable[[M], None],
+                  *, service: str | None = None) -> None:
+        t = _as_topic(topic)
+        if t is Topic.ALIVE:
+            raise ConfigError("ALIVE carries liveliness tokens, not messages: use watch_liveliness")
+        if t is Topic.HEALTH:
+            key = self.keys.wildcard(t) if service in (None, "*") else self.keys.key(t, service)
+        else:
+            key = self.keys.key(t)
+        sub = Subscription(t, key, msg_type, callback, self.links.link(t.value))
+        self._subs.append(sub)
+        self._declare(sub)
+
+    def _arrive(self, sub: Subscription) -> float | None:
+        """Count a payload reaching `sub`; its link delay (s), or None if the link lost it."""
+        self.received += 1
+        link = sub.link
+        if link.ideal:
+            return 0.0
+        delay: float | None = link.draw()
+        if delay is None:
+            self._drop(sub.topic, "link_loss", "emulated loss", level=logging.DEBUG)
+        return delay
+
+    def _deliver(self, sub: Subscription, key: str, payload: bytes) -> None:
+        """Decode, validate and check `payload`, then call the callback. Never raises."""
+        if not sub.active:
+            return
+        try:
+            msg = decode(payload, sub.msg_type)
+        except MessageError as exc:
+            self._drop(sub.topic, exc.reason, f"{key}: {exc.detail}")
+            return
+        now = self.now()
+        stamp = msg.stamp
+        if stamp > now + self._max_future:
+            self._drop(sub.topic, "future_stamp", f"{key}: stamp {stamp:.6f} s, now {now:.6f} s")
+            return
+        if stamp < now - self._max_age:
+            self._drop(sub.topic, "stale_stamp", f"{key}: stamp {stamp:.6f} s, now {now:.6f} s")
+            return
+        publisher = (key, msg.boot)
+        last = sub.last_seq.get(publisher)
+        if last is not None and msg.seq <= last:
+            reason = "duplicate_seq" if msg.seq == last else "out_of_order"
+            self._drop(sub.topic, reason, f"{key}: seq {msg.seq} after {last} (boot {msg.boot})")
+            return
+        sub.last_seq[publisher] = msg.seq
+        self.delivered += 1
+        try:
+            sub.callback(msg)
+        except Exception as exc:  # a failing service callback is counted and logged, never fatal
+            self._drop(sub.topic, "callback_error", f"{key}: {type(exc).__name__}: {exc}", exc=exc)
+
+    def _run_timer(self, callback: TimerCallback, now: float) -> None:
+        try:
+            callback(now)
+        except Exception as exc:  # as for subscriptions: count, log, keep the service going
+            self._drop(TIMER, "callback_error", f"{callback!r}: {type(exc).__name__}: {exc}", exc=exc)
+
+    def _drop(self, topic: str, reason: str, detail: str, *, level: int = logging.WARNING,
+              exc: BaseException | None = None) -> None:
+        """Count a drop under "topic/reason"; log it at most once per LOG_INTERVAL s with the count."""
+        name = f"{topic}/{reason}"
+        count = self._drops.get(name, 0) + 1
+        self._drops[name] = count
+        if not log.isEnabledFor(level):
+            return
+        wall = time.monotonic()
+        last = self._logged_at.get(name)
+        if last is not None and wall - last < LOG_INTERVAL:
+            return
+        self._logged_at[name] = wall
+        log.log(level, "%s: dropped %s (%d so far): %s", self.service, name, count, detail,
+                exc_info=(type(exc), exc, exc.__traceback__) if exc is not None else None)
+
+    def drop_counts(self) -> dict[str, int]:
+        return dict(self._drops)
+
+    # Control and health.
+
+    def _on_link_cmd(self, cmd: LinkCommand) -> None:
+        try:
+            applied = self.links.apply(cmd)
+        except ConfigError as exc:
+            self._drop(Topic.LINK_CMD.value, "unknown_topic", str(exc))
+            return
+        if applied:
+            log.info("%s: link %s set to delay %.4f s, jitter %.4f s, loss %.3f",
+                     self.service, cmd.topic, cmd.delay, cmd.jitter, cmd.loss)
+
+    def health(self) -> ServiceHealth:
+        """This bus's counters now, as the message it publishes."""
+        return ServiceHealth(stamp=self.now(), service=self.service, received=self.received,
+                             published=self.published, dropped=dict(self._drops), state=self.state)
+
+    def _publish_health(self, now: float) -> None:
+        self.publish(Topic.HEALTH, self.health())

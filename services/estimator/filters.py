@@ -11,8 +11,8 @@ The hot path trusts its inputs (float64 arrays of the model's shapes); validate 
 
 from __future__ import annotations
 
+import itertools
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -47,6 +47,16 @@ def as_matrix(name: str, value: object, shape: tuple[int, int]) -> np.ndarray:
     if not np.isfinite(M).all():
         raise ConfigError(f"{name} must be finite, got NaN or inf")
     return M
+
+
+def _as_2d(name: str, value: object) -> np.ndarray:
+    try:
+        M = np.array(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{name} must be a numeric matrix: {exc}") from None
+    if M.ndim != 2 or 0 in M.shape:
+        raise ConfigError(f"{name} must be a non-empty 2-D matrix, got shape {M.shape}")
+    return as_matrix(name, M, (M.shape[0], M.shape[1]))
 
 
 def as_vector(name: str, value: object, n: int) -> np.ndarray:
@@ -121,19 +131,16 @@ class LinearModel:
     wrap_indices: tuple[int, ...] = DEFAULT_WRAP_INDICES
 
     def __post_init__(self) -> None:
-        Phi = np.array(self.Phi, dtype=float) if not isinstance(self.Phi, np.ndarray) else self.Phi
-        if Phi.ndim != 2 or Phi.shape[0] != Phi.shape[1] or Phi.shape[0] == 0:
-            raise ConfigError(f"Phi must be a square matrix, got shape {Phi.shape}")
+        Phi = _as_2d("Phi", self.Phi)
         n = Phi.shape[0]
-        Phi = as_matrix("Phi", Phi, (n, n))
-        Gamma = np.array(self.Gamma, dtype=float)
-        if Gamma.ndim != 2 or Gamma.shape[0] != n:
-            raise ConfigError(f"Gamma must have shape ({n}, p), got {Gamma.shape}")
-        Gamma = as_matrix("Gamma", Gamma, Gamma.shape)
-        C = np.array(self.C, dtype=float)
-        if C.ndim != 2 or C.shape[1] != n or C.shape[0] == 0:
-            raise ConfigError(f"C must have shape (m, {n}) with m >= 1, got {C.shape}")
-        C = as_matrix("C", C, C.shape)
+        if Phi.shape != (n, n):
+            raise ConfigError(f"Phi must be a square matrix, got shape {Phi.shape}")
+        Gamma = _as_2d("Gamma", self.Gamma)
+        if Gamma.shape[0] != n:
+            raise ConfigError(f"Gamma must have shape ({n}, p) to match Phi, got {Gamma.shape}")
+        C = _as_2d("C", self.C)
+        if C.shape[1] != n:
+            raise ConfigError(f"C must have shape (m, {n}) to match Phi, got {C.shape}")
         _selection(C)
         m = C.shape[0]
         Q = as_covariance("Q", self.Q, n, definite=False)
@@ -202,7 +209,7 @@ class KalmanFilter:
         self._R = np.ascontiguousarray(model.R)
         self._wrap = model.wrap_indices
         idx = model.measured
-        steps = {b - a for a, b in zip(idx, idx[1:], strict=False)}
+        steps = {b - a for a, b in itertools.pairwise(idx)}
         sel: slice | np.ndarray
         if len(idx) == 1 or (len(steps) == 1 and min(steps) > 0):
             # Evenly spaced increasing indices: basic slicing gives views (no copies).
@@ -235,15 +242,163 @@ class KalmanFilter:
         self, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, StepDiagnostics]:
         """Predict with the applied input u, then update with measurement y: (x, P, diagnostics)."""
-        x_pred, nu, _ = self._predict_innovate(x, P, u)
-        return self._update(x_pred, nu, 1.0, None)
+        _, x_pred, nu = self._prior(x, P, u, y)
+        X = self._solve(1.0, nu)
+        x_new, P_new = self._apply(X, x_pred, nu)
+        nis = float(nu @ X[:, self._n])  # nu^T S^-1 nu
+        return x_new, P_new, StepDiagnostics(nu, nis, 1.0, float(P_new.trace()), True)
 
-    def _predict_innovate(
-        self, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray | None = None
+    # The three parts of a step, shared by every filter.
+
+    def _prior(
+        self, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        raise NotImplementedError  # replaced below; see _predict_innovate_impl
+        """(Gamma u, x_pred, innovation); leaves P_pred in self._Wp."""
+        gu = self._Gamma @ u
+        x_pred = self._Phi @ x + gu  # (11)
+        np.add(self._Phi @ P @ self._PhiT, self._Q, out=self._Wp)  # (12)
+        nu = y - x_pred[self._sel]  # y - C x_pred
+        for i in self._wrap:
+            nu[i] = wrap_angle(nu.item(i))
+        return gu, x_pred, nu
 
-    def _update(
-        self, x_pred: np.ndarray, nu: np.ndarray, weight: float, nis: float | None
+    def _solve(self, weight: float, nu: np.ndarray | None) -> np.ndarray:
+        """[K^T | S^-1 nu] with S = L C P_pred C^T + R and K = L P_pred C^T S^-1, the gain form of (14)."""
+        Wp, B, n = self._Wp, self._B, self._n
+        if weight == 1.0:
+            S = Wp[self._ix] + self._R
+            B[:, :n] = Wp[self._sel, :]
+        else:
+            S = weight * Wp[self._ix] + self._R
+            np.multiply(Wp[self._sel, :], weight, out=B[:, :n])
+        if nu is not None:
+            B[:, n] = nu
+        # S is symmetric, so its transpose (Fortran-ordered, no copy) is the same matrix.
+        _, X, info = dposv(S.T, B, overwrite_a=1, overwrite_b=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"innovation covariance S is not positive definite (LAPACK info {info})")
+        return X
+
+    def _apply(self, X: np.ndarray, x_pred: np.ndarray, nu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n, M = self._n, self._M
+        K = X[:, :n].T
+        x_new = x_pred + K @ nu  # (15)
+        M[:, self._sel] = self._I_sel - K  # I - K C
+        M[:, n:] = K
+        P_new = M @ self._W @ M.T  # (16) (I - K C) P_pred (I - K C)^T + K R K^T
+        return x_new, P_new
+
+
+class MccKalmanFilter(KalmanFilter):
+    """MCC-KF (eqs. 11-16, after Izanloo et al. 2016) with the Gaussian kernel of size sigma on the
+    R^-1-weighted innovation norm (dimensionless).
+
+    denominator "izanloo" (default): G_sigma(||x_pred - Phi x_prev||) taken as 1, as in Izanloo's
+    filter, so 0 < L <= 1 and L falls with the innovation. "literal": (13) as printed,
+    G_sigma(||Gamma u||_{P_pred^-1}) since x_pred - Phi x_prev = Gamma u; then L may exceed 1 (a
+    measurement trusted more than R says), capped at exp(max_log_weight).
+    """
+
+    kind: ClassVar[str] = "mcc_kf"
+
+    def __init__(
+        self,
+        model: LinearModel,
+        sigma: float,
+        denominator: str = "izanloo",
+        max_log_weight: float = DEFAULT_MAX_LOG_WEIGHT,
+    ) -> None:
+        super().__init__(model)
+        if isinstance(sigma, bool) or not isinstance(sigma, int | float) or not math.isfinite(sigma) or sigma <= 0:
+            raise ConfigError(f"sigma must be a positive finite number, got {sigma!r}")
+        if denominator not in MCC_DENOMINATORS:
+            raise ConfigError(f"denominator must be one of {MCC_DENOMINATORS}, got {denominator!r}")
+        if not math.isfinite(max_log_weight) or max_log_weight < 0:
+            raise ConfigError(f"max_log_weight must be a finite number >= 0, got {max_log_weight!r}")
+        self.sigma = float(sigma)
+        self.denominator = denominator
+        self.max_log_weight = float(max_log_weight)
+        self._literal = denominator == "literal"
+        # R^-1 once, by Cholesky (R is validated positive definite).
+        self._Rinv = scipy.linalg.cho_solve(scipy.linalg.cho_factor(self._R), np.eye(model.n_meas))
+
+    def log_weight(self, innovation_norm: float, drift_norm: float = 0.0) -> float:
+        """log L of (13) from ||y - C x_pred||_{R^-1} and ||x_pred - Phi x_prev||_{P_pred^-1}.
+
+        log G_sigma(e) = -e^2 / (2 sigma^2); the ratio is taken in log space (no under/overflow), the
+        drift term only for the literal denominator, and the result capped at max_log_weight.
+        """
+        a = innovation_norm / self.sigma
+        if not self._literal:
+            return -0.5 * a * a
+        b = drift_norm / self.sigma
+        log_w = 0.5 * (b - a) * (b + a)
+        if log_w != log_w:  # both terms overflowed to inf
+            log_w = 0.0 if drift_norm == innovation_norm else math.copysign(math.inf, drift_norm - innovation_norm)
+        return min(log_w, self.max_log_weight)
+
+    def step(
+        self, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, StepDiagnostics]:
-        raise NotImplementedError
+        gu, x_pred, nu = self._prior(x, P, u, y)
+        e2 = float(nu @ (self._Rinv @ nu))  # ||y - C x_pred||^2_{R^-1}
+        d = 0.0
+        if self._literal:
+            # ||Gamma u||^2_{P_pred^-1}; a copy of P_pred is factorised, the step still needs it.
+            _, z, info = dposv(self._Wp, gu)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"P_pred is not positive definite (LAPACK info {info})")
+            d = math.sqrt(max(float(gu @ z), 0.0))
+        weight = math.exp(self.log_weight(math.sqrt(e2), d))  # (13); exp underflows to 0.0: K = 0
+        X = self._solve(weight, None)  # (14) in gain form
+        x_new, P_new = self._apply(X, x_pred, nu)  # (15), (16)
+        return x_new, P_new, StepDiagnostics(nu, e2, weight, float(P_new.trace()), True)
+
+
+class GatedKalmanFilter(KalmanFilter):
+    """KF that rejects a measurement whose NIS nu^T S^-1 nu exceeds chi2.ppf(gate_probability, m);
+    a rejected step is predict only. The outlier guard autopilots ship."""
+
+    kind: ClassVar[str] = "gated_kf"
+
+    def __init__(self, model: LinearModel, gate_probability: float = 0.997) -> None:
+        super().__init__(model)
+        if not isinstance(gate_probability, int | float) or not 0.0 < gate_probability < 1.0:
+            raise ConfigError(f"gate_probability must be in (0, 1), got {gate_probability!r}")
+        self.gate_probability = float(gate_probability)
+        # chi2.ppf(p, m) as the inverse of the complemented chi-square distribution.
+        self.threshold = float(scipy.special.chdtri(model.n_meas, 1.0 - self.gate_probability))
+
+    def step(
+        self, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, StepDiagnostics]:
+        _, x_pred, nu = self._prior(x, P, u, y)
+        X = self._solve(1.0, nu)
+        nis = float(nu @ X[:, self._n])  # nu^T S^-1 nu
+        if not nis <= self.threshold:  # also rejects a NaN NIS
+            P_pred = self._Wp.copy()
+            return x_pred, P_pred, StepDiagnostics(nu, nis, 1.0, float(P_pred.trace()), False)
+        x_new, P_new = self._apply(X, x_pred, nu)
+        return x_new, P_new, StepDiagnostics(nu, nis, 1.0, float(P_new.trace()), True)
+
+
+FILTER_KINDS = ("kf", "mcc_kf", "gated_kf")
+
+
+def make_filter(
+    kind: str,
+    model: LinearModel,
+    *,
+    sigma: float = 3.0,
+    denominator: str = "izanloo",
+    gate_probability: float = 0.997,
+    max_log_weight: float = DEFAULT_MAX_LOG_WEIGHT,
+) -> KalmanFilter:
+    """The filter named by `kind` ("kf", "mcc_kf" or "gated_kf"); unused tuning is ignored."""
+    if kind == "kf":
+        return KalmanFilter(model)
+    if kind == "mcc_kf":
+        return MccKalmanFilter(model, sigma, denominator, max_log_weight)
+    if kind == "gated_kf":
+        return GatedKalmanFilter(model, gate_probability)
+    raise ConfigError(f"kind must be one of {FILTER_KINDS}, got {kind!r}")

@@ -24,7 +24,7 @@ import numpy as np
 
 from common.config import PlantConfig
 from common.errors import ConfigError
-from common.model import N_STATE, PHI, PHI_DOT, PSI, PSI_DOT, THETA, THETA_DOT, X, X_DOT, Y, Y_DOT, discretize
+from common.model import N_STATE, X_DOT, Y_DOT, X, Y, discretize
 
 log = logging.getLogger(__name__)
 
@@ -34,7 +34,7 @@ DRAWS_PER_IMU = 6  # 3 attitude, 3 rates
 # Below this cos(phi) cos(theta) (tilt beyond about 80 deg) altitude hold is impossible: eq. 4 with
 # f_T = m g / (cos phi cos theta) no longer describes a flying vehicle.
 MIN_TILT_COSINE = 0.17
-# Slack when rounding a requested time to whole substeps (s, relative to one substep).
+# Slack when rounding a requested time to whole substeps (in substeps).
 _TIME_SLACK = 1e-6
 
 
@@ -61,17 +61,16 @@ class ImuOut:
 class _Chunk:
     """Precomputed propagation of m substeps under a held command.
 
-    inner (6(m+1) x (9+3m)): stacked inner-loop states at substeps 0..m from [s0, u, w_ang]
-    (row block 0 is s0 itself). vel_w, pos_w (m+1): weights of the accelerations at substeps 0..m
-    in the velocity and position increments. vel_n, pos_n (m): weights of the held noise samples.
+    affine maps z = [s0 (6), trans0 (4), u (3), 1, raw noise (5 per substep)] to the stacked rows
+    [theta_j, phi_j | theta_j, psi_j, psi_j - pi/2, psi_j + pi | s_m (6), trans_lin (4)] for
+    substeps j = 0..m, where trans = [x, y, x_dot, y_dot] and trans_lin is its update without the
+    attitude-driven acceleration; accel_w (2 x (m+1)) weighs the accelerations at substeps 0..m
+    into the [position, velocity] increments (g included).
     """
 
     m: int
-    inner: np.ndarray
-    vel_w: np.ndarray
-    pos_w: np.ndarray
-    vel_n: np.ndarray
-    pos_n: np.ndarray
+    affine: np.ndarray
+    accel_w: np.ndarray
 
 
 def _inner_loop_model(cfg: PlantConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -114,34 +113,30 @@ class PlantCore:
         self._cfg = cfg
         self._rng = rng
         self._imu_rng = imu_rng
-        self._g = cfg.vehicle.g
         self._dt = 1.0 / (cfg.rate_hz * cfg.substeps)
-        self._substeps = cfg.substeps
-        sqrt_dt = math.sqrt(self._dt)
-        self._ang_scale = cfg.attitude_noise_std / sqrt_dt
-        self._acc_scale = cfg.accel_noise_std / sqrt_dt
         A, BG = _inner_loop_model(cfg)
-        self._Ad, BGd = discretize(A, BG, self._dt)
-        self._Bd, self._Gd = BGd[:, :3], BGd[:, 3:]
+        Ad, BGd = discretize(A, BG, self._dt)
+        self._Ad, self._Bd, self._Gd = Ad, BGd[:, :3], BGd[:, 3:]
         self._chunks: dict[int, _Chunk] = {}
         self._full = self._chunk(cfg.substeps)
         imu = cfg.imu
         self._imu_scale = np.array([imu.attitude_noise_std] * 3 + [imu.rate_noise_std] * 3)
         self._imu_bias = np.array([*imu.attitude_bias, 0.0, 0.0, 0.0])
-        self._k = 0  # whole substeps since t = 0
-        self._inner = np.zeros(N_INNER)
-        self._pos = np.zeros(2, dtype=complex)  # [x + i y, x_dot + i y_dot]
+        self._one = np.ones(1)
+        # [phi, phi_dot, theta, theta_dot, psi, psi_dot, x, y, x_dot, y_dot]
+        self._state = np.zeros(N_INNER + 4)
         self._z = 0.0
+        self._k = 0  # whole substeps since t = 0
         self.reset()
 
     def reset(self) -> None:
         """Back to t = 0: at rest, level, at cfg.initial_position with heading cfg.initial_yaw."""
         x, y, z = self._cfg.initial_position
-        self._k = 0
-        self._inner = np.zeros(N_INNER)
-        self._inner[4] = self._cfg.initial_yaw
-        self._pos = np.array([complex(x, y), 0.0])
+        self._state = np.zeros(N_INNER + 4)
+        self._state[4] = self._cfg.initial_yaw
+        self._state[6:8] = x, y
         self._z = float(z)
+        self._k = 0
 
     @property
     def t(self) -> float:
@@ -158,38 +153,56 @@ class PlantCore:
         if chunk is not None:
             return chunk
         Ad, Bd, Gd = self._Ad, self._Bd, self._Gd
-        inner = np.zeros((N_INNER * (m + 1), N_INNER + 3 + 3 * m))
-        power = np.eye(N_INNER)       # Ad^j
-        power_sum = np.zeros((N_INNER, N_INNER))  # sum_{l<j} Ad^l
-        powers = [power]
-        for j in range(m + 1):
-            rows = slice(N_INNER * j, N_INNER * (j + 1))
-            inner[rows, :N_INNER] = power
-            inner[rows, N_INNER:N_INNER + 3] = power_sum @ Bd
-            # s_j = Ad^j s0 + sum_{l<j} Ad^l Bd u + sum_{i<j} Ad^(j-1-i) Gd w_i
-            for i in range(j):
-                col = N_INNER + 3 + 3 * i
-                inner[rows, col:col + 3] = powers[j - 1 - i] @ Gd
-            power_sum = power_sum + power
-            power = Ad @ power
-            powers.append(power)
+        cfg = self._cfg
         dt = self._dt
-        # Acceleration linear on each substep [k, k+1]: v += dt (a_k + a_k+1) / 2,
-        # p += dt v_k + dt^2 (a_k / 3 + a_k+1 / 6); summed over k, with v_k expanded.
-        vel_w = np.zeros(m + 1)
-        pos_w = np.zeros(m + 1)
+        n1 = m + 1
+        n_in = N_INNER + 4 + 3 + 1 + DRAWS_PER_SUBSTEP * m
+        U, ONE, NOISE = N_INNER + 4, N_INNER + 7, N_INNER + 8
+        ang_scale = cfg.attitude_noise_std / math.sqrt(dt)
+        acc_scale = cfg.accel_noise_std / math.sqrt(dt)
+        # Inner loop at substep j: s_j = Ad^j s0 + sum_{l<j} Ad^l Bd u + sum_{i<j} Ad^(j-1-i) Gd w_i.
+        inner = np.zeros((n1, N_INNER, n_in))
+        powers = [np.eye(N_INNER)]
+        for _ in range(m):
+            powers.append(Ad @ powers[-1])
+        power_sum = np.zeros((N_INNER, N_INNER))
+        for j in range(n1):
+            inner[j, :, :N_INNER] = powers[j]
+            inner[j, :, U:U + 3] = power_sum @ Bd
+            for i in range(j):
+                col = NOISE + DRAWS_PER_SUBSTEP * i
+                inner[j, :, col:col + 3] = powers[j - 1 - i] @ Gd * ang_scale
+            power_sum = power_sum + powers[j]
+        # Translation without the attitude-driven acceleration: p += T v + held noise, v += noise.
+        T = m * dt
+        trans = np.zeros((4, n_in))
+        for r in range(4):
+            trans[r, N_INNER + r] = 1.0
+        trans[0, N_INNER + 2] = trans[1, N_INNER + 3] = T
         for k in range(m):
-            remaining = m - 1 - k  # substeps after k+1 that carry this substep's velocity gain
-            vel_w[k] += dt / 2
-            vel_w[k + 1] += dt / 2
-            pos_w[k] += dt * dt * (1 / 3 + remaining / 2)
-            pos_w[k + 1] += dt * dt * (1 / 6 + remaining / 2)
-        # Held noise sample on substep k: v += w dt, p += w dt^2 / 2 + w dt * dt * remaining.
-        vel_n = np.full(m, dt)
-        pos_n = np.array([dt * dt * (0.5 + (m - 1 - k)) for k in range(m)])
-        chunk = _Chunk(m, inner, vel_w, pos_w, vel_n, pos_n)
-        if len(self._chunks) < 4 * self._substeps + 8:
-            self._chunks[m] = chunk
+            col = NOISE + DRAWS_PER_SUBSTEP * k + 3
+            remaining = m - 1 - k  # substeps after this one that carry its velocity gain
+            trans[0, col] = trans[1, col + 1] = dt * dt * (0.5 + remaining) * acc_scale
+            trans[2, col] = trans[3, col + 1] = dt * acc_scale
+        phi_rows, theta_rows, psi_rows = inner[:, 0, :], inner[:, 2, :], inner[:, 4, :]
+        shift = np.zeros((n1, n_in))
+        shift[:, ONE] = 1.0
+        affine = np.vstack([
+            theta_rows, phi_rows,                                    # -> tan
+            theta_rows, psi_rows, psi_rows - shift * (math.pi / 2), psi_rows + shift * math.pi,  # -> cos
+            inner[m], trans,
+        ])
+        # Acceleration linear on each substep [k, k+1]: v += dt (a_k + a_k+1) / 2,
+        # p += dt v_k + dt^2 (a_k / 3 + a_k+1 / 6); summed over k with v_k expanded.
+        accel_w = np.zeros((2, n1))
+        for k in range(m):
+            remaining = m - 1 - k
+            accel_w[0, k] += dt * dt * (1 / 3 + remaining / 2)
+            accel_w[0, k + 1] += dt * dt * (1 / 6 + remaining / 2)
+            accel_w[1, k] += dt / 2
+            accel_w[1, k + 1] += dt / 2
+        chunk = _Chunk(m, affine, accel_w * cfg.vehicle.g)
+        self._chunks[m] = chunk  # at most cfg.substeps entries
         return chunk
 
     def step(self, t_next: float, u: np.ndarray) -> None:
@@ -201,7 +214,7 @@ class PlantCore:
         u = np.asarray(u, dtype=float)
         if u.shape != (3,):
             raise ValueError(f"plant.step: u must have shape (3,), got {u.shape}")
-        if not np.isfinite(u).all():
+        if not (math.isfinite(u[0]) and math.isfinite(u[1]) and math.isfinite(u[2])):
             raise ValueError(f"plant.step: u must be finite, got {u.tolist()}")
         k_next = math.floor(t_next / self._dt + _TIME_SLACK)
         if k_next < self._k:
@@ -215,53 +228,49 @@ class PlantCore:
             self._advance(self._chunk(n), u)
 
     def _advance(self, chunk: _Chunk, u: np.ndarray) -> None:
-        m = chunk.m
-        noise = self._rng.standard_normal((m, DRAWS_PER_SUBSTEP))
-        z = np.empty(N_INNER + 3 + 3 * m)
-        z[:N_INNER] = self._inner
-        z[N_INNER:N_INNER + 3] = u
-        z[N_INNER + 3:] = (noise[:, :3] * self._ang_scale).ravel()
-        states = (chunk.inner @ z).reshape(m + 1, N_INNER)
-        phi, theta, psi = states[:, 0], states[:, 2], states[:, 4]
-        c_theta = np.cos(theta)
-        if (np.cos(phi) * c_theta).min() < MIN_TILT_COSINE:
-            raise ValueError("plant.step: tilt beyond 80 deg, the altitude-hold thrust of eq. 4 is undefined")
+        n1 = chunk.m + 1
+        noise = self._rng.standard_normal(DRAWS_PER_SUBSTEP * chunk.m)
+        out = chunk.affine @ np.concatenate((self._state, u, self._one, noise))
+        tangents = np.tan(out[:2 * n1])          # tan theta_j, tan phi_j
+        cosines = np.cos(out[2 * n1:6 * n1])     # cos theta_j, cos psi_j, sin psi_j, -cos psi_j
+        tan_theta = tangents[:n1]
+        p_term = tangents[n1:] / cosines[:n1]    # tan phi / cos theta
         # (4) with f_T = m g / (c phi c theta):
         #   x_ddot = g (tan theta c psi + tan phi / c theta s psi)
-        #   y_ddot = g (tan theta s psi - tan phi / c theta c psi),
-        # i.e. x_ddot + i y_ddot = g (tan theta - i tan phi / c theta) e^{i psi}.
-        acc = self._g * (np.tan(theta) - 1j * (np.tan(phi) / c_theta)) * np.exp(1j * psi)
-        w_acc = (noise[:, 3] + 1j * noise[:, 4]) * self._acc_scale
-        p, v = self._pos
-        T = m * self._dt
-        self._pos[0] = p + T * v + chunk.pos_w @ acc + chunk.pos_n @ w_acc
-        self._pos[1] = v + chunk.vel_w @ acc + chunk.vel_n @ w_acc
-        self._inner = states[m].copy()
-        self._k += m
+        #   y_ddot = g (tan theta s psi - tan phi / c theta c psi)
+        accel = (tan_theta * cosines[n1:3 * n1].reshape(2, n1)
+                 + p_term * cosines[2 * n1:4 * n1].reshape(2, n1))
+        new = out[6 * n1:]
+        new[N_INNER:] += (chunk.accel_w @ accel.T).ravel()  # [x, y, x_dot, y_dot]
+        tilt_cos = math.cos(new[0]) * math.cos(new[2])
+        if tilt_cos < MIN_TILT_COSINE or math.cos(new[0]) <= 0.0:
+            raise ValueError(
+                f"plant.step: tilt beyond 80 deg (roll {new[0]:.3f}, pitch {new[2]:.3f} rad): "
+                "the altitude-hold thrust of eq. 4 is undefined")
+        self._state = new
+        self._k += chunk.m
 
     def truth(self) -> TruthOut:
-        s = self._inner
-        p, v = self._pos
+        phi, phi_dot, theta, theta_dot, psi, psi_dot, x, y, x_dot, y_dot = self._state.tolist()
         return TruthOut(
-            position=np.array([p.real, p.imag, self._z]),
-            velocity=np.array([v.real, v.imag, 0.0]),
-            attitude=np.array([s[0], s[2], s[4]]),
-            rates=np.array([s[1], s[3], s[5]]),
+            position=np.array([x, y, self._z]),
+            velocity=np.array([x_dot, y_dot, 0.0]),
+            attitude=np.array([phi, theta, psi]),
+            rates=np.array([phi_dot, theta_dot, psi_dot]),
         )
 
     def model_state(self) -> np.ndarray:
         """The truth as the 10-state of common.model [phi, phi_dot, theta, theta_dot, psi, psi_dot,
         x, x_dot, y, y_dot] (rad, rad/s, m, m/s)."""
-        s = self._inner
-        p, v = self._pos
+        s = self._state
         x = np.empty(N_STATE)
-        x[PHI], x[PHI_DOT], x[THETA], x[THETA_DOT], x[PSI], x[PSI_DOT] = s
-        x[X], x[X_DOT], x[Y], x[Y_DOT] = p.real, v.real, p.imag, v.imag
+        x[:N_INNER] = s[:N_INNER]
+        x[X], x[Y], x[X_DOT], x[Y_DOT] = s[6:10]
         return x
 
     def imu(self) -> ImuOut:
         """Attitude with white noise (cfg.imu.attitude_noise_std) plus bias; rates with white noise."""
-        s = self._inner
-        reading = np.array([s[0], s[2], s[4], s[1], s[3], s[5]])
+        s = self._state
+        reading = s[[0, 2, 4, 1, 3, 5]]
         reading += self._imu_rng.standard_normal(DRAWS_PER_IMU) * self._imu_scale + self._imu_bias
         return ImuOut(attitude=reading[:3], rates=reading[3:])

@@ -158,7 +158,7 @@ class Multilaterator:
     """
 
     def __init__(self, anchor_positions: np.ndarray, mode: str = "3d", known_altitude: float = 1.0, *,
-                 max_iter: int = 10, tol: float = 1e-7, retry_residual: float = 0.5,
+                 max_iter: int = 10, tol: float = 1e-6, retry_residual: float = 0.5,
                  planarity_tol: float = 0.01) -> None:
         if mode not in MODES:
             raise ConfigError(f"mode must be one of {MODES}, got {mode!r}")
@@ -181,8 +181,12 @@ class Multilaterator:
         self.tol = float(tol)
         self.retry_residual = float(retry_residual)
         self._last: np.ndarray | None = None
-        # 2.5d: the anchors' xy, and their vertical offsets to the tag, which never change.
+        # Per-anchor constants: squared vertical offset to a 2.5d tag, and the closed-form start's
+        # |a|^2 / 2 (2.5d: minus a_z z, the known-altitude term).
         self._dz2 = (self.known_altitude - a[:, 2]) ** 2
+        self._half_a2 = 0.5 * (a * a).sum(axis=1)
+        if mode == "2.5d":
+            self._half_a2 -= a[:, 2] * self.known_altitude
 
     @property
     def n_anchors(self) -> int:
@@ -209,11 +213,18 @@ class Multilaterator:
         m = int(np.count_nonzero(use))
         if m < self.min_anchors:
             return _failed("too_few_anchors", m)
-        A = self.anchors[use]
-        rho = ranges[use]
-        start = self._last if guess is None else np.asarray(guess, dtype=float).reshape(3)
+        if m == n:
+            A, rho = self.anchors, ranges
+        else:
+            A, rho = self.anchors[use], ranges[use]
+        if guess is None:
+            start = self._last
+        else:
+            start = np.asarray(guess, dtype=float).reshape(3)
+            if not np.all(np.isfinite(start)):
+                raise ConfigError(f"guess must be finite, got {start.tolist()}")
         first: Fix | None = None
-        if start is not None and np.all(np.isfinite(start)):
+        if start is not None:
             first = self._gauss_newton(A, rho, use, start)
             if first.ok and first.residual_rms <= self.retry_residual:
                 self._last = first.position
@@ -233,19 +244,17 @@ class Multilaterator:
 
     def _linear_start(self, A: np.ndarray, rho: np.ndarray, use: np.ndarray) -> np.ndarray | None:
         """Closed-form start: subtracting the mean of rho_i^2 = |p|^2 - 2 a_i.p + |a_i|^2 over the
-        anchors removes |p|^2 and leaves a linear system (a_i - a_mean).p = b_i, solved in least squares."""
-        Ac = A - A.mean(axis=0)
-        b = 0.5 * ((A * A).sum(axis=1) - rho * rho)
-        b -= b.mean()
-        if self.dim == 3:
-            G = np.column_stack((Ac, b))
-            G = (G.T @ G).tolist()
+        anchors removes |p|^2 and leaves (a_i - a_mean).p = b_i - b_mean, b_i = (|a_i|^2 - rho_i^2) / 2,
+        solved in least squares (2.5d: the known z term moved to the right-hand side)."""
+        dim = self.dim
+        X = np.empty((len(rho), dim + 1))
+        X[:, :dim] = A[:, :dim]
+        np.subtract(self._half_a2[use], 0.5 * rho * rho, out=X[:, dim])
+        X -= X.mean(axis=0)
+        G = (X.T @ X).tolist()  # [[Ac^T Ac, Ac^T b], ...]
+        if dim == 3:
             x, y, z, ok = _solve3(G)
             return np.array((x, y, z)) if ok else None
-        # z known: move its term to the right-hand side.
-        b = b - Ac[:, 2] * self.known_altitude
-        G = np.column_stack((Ac[:, :2], b))
-        G = (G.T @ G).tolist()
         x, y, ok = _solve2(G)
         return np.array((x, y, self.known_altitude)) if ok else None
 
@@ -257,8 +266,9 @@ class Multilaterator:
             p = start.astype(float)
             for it in range(1, self.max_iter + 1):
                 diff = p - A
+                # A tag exactly on an anchor gives a NaN row: _solve3 reports it degenerate, and the
+                # closed-form start takes over.
                 d = np.sqrt((diff * diff).sum(axis=1))
-                np.maximum(d, 1e-9, out=d)  # the tag on an anchor: any direction will do
                 np.divide(diff, d[:, None], out=M[:, :3])
                 np.subtract(rho, d, out=M[:, 3])
                 G = (M.T @ M).tolist()
@@ -280,7 +290,6 @@ class Multilaterator:
         for it in range(1, self.max_iter + 1):
             diff = pxy - Axy
             d = np.sqrt((diff * diff).sum(axis=1) + dz2)
-            np.maximum(d, 1e-9, out=d)
             np.divide(diff, d[:, None], out=M[:, :2])
             np.subtract(rho, d, out=M[:, 2])
             G = (M.T @ M).tolist()

@@ -1,0 +1,277 @@
+"""Monte Carlo machinery shared by the benchmarks: a flight is a (StackConfig, seconds) pair flown on
+the deterministic transport (`services.sim.simulate`) or on the in-process zenoh stack; many flights
+run in parallel worker processes (spawn-safe: jobs and results are plain picklable data).
+
+Paired common random numbers: flights that differ only in estimator (or in any setting) but share
+`cfg.seed` see the same noise draws, because every core draws a fixed number of randoms per step.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import logging
+import math
+import multiprocessing
+import os
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from common.config import StackConfig
+from common.errors import ConfigError
+from services.recorder import COLUMNS, summarize
+
+log = logging.getLogger(__name__)
+
+TRANSPORTS = ("deterministic", "zenoh")
+# The columns a flight keeps for figures (Figures 4-5: x, y, psi against time).
+SERIES = ("t", "true_x", "true_y", "true_psi", "est_x", "est_y", "est_psi", "fix_x", "fix_y", "mcc_weight")
+OCCLUSION_T = 27.0  # s: the paper covers one anchor at about this time; metrics are also given after it
+
+# Numerical failures of a flight that has run away: recorded as a diverged flight, never hidden.
+_NUMERIC_FAILURES = (np.linalg.LinAlgError, FloatingPointError, OverflowError)
+
+
+@dataclass(frozen=True)
+class Flight:
+    """One flight to fly. `key` names what it belongs to (e.g. (row, scenario, estimator))."""
+
+    key: tuple[str, ...]
+    cfg: StackConfig
+    seconds: float
+    keep_series: bool = False
+    transport: str = "deterministic"
+    time_scale: float = 4.0  # zenoh only: bus time runs this many times faster than the wall clock
+
+    def __post_init__(self) -> None:
+        if not self.seconds > 0:
+            raise ConfigError(f"flight seconds must be > 0, got {self.seconds!r}")
+        if self.transport not in TRANSPORTS:
+            raise ConfigError(f"transport must be one of {TRANSPORTS}, got {self.transport!r}")
+        if not self.time_scale > 0:
+            raise ConfigError(f"time_scale must be > 0, got {self.time_scale!r}")
+
+
+@dataclass
+class Outcome:
+    """What a flight gave: the recorder's summary over the whole flight and after the occlusion
+    (mse_est_vs_ref m^2, mse_true_vs_ref m^2, rmse_est_vs_true m, mean_mcc_weight, diverged, ...),
+    the dropped-message counts, the worker's wall time (s), the kept series, or the numerical error
+    that ended the flight."""
+
+    key: tuple[str, ...]
+    seed: int
+    summary: dict[str, Any]
+    after_occlusion: dict[str, Any]
+    dropped: dict[str, dict[str, int]]
+    wall: float
+    sim_seconds: float
+    series: np.ndarray | None = None
+    error: str | None = None
+
+    @property
+    def diverged(self) -> bool:
+        return self.error is not None or bool(self.summary.get("diverged", True))
+
+    def metric(self, name: str) -> float:
+        value = self.summary.get(name, math.nan)
+        return float(value) if value is not None else math.nan
+
+    @property
+    def dropped_total(self) -> int:
+        return sum(sum(c.values()) for c in self.dropped.values())
+
+
+def fly(flight: Flight) -> Outcome:
+    """Fly one flight in this process. Top-level so worker processes can unpickle it."""
+    t0 = time.perf_counter()
+    data: np.ndarray | None = None
+    dropped: dict[str, dict[str, int]] = {}
+    error: str | None = None
+    try:
+        if flight.transport == "deterministic":
+            from services.sim import simulate
+
+            result = simulate(flight.cfg, flight.seconds)
+            data, dropped = result.data, result.dropped
+        else:
+            from bench.zenoh_flight import fly_zenoh
+
+            data, dropped = fly_zenoh(flight.cfg, flight.seconds, flight.time_scale)
+    except _NUMERIC_FAILURES as exc:
+        error = f"{type(exc).__name__}: {exc}"
+        log.warning("flight %s seed %d failed numerically: %s", flight.key, flight.cfg.seed, error)
+    wall = time.perf_counter() - t0
+    if data is None:
+        summary: dict[str, Any] = {"samples": 0, "diverged": True, "reason": error}
+        after: dict[str, Any] = dict(summary)
+        series = None
+    else:
+        summary = summarize(data)
+        after = summarize(data, t_from=OCCLUSION_T) if flight.seconds > OCCLUSION_T else {}
+        idx = [COLUMNS.index(c) for c in SERIES]
+        series = data[:, idx].astype(np.float32) if flight.keep_series else None
+    return Outcome(flight.key, flight.cfg.seed, summary, after, dropped, wall, flight.seconds, series, error)
+
+
+class Progress:
+    """A one-line progress report on stderr: done/total, elapsed, and an estimate of the rest.
+    On a terminal the line is redrawn; otherwise a line is written at every tenth of the work."""
+
+    def __init__(self, total: int, label: str, stream: TextIO | None = None) -> None:
+        self.total = total
+        self.label = label
+        self.stream = stream if stream is not None else sys.stderr
+        self.done = 0
+        self.t0 = time.perf_counter()
+        self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._next_tenth = 1
+
+    def update(self, n: int = 1, note: str = "") -> None:
+        self.done += n
+        if self._tty:
+            self.stream.write("\r" + self._line(note) + "\x1b[K")
+            self.stream.flush()
+        elif self.total and self.done * 10 >= self._next_tenth * self.total:
+            self._next_tenth = self.done * 10 // self.total + 1
+            self.stream.write(self._line(note) + "\n")
+            self.stream.flush()
+
+    def _line(self, note: str) -> str:
+        elapsed = time.perf_counter() - self.t0
+        rest = elapsed / self.done * (self.total - self.done) if self.done else math.nan
+        tail = f"  {note}" if note else ""
+        return f"[{self.label}] {self.done}/{self.total} flights  {elapsed:6.1f} s  (about {rest:5.0f} s left){tail}"
+
+    def close(self) -> None:
+        if self._tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _init_worker(level: int) -> None:
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(processName)s %(name)s: %(message)s")
+
+
+def default_jobs() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def run_flights(flights: Sequence[Flight], jobs: int | None = None, *, label: str = "flights",
+                progress: bool = True) -> list[Outcome]:
+    """Fly every flight, in worker processes when jobs > 1 (default: one per core); results in the
+    order of `flights`. A flight that fails numerically comes back diverged with its error."""
+    jobs = default_jobs() if jobs is None else jobs
+    if jobs < 1:
+        raise ConfigError(f"jobs must be >= 1, got {jobs}")
+    bar = Progress(len(flights), label) if progress else None
+    out: list[Outcome | None] = [None] * len(flights)
+    diverged = 0
+
+    def note(o: Outcome) -> str:
+        nonlocal diverged
+        diverged += o.diverged
+        return f"{diverged} diverged" if diverged else ""
+
+    if jobs == 1 or len(flights) <= 1:
+        for i, f in enumerate(flights):
+            out[i] = fly(f)
+            if bar:
+                bar.update(1, note(out[i]))  # type: ignore[arg-type]
+    else:
+        ctx = multiprocessing.get_context("spawn")  # no fork: zenoh sessions and threads do not survive it
+        with ProcessPoolExecutor(max_workers=min(jobs, len(flights)), mp_context=ctx, initializer=_init_worker,
+                                 initargs=(logging.getLogger().getEffectiveLevel(),)) as pool:
+            futures: dict[Future[Outcome], int] = {pool.submit(fly, f): i for i, f in enumerate(flights)}
+            for fut in as_completed(futures):
+                o = fut.result()
+                out[futures[fut]] = o
+                if bar:
+                    bar.update(1, note(o))
+    if bar:
+        bar.close()
+    return [o for o in out if o is not None]
+
+
+@dataclass
+class Timing:
+    """Wall time of a batch and what it bought."""
+
+    wall: float
+    flights: int
+    sim_seconds: float
+    flight_walls: list[float] = field(default_factory=list)
+
+    @property
+    def sim_per_wall(self) -> float:
+        return self.sim_seconds / self.wall if self.wall > 0 else math.nan
+
+    def as_dict(self) -> dict[str, Any]:
+        w = np.asarray(self.flight_walls) if self.flight_walls else np.array([math.nan])
+        return {
+            "wall_s": self.wall, "flights": self.flights, "simulated_s": self.sim_seconds,
+            "simulated_s_per_wall_s": self.sim_per_wall,
+            "flight_wall_s_mean": float(np.mean(w)), "flight_wall_s_median": float(np.median(w)),
+            "flight_wall_s_max": float(np.max(w)),
+            "flight_simulated_s_per_wall_s": float(np.sum(self.sim_seconds) / np.sum(w)) if self.flight_walls
+            else math.nan,
+            "jobs_note": "flight_* figures are measured inside one worker; wall_s includes start-up and all workers",
+        }
+
+    def line(self) -> str:
+        d = self.as_dict()
+        return (f"wall time {self.wall:.1f} s for {self.flights} flights ({self.sim_seconds:.0f} simulated s): "
+                f"{self.sim_per_wall:.0f} simulated s per wall s; per flight {d['flight_wall_s_mean']:.2f} s mean, "
+                f"{d['flight_wall_s_max']:.2f} s max in a worker")
+
+
+def timed_run(flights: Sequence[Flight], jobs: int | None, label: str,
+              progress: bool = True) -> tuple[list[Outcome], Timing]:
+    t0 = time.perf_counter()
+    outcomes = run_flights(flights, jobs, label=label, progress=progress)
+    wall = time.perf_counter() - t0
+    timing = Timing(wall, len(outcomes), float(sum(o.sim_seconds for o in outcomes)), [o.wall for o in outcomes])
+    return outcomes, timing
+
+
+def group(outcomes: Iterable[Outcome]) -> dict[tuple[str, ...], list[Outcome]]:
+    """Outcomes by key, each list sorted by seed (so two groups pair seed by seed)."""
+    by: dict[tuple[str, ...], list[Outcome]] = {}
+    for o in outcomes:
+        by.setdefault(o.key, []).append(o)
+    for v in by.values():
+        v.sort(key=lambda o: o.seed)
+    return by
+
+
+def values(outcomes: Sequence[Outcome], name: str, fn: Callable[[Outcome], float] | None = None) -> np.ndarray:
+    return np.array([fn(o) if fn else o.metric(name) for o in outcomes], dtype=float)
+
+
+def versions() -> dict[str, str]:
+    """Versions of the interpreter, the packages the results depend on, and the source tree."""
+    out = {"python": sys.version.split()[0], "platform": platform.platform()}
+    for dist in ("uwbquad", "numpy", "scipy", "control", "eclipse-zenoh", "msgpack", "matplotlib"):
+        try:
+            out[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            out[dist] = "not installed"
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=5, check=False).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain"], capture_output=True, text=True,
+                               timeout=5, check=False).stdout.strip()
+    except (OSError, subprocess.TimeoutExpired):
+        head, dirty = "", ""
+    out["git_commit"] = head or "unknown"
+    out["git_dirty"] = "yes" if dirty else "no"
+    return out

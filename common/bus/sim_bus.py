@@ -1,0 +1,226 @@
+"""The deterministic transport: an in-process discrete-event loop in simulated time.
+
+`SimLoop(seed)` holds the clock and one event heap; `loop.bus(service, keys)` gives each service its
+`SimBus`. A publish encodes the message once; each matching subscription draws its link at once
+(receipt = publish time) and gets a delivery event at now + delay, which decodes and validates the
+bytes exactly as the zenoh transport does. Events at equal times run in the order they were
+scheduled, so a zero-delay delivery runs after the event that published it, at the same time.
+Everything random comes from Generators derived from the loop's seed: two loops with one seed run
+bit for bit alike.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import numpy as np
+
+from common.bus.base import BusCore, Subscription, TimerCallback
+from common.bus.links import stable_hash
+from common.config import BusConfig, LinkConfig
+from common.errors import ConfigError
+from common.keys import Keys, Topic
+from common.messages import Message
+
+# A heap entry: (time s, FIFO counter, function, arguments).
+_Event = tuple[float, int, Callable[..., None], tuple[Any, ...]]
+
+
+def key_matches(expr: str, key: str) -> bool:
+    """Whether zenoh key expression `expr` ("*" one chunk, "**" any number) matches `key`."""
+    if "*" not in expr:
+        return expr == key
+    return _match(expr.split("/"), key.split("/"))
+
+
+def _match(expr: list[str], key: list[str]) -> bool:
+    if not expr:
+        return not key
+    head = expr[0]
+    if head == "**":
+        return any(_match(expr[1:], key[i:]) for i in range(len(key) + 1))
+    if not key:
+        return False
+    return (head == "*" or head == key[0]) and _match(expr[1:], key[1:])
+
+
+class _Timer:
+    __slots__ = ("active", "callback", "first", "period")
+
+    def __init__(self, callback: TimerCallback, first: float, period: float) -> None:
+        self.callback = callback
+        self.first = first
+        self.period = period
+        self.active = True
+
+
+class SimLoop:
+    """Simulated clock (s, from 0) and event heap shared by the SimBuses of one simulation."""
+
+    def __init__(self, seed: int) -> None:
+        if seed < 0:
+            raise ConfigError(f"SimLoop seed must be >= 0, got {seed}")
+        self.seed = seed
+        self._rng = np.random.default_rng(np.random.SeedSequence([seed, stable_hash("boot")]))
+        self._now = 0.0
+        self._heap: list[_Event] = []
+        self._counter = itertools.count()
+        self._subs: list[tuple[SimBus, Subscription]] = []
+        self._routes: dict[str, list[tuple[SimBus, Subscription]]] = {}
+        self._buses: list[SimBus] = []
+        self._boots: set[int] = set()
+
+    @property
+    def now(self) -> float:
+        """Simulated time, s."""
+        return self._now
+
+    @property
+    def buses(self) -> list[SimBus]:
+        return list(self._buses)
+
+    def bus(self, service: str, keys: Keys, links: Iterable[LinkConfig] = (),
+            bus_cfg: BusConfig = BusConfig()) -> SimBus:  # noqa: B008 (BusConfig is frozen)
+        """A new bus for `service` on this loop."""
+        boot = int(self._rng.integers(0, 2**31))
+        while boot in self._boots:  # distinct publishers must not share a boot id
+            boot = int(self._rng.integers(0, 2**31))
+        self._boots.add(boot)
+        bus = SimBus(self, service, keys, links=links, bus_cfg=bus_cfg, boot=boot)
+        self._buses.append(bus)
+        return bus
+
+    def schedule(self, t: float, fn: Callable[..., None], *args: Any) -> None:
+        """Run fn(*args) at simulated time t (>= now); after every event already due at t."""
+        if not t >= self._now:
+            raise ConfigError(f"cannot schedule an event at t = {t} s before now = {self._now} s")
+        heapq.heappush(self._heap, (t, next(self._counter), fn, args))
+
+    def run_until(self, t: float) -> None:
+        """Run every event due at or before t (s), then leave the clock at t."""
+        if not t >= self._now:
+            raise ConfigError(f"run_until t = {t} s is before now = {self._now} s")
+        heap = self._heap
+        pop = heapq.heappop
+        while heap and heap[0][0] <= t:
+            when, _, fn, args = pop(heap)
+            self._now = when
+            fn(*args)
+        self._now = t
+
+    def run_for(self, dt: float) -> None:
+        if not dt >= 0:
+            raise ConfigError(f"run_for dt must be >= 0 s, got {dt}")
+        self.run_until(self._now + dt)
+
+    def pending(self) -> int:
+        """Events in the heap (timers included)."""
+        return len(self._heap)
+
+    def inject(self, key_or_topic: str | Topic, payload: bytes, *, keys: Keys | None = None,
+               service: str | None = None) -> None:
+        """Put raw bytes on a key, as a foreign publisher would; every matching subscription
+        receives them through its link and validation. A Topic is resolved with `keys` (default: the
+        Keys shared by every bus of this loop), and `service` for HEALTH."""
+        if isinstance(key_or_topic, Topic):
+            if keys is None:
+                roots = {b.keys for b in self._buses}
+                if len(roots) != 1:
+                    raise ConfigError(f"inject({key_or_topic!r}) needs keys=: the loop's buses use "
+                                      f"{len(roots)} different Keys")
+                keys = roots.pop()
+            key = keys.key(key_or_topic, service)
+        else:
+            key = key_or_topic
+        self._send(key, payload)
+
+    # Routing, used by SimBus.
+
+    def _route(self, key: str) -> list[tuple[SimBus, Subscription]]:
+        route = self._routes.get(key)
+        if route is None:
+            route = [(bus, sub) for bus, sub in self._subs if key_matches(sub.key, key)]
+            self._routes[key] = route
+        return route
+
+    def _add_sub(self, bus: SimBus, sub: Subscription) -> None:
+        self._subs.append((bus, sub))
+        self._routes.clear()
+
+    def _remove_bus(self, bus: SimBus) -> None:
+        self._subs = [(b, s) for b, s in self._subs if b is not bus]
+        self._routes.clear()
+
+    def _send(self, key: str, payload: bytes) -> None:
+        now = self._now
+        heap = self._heap
+        counter = self._counter
+        for bus, sub in self._route(key):
+            delay = bus._arrive(sub)
+            if delay is not None:
+                heapq.heappush(heap, (now + delay, next(counter), bus._deliver, (sub, key, payload)))
+
+
+class SimBus(BusCore):
+    """A service's bus on a SimLoop; make it with `loop.bus(...)`."""
+
+    def __init__(self, loop: SimLoop, service: str, keys: Keys, *, links: Iterable[LinkConfig],
+                 bus_cfg: BusConfig, boot: int) -> None:
+        super().__init__(service, keys, links=links, bus_cfg=bus_cfg, link_seed=loop.seed, boot=boot)
+        self.loop = loop
+        self._timers: list[_Timer] = []
+        self._closed = False
+        self._start()
+
+    def now(self) -> float:
+        return self.loop._now
+
+    def every(self, period: float, callback: TimerCallback, *, start: float | None = None) -> None:
+        if not (math.isfinite(period) and period > 0):
+            raise ConfigError(f"timer period must be a positive finite number of s, got {period!r}")
+        first = self.loop._now + period if start is None else start
+        if not first >= self.loop._now:
+            raise ConfigError(f"timer start {first} s is before now = {self.loop._now} s")
+        timer = _Timer(callback, first, period)
+        self._timers.append(timer)
+        self.loop.schedule(first, self._tick, timer, 0)
+
+    def _tick(self, timer: _Timer, k: int) -> None:
+        if not timer.active:
+            return
+        self._run_timer(timer.callback, self.loop._now)
+        # k-th tick at first + k period: no accumulated rounding.
+        self.loop.schedule(timer.first + (k + 1) * timer.period, self._tick, timer, k + 1)
+
+    def _send(self, key: str, payload: bytes) -> None:
+        self.loop._send(key, payload)
+
+    def _declare(self, sub: Subscription) -> None:
+        self.loop._add_sub(self, sub)
+
+    def publish(self, topic: Topic | str, msg: Message, *, service: str | None = None) -> None:
+        if self._closed:
+            self._drop(str(topic), "bus_closed", "publish on a closed SimBus")
+            return
+        super().publish(topic, msg, service=service)
+
+    def close(self) -> None:
+        """Stop this bus's timers and subscriptions (pending deliveries to it are discarded)."""
+        if self._closed:
+            return
+        self._closed = True
+        for timer in self._timers:
+            timer.active = False
+        for sub in self._subs:
+            sub.active = False
+        self.loop._remove_bus(self)
+
+    def __enter__(self) -> SimBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

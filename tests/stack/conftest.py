@@ -1,0 +1,66 @@
+"""Fixtures for stack tests: configurations in their own key namespace, a probe on the bus, waiting with deadlines."""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import replace
+from typing import Any
+
+import pytest
+
+from common.bus.base import Bus
+from common.config import StackConfig
+from common.keys import Topic
+from common.messages import Estimate, ServiceHealth, TruthState
+
+
+def unique_config(**changes: Any) -> StackConfig:
+    """The default stack under a key root no other test uses."""
+    return replace(StackConfig(), root=f"test/{uuid.uuid4().hex[:12]}", **changes)
+
+
+class Probe:
+    """Records the latest truth, estimate and every service's health; runs in its bus's thread."""
+
+    def __init__(self, bus: Bus) -> None:
+        self.lock = threading.Lock()
+        self.truth: TruthState | None = None
+        self.estimate: Estimate | None = None
+        self.health: dict[str, ServiceHealth] = {}
+        self.truth_count = 0
+        bus.subscribe(Topic.TRUTH, TruthState, self._on_truth)
+        bus.subscribe(Topic.ESTIMATE, Estimate, self._on_estimate)
+        bus.subscribe(Topic.HEALTH, ServiceHealth, self._on_health, service="*")
+
+    def _on_truth(self, m: TruthState) -> None:
+        with self.lock:
+            self.truth = m
+            self.truth_count += 1
+
+    def _on_estimate(self, m: Estimate) -> None:
+        with self.lock:
+            self.estimate = m
+
+    def _on_health(self, m: ServiceHealth) -> None:
+        with self.lock:
+            self.health[m.service] = m
+
+
+def wait_for(condition: Callable[[], bool], timeout: float, what: str, poll: float = 0.05) -> None:
+    """Return once condition() holds; fail naming `what` after `timeout` s of wall time."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return
+        time.sleep(poll)
+    pytest.fail(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def horizontal_error(probe: Probe, reference: tuple[float, float]) -> float:
+    t = probe.truth
+    if t is None:
+        return float("inf")
+    return float(((t.position[0] - reference[0]) ** 2 + (t.position[1] - reference[1]) ** 2) ** 0.5)

@@ -1,0 +1,88 @@
+"""The four services on real zenoh sessions in one process, through a router on 127.0.0.1."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import zenoh
+
+from common.keys import Topic
+from common.messages import Command, ImuSample, UwbFix, encode
+from services.inprocess import start_stack
+from tests.stack.conftest import Probe, horizontal_error, unique_config, wait_for
+
+TIME_SCALE = 4.0  # bus time runs 4x the wall clock: a 40 s flight takes 10 s
+
+
+def test_paper_hover_settles_within_15_cm_of_the_setpoint() -> None:
+    cfg = unique_config()
+    ref = cfg.controller.reference
+    with start_stack(cfg, time_scale=TIME_SCALE) as stack:
+        probe = stack.add("probe", Probe).service
+        wait_for(lambda: probe.truth is not None, 10, "the plant's first truth message")
+        # Settled: within 0.15 m and staying there for 5 s of bus time.
+        settled_since: list[float] = []
+
+        def settled() -> bool:
+            t = probe.truth
+            if t is None or horizontal_error(probe, ref[:2]) > 0.15:
+                settled_since.clear()
+                return False
+            if not settled_since:
+                settled_since.append(t.stamp)
+            return t.stamp - settled_since[0] >= 5.0
+
+        wait_for(settled, 60, "the true position to settle within 0.15 m of (2, 4)")
+        assert probe.estimate is not None and probe.estimate.estimator == cfg.estimator.kind
+
+
+def _garbage_payloads(stamp: float) -> dict[str, bytes]:
+    """One malformed payload of each class, named by the reason the bus must count."""
+    good = UwbFix(stamp=stamp, position=[2.0, 4.0, 1.0], n_used=6)
+    body = msgpack.unpackb(encode(good))
+    def variant(**changes: object) -> bytes:
+        return msgpack.packb({**body, **changes})
+    return {
+        "garbage": b"\x00\xffnot msgpack at all",
+        "wrong_version": variant(v=99),
+        "wrong_type": encode(ImuSample(stamp=stamp)),
+        "bad_shape": variant(position=[1.0, 2.0]),
+        "bad_type": variant(position="here"),
+        "non_finite": variant(position=[math.nan, 4.0, 1.0]),
+        "future_stamp": variant(stamp=stamp + 1e6, seq=10**9),
+        "stale_stamp": variant(stamp=stamp - 1e6, seq=10**9 + 1),
+    }
+
+
+def test_malformed_messages_on_every_key_are_dropped_and_counted_while_the_loop_keeps_flying() -> None:
+    cfg = unique_config()
+    ref = cfg.controller.reference
+    with start_stack(cfg, time_scale=TIME_SCALE) as stack:
+        probe = stack.add("probe", Probe).service
+        wait_for(lambda: probe.truth is not None, 10, "the plant's first truth message")
+        subscribed = [Topic.TRUTH, Topic.IMU, Topic.FIX, Topic.CMD, Topic.ESTIMATE, Topic.SETPOINT,
+                      Topic.ANCHOR_CMD, Topic.ESTIMATOR_CMD, Topic.LINK_CMD]
+        with zenoh.open(stack.client_config()) as session:
+            stamp = probe.truth.stamp if probe.truth else 0.0
+            for _ in range(3):
+                for topic in subscribed:
+                    for payload in _garbage_payloads(stamp).values():
+                        session.put(stack.keys.key(topic), payload)
+            # Duplicated and reordered sequence numbers: replay one real command twice, then an older one.
+            cmd = Command(stamp=stamp, u=[0.0, 0.0, 0.0], seq=5, boot=12345)
+            for seq in (5, 5, 4):
+                cmd.seq = seq
+                session.put(stack.keys.key(Topic.CMD), encode(cmd))
+
+        def counted() -> bool:
+            h = probe.health.get("estimator")
+            return h is not None and all(h.dropped.get(f"{Topic.FIX.value}/{r}", 0) >= 3
+                                         for r in _garbage_payloads(0.0))
+        wait_for(counted, 15, "the estimator to count every class of malformed fix")
+        plant = probe.health["plant"].dropped
+        assert plant.get(f"{Topic.CMD.value}/duplicate_seq", 0) >= 1, plant
+        assert plant.get(f"{Topic.CMD.value}/out_of_order", 0) >= 1, plant
+        for name in ("uwb", "controller"):
+            assert sum(probe.health[name].dropped.values()) > 0, (name, probe.health[name].dropped)
+        wait_for(lambda: horizontal_error(probe, ref[:2]) < 0.15, 60, "the vehicle to reach the setpoint anyway")
