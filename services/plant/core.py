@@ -62,10 +62,10 @@ class _Chunk:
     """Precomputed propagation of m substeps under a held command.
 
     affine maps z = [s0 (6), trans0 (4), u (3), 1, raw noise (5 per substep)] to the stacked rows
-    [theta_j, phi_j | theta_j, psi_j, psi_j - pi/2, psi_j + pi | s_m (6), trans_lin (4)] for
-    substeps j = 0..m, where trans = [x, y, x_dot, y_dot] and trans_lin is its update without the
-    attitude-driven acceleration; accel_w (2 x (m+1)) weighs the accelerations at substeps 0..m
-    into the [position, velocity] increments (g included).
+    [theta_j, phi_j | theta_j, psi_j, psi_j - pi/2 (twice), psi_j + pi | s_m (6), trans_lin (4)]
+    for substeps j = 0..m, where trans = [x, y, x_dot, y_dot] and trans_lin is its update without
+    the attitude-driven acceleration; accel_w (2 x 2(m+1)) weighs the accelerations at substeps
+    0..m (once for each of their two terms) into the [position, velocity] increments (g included).
     """
 
     m: int
@@ -187,9 +187,10 @@ class PlantCore:
         phi_rows, theta_rows, psi_rows = inner[:, 0, :], inner[:, 2, :], inner[:, 4, :]
         shift = np.zeros((n1, n_in))
         shift[:, ONE] = 1.0
+        sin_rows = psi_rows - shift * (math.pi / 2)  # cos(psi - pi/2) = sin psi
         affine = np.vstack([
             theta_rows, phi_rows,                                    # -> tan
-            theta_rows, psi_rows, psi_rows - shift * (math.pi / 2), psi_rows + shift * math.pi,  # -> cos
+            theta_rows, psi_rows, sin_rows, sin_rows, psi_rows + shift * math.pi,  # -> cos
             inner[m], trans,
         ])
         # Acceleration linear on each substep [k, k+1]: v += dt (a_k + a_k+1) / 2,
@@ -201,7 +202,8 @@ class PlantCore:
             accel_w[0, k + 1] += dt * dt * (1 / 6 + remaining / 2)
             accel_w[1, k] += dt / 2
             accel_w[1, k + 1] += dt / 2
-        chunk = _Chunk(m, affine, accel_w * cfg.vehicle.g)
+        # Both T and P terms of an axis share the weights: [w, w] over the flattened [T | P] row.
+        chunk = _Chunk(m, affine, np.hstack([accel_w, accel_w]) * cfg.vehicle.g)
         self._chunks[m] = chunk  # at most cfg.substeps entries
         return chunk
 
@@ -231,17 +233,14 @@ class PlantCore:
         n1 = chunk.m + 1
         noise = self._rng.standard_normal(DRAWS_PER_SUBSTEP * chunk.m)
         out = chunk.affine @ np.concatenate((self._state, u, self._one, noise))
-        tangents = np.tan(out[:2 * n1])          # tan theta_j, tan phi_j
-        cosines = np.cos(out[2 * n1:6 * n1])     # cos theta_j, cos psi_j, sin psi_j, -cos psi_j
-        tan_theta = tangents[:n1]
-        p_term = tangents[n1:] / cosines[:n1]    # tan phi / cos theta
+        tp = np.tan(out[:2 * n1])               # tan theta_j, tan phi_j
+        cosines = np.cos(out[2 * n1:7 * n1])    # cos theta_j, cos psi_j, sin psi_j (twice), -cos psi_j
+        tp[n1:] /= cosines[:n1]                 # [T, P] = [tan theta, tan phi / cos theta]
         # (4) with f_T = m g / (c phi c theta):
-        #   x_ddot = g (tan theta c psi + tan phi / c theta s psi)
-        #   y_ddot = g (tan theta s psi - tan phi / c theta c psi)
-        accel = (tan_theta * cosines[n1:3 * n1].reshape(2, n1)
-                 + p_term * cosines[2 * n1:4 * n1].reshape(2, n1))
-        new = out[6 * n1:]
-        new[N_INNER:] += (chunk.accel_w @ accel.T).ravel()  # [x, y, x_dot, y_dot]
+        #   x_ddot = g (T c psi + P s psi),  y_ddot = g (T s psi - P c psi)
+        terms = tp.reshape(2, n1) * cosines[n1:].reshape(2, 2, n1)  # [axis, T or P term, substep]
+        new = out[7 * n1:]
+        new[N_INNER:] += (chunk.accel_w @ terms.reshape(2, 2 * n1).T).ravel()  # [x, y, x_dot, y_dot]
         tilt_cos = math.cos(new[0]) * math.cos(new[2])
         if tilt_cos < MIN_TILT_COSINE or math.cos(new[0]) <= 0.0:
             raise ValueError(

@@ -1,0 +1,267 @@
+"""The zenoh transport: real sessions, paced to the wall clock (optionally scaled).
+
+Bus time is now() = (time.time() - epoch) * time_scale, s. zenoh calls subscriber callbacks on its
+own threads; they only put (receipt time, key, payload) on a queue. The service's thread runs
+`spin()`, which sleeps until the next sample or the next due event (timer tick or delayed delivery),
+and does all decoding, callbacks and publishing, so service code is single-threaded. `publish` and
+`stop` are also safe from other threads; use `call_soon` to run anything else in the service thread.
+
+Publishers use CongestionControl.BLOCK: all message loss is meant to come from the link emulation,
+where it is drawn, counted and reproducible. DROP silently lost about half of a flood (STACK-FACTS);
+BLOCK only waits when zenoh's transmit queue is full, which our subscribers (that only enqueue)
+never cause.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import logging
+import math
+import queue
+import secrets
+import threading
+import time
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import zenoh
+
+from common.bus.base import BusCore, Subscription, TimerCallback
+from common.bus.zenoh_config import make_config
+from common.config import BusConfig, LinkConfig
+from common.errors import ConfigError
+from common.keys import Keys, Topic
+from common.messages import Message
+
+log = logging.getLogger(__name__)
+
+MAX_WAIT = 0.1     # s of wall time: spin re-checks its stop event at least this often
+DRAIN_BATCH = 256  # samples handled between two looks at the timers
+LIVELINESS = "alive"
+CALL = "call_soon"
+
+LivelinessCallback = Callable[[str, bool], None]
+
+# Queue items: (subscription, receipt bus time, key, payload) for samples; (None, what, fn, args) for
+# work to run in the service thread; None to wake spin.
+_Item = tuple[Any, Any, Any, Any] | None
+
+
+class _Timer:
+    __slots__ = ("callback", "first", "k", "period")
+
+    def __init__(self, callback: TimerCallback, first: float, period: float) -> None:
+        self.callback = callback
+        self.first = first
+        self.period = period
+        self.k = 0
+
+
+class ZenohBus(BusCore):
+    """A service's bus on zenoh. Pass an open `session` (shared, left open by close()) or a `conf`
+    to open one (default: make_config(), a peer without multicast). `seed` seeds the link
+    Generators; the boot id is always fresh OS entropy, since it exists to tell restarts apart."""
+
+    def __init__(self, service: str, keys: Keys, session: zenoh.Session | None = None,
+                 conf: zenoh.Config | None = None, links: Iterable[LinkConfig] = (),
+                 bus_cfg: BusConfig = BusConfig(),  # noqa: B008 (BusConfig is frozen)
+                 time_scale: float = 1.0, epoch: float = 0.0, *, seed: int = 0) -> None:
+        if not (math.isfinite(time_scale) and time_scale > 0):
+            raise ConfigError(f"time_scale must be a positive finite number, got {time_scale!r}")
+        if not math.isfinite(epoch):
+            raise ConfigError(f"epoch must be a finite number of s, got {epoch!r}")
+        if session is not None and conf is not None:
+            raise ConfigError("ZenohBus takes a session or a conf, not both")
+        super().__init__(service, keys, links=links, bus_cfg=bus_cfg, link_seed=seed,
+                         boot=secrets.randbits(31))
+        self.time_scale = time_scale
+        self.epoch = epoch
+        self._queue: queue.SimpleQueue[_Item] = queue.SimpleQueue()
+        self._heap: list[tuple[float, int, Callable[..., None], tuple[Any, ...]]] = []
+        self._counter = itertools.count()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._closed = False
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._handles: list[Any] = []  # zenoh subscribers and liveliness subscribers
+        self._owns_session = session is None
+        self.session = session if session is not None else zenoh.open(conf if conf is not None
+                                                                       else make_config())
+        try:
+            self._token = self.session.liveliness().declare_token(keys.key(Topic.ALIVE, service))
+            self._start()
+        except BaseException:
+            self.close()
+            raise
+
+    # Clock and timers.
+
+    def now(self) -> float:
+        return (time.time() - self.epoch) * self.time_scale
+
+    def every(self, period: float, callback: TimerCallback, *, start: float | None = None) -> None:
+        if not (math.isfinite(period) and period > 0):
+            raise ConfigError(f"timer period must be a positive finite number of s, got {period!r}")
+        first = self.now() + period if start is None else start
+        if not math.isfinite(first):
+            raise ConfigError(f"timer start must be finite, got {first!r}")
+        self._push(first, self._tick, _Timer(callback, first, period))
+
+    def _push(self, t: float, fn: Callable[..., None], *args: Any) -> None:
+        heapq.heappush(self._heap, (t, next(self._counter), fn, args))
+
+    def _tick(self, timer: _Timer) -> None:
+        now = self.now()
+        self._run_timer(timer.callback, now)
+        # Next tick on the first + k period grid; ticks missed while late are skipped, not bunched.
+        timer.k += 1
+        due = timer.first + timer.k * timer.period
+        if due <= now:
+            timer.k = math.floor((now - timer.first) / timer.period) + 1
+            due = timer.first + timer.k * timer.period
+        self._push(due, self._tick, timer)
+
+    # Publishing and subscribing.
+
+    def publish(self, topic: Topic | str, msg: Message, *, service: str | None = None) -> None:
+        with self._lock:
+            if self._closed:
+                self._drop(str(topic), "bus_closed", "publish on a closed ZenohBus")
+                return
+            super().publish(topic, msg, service=service)
+
+    def _send(self, key: str, payload: bytes) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            self._publishers[key] = pub
+        pub.put(payload)
+
+    def _declare(self, sub: Subscription) -> None:
+        put = self._queue.put
+        now = self.now
+
+        def on_sample(sample: zenoh.Sample) -> None:  # zenoh's thread: enqueue only
+            put((sub, now(), str(sample.key_expr), sample.payload.to_bytes()))
+
+        sub.handle = self.session.declare_subscriber(sub.key, on_sample)
+        self._handles.append(sub.handle)
+
+    def watch_liveliness(self, callback: LivelinessCallback, *, history: bool = True) -> None:
+        """Call callback(service_name, alive) in the service thread whenever a service of this
+        vehicle declares (True) or loses (False) its liveliness token; history: first report the
+        tokens that already exist."""
+        put = self._queue.put
+
+        def on_token(sample: zenoh.Sample) -> None:  # zenoh's thread: enqueue only
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            put((None, LIVELINESS, callback, (name, sample.kind == zenoh.SampleKind.PUT)))
+
+        handle = self.session.liveliness().declare_subscriber(
+            self.keys.wildcard(Topic.ALIVE), on_token, history=history)
+        self._handles.append(handle)
+
+    def alive_services(self, timeout: float = 1.0) -> set[str]:
+        """Names of the services of this vehicle whose liveliness token exists now (a query that
+        blocks up to `timeout` s of wall time)."""
+        names: set[str] = set()
+        for reply in self.session.liveliness().get(self.keys.wildcard(Topic.ALIVE), timeout=timeout):
+            if reply.ok is not None:
+                names.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        return names
+
+    def call_soon(self, fn: Callable[..., None], *args: Any) -> None:
+        """Run fn(*args) in the service thread (thread-safe); its exceptions are counted."""
+        self._queue.put((None, CALL, fn, args))
+
+    # The service thread.
+
+    def spin(self, stop: threading.Event | None = None, timeout: float | None = None) -> None:
+        """Run timers, deliveries and callbacks in this thread until stop() or `stop` is set (or
+        `timeout` s of wall time pass)."""
+        q = self._queue
+        heap = self._heap
+        give_up = None if timeout is None else time.monotonic() + timeout
+        while not self._stop.is_set() and not (stop is not None and stop.is_set()):
+            self._run_due()
+            wait = MAX_WAIT
+            if heap:
+                wait = min(wait, (heap[0][0] - self.now()) / self.time_scale)
+            if give_up is not None:
+                left = give_up - time.monotonic()
+                if left <= 0:
+                    return
+                wait = min(wait, left)
+            try:
+                item = q.get(timeout=wait) if wait > 0 else q.get_nowait()
+            except queue.Empty:
+                continue
+            self._handle(item)
+            for _ in range(DRAIN_BATCH):
+                try:
+                    item = q.get_nowait()
+                except queue.Empty:
+                    break
+                self._handle(item)
+
+    def _run_due(self) -> None:
+        heap = self._heap
+        while heap and heap[0][0] <= self.now():
+            _, _, fn, args = heapq.heappop(heap)
+            fn(*args)
+
+    def _handle(self, item: _Item) -> None:
+        if item is None or self._closed:
+            return
+        sub, t, key, payload = item
+        if sub is None:
+            self._call(t, key, payload)
+            return
+        delay = self._arrive(sub)
+        if delay is None:
+            return
+        if delay == 0.0:
+            self._deliver(sub, key, payload)
+        else:
+            self._push(t + delay, self._deliver, sub, key, payload)
+
+    def _call(self, what: str, fn: Callable[..., None], args: tuple[Any, ...]) -> None:
+        try:
+            fn(*args)
+        except Exception as exc:  # counted and logged like a subscription callback
+            self._drop(what, "callback_error", f"{fn!r}: {type(exc).__name__}: {exc}", exc=exc)
+
+    def stop(self) -> None:
+        """Make spin() return within about MAX_WAIT s; safe from any thread or a signal handler."""
+        self._stop.set()
+        self._queue.put(None)
+
+    def close(self) -> None:
+        """Undeclare everything and close the session if this bus opened it. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        self.stop()
+        for sub in self._subs:
+            sub.active = False
+        entities: list[Any] = [*self._handles, *self._publishers.values()]
+        token = getattr(self, "_token", None)
+        if token is not None:
+            entities.append(token)
+        for entity in entities:
+            try:
+                entity.undeclare()
+            except zenoh.ZError as exc:  # already gone with a closed session: nothing left to free
+                log.debug("%s: undeclare failed: %s", self.service, exc)
+        self._handles.clear()
+        self._publishers.clear()
+        if self._owns_session and getattr(self, "session", None) is not None:
+            self.session.close()
+
+    def __enter__(self) -> ZenohBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
