@@ -14,8 +14,10 @@ import math
 import multiprocessing
 import os
 import platform
+import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
@@ -34,7 +36,15 @@ log = logging.getLogger(__name__)
 TRANSPORTS = ("deterministic", "zenoh")
 # The columns a flight keeps for figures (Figures 4-5: x, y, psi against time).
 SERIES = ("t", "true_x", "true_y", "true_psi", "est_x", "est_y", "est_psi", "fix_x", "fix_y", "mcc_weight")
-OCCLUSION_T = 27.0  # s: the paper covers one anchor at about this time; metrics are also given after it
+
+
+def occlusion_time(cfg: StackConfig) -> float | None:
+    """When the first anchor is covered (s): the first occluding event of the schedule, 0 if an anchor
+    is occluded from the start, None if none ever is."""
+    if cfg.uwb.occluded:
+        return 0.0
+    times = [ev.t for ev in cfg.uwb.occlusion_schedule if ev.occluded]
+    return min(times) if times else None
 
 # Numerical failures of a flight that has run away: recorded as a diverged flight, never hidden.
 _NUMERIC_FAILURES = (np.linalg.LinAlgError, FloatingPointError, OverflowError)
@@ -103,8 +113,6 @@ def fly(flight: Flight) -> Outcome:
             result = simulate(flight.cfg, flight.seconds)
             data, dropped = result.data, result.dropped
         else:
-            from bench.zenoh_flight import fly_zenoh
-
             data, dropped = fly_zenoh(flight.cfg, flight.seconds, flight.time_scale)
     except _NUMERIC_FAILURES as exc:
         error = f"{type(exc).__name__}: {exc}"
@@ -116,10 +124,98 @@ def fly(flight: Flight) -> Outcome:
         series = None
     else:
         summary = summarize(data)
-        after = summarize(data, t_from=OCCLUSION_T) if flight.seconds > OCCLUSION_T else {}
+        t_occ = occlusion_time(flight.cfg)
+        after = summarize(data, t_from=t_occ) if t_occ is not None and 0 < t_occ < flight.seconds else {}
         idx = [COLUMNS.index(c) for c in SERIES]
         series = data[:, idx].astype(np.float32) if flight.keep_series else None
     return Outcome(flight.key, flight.cfg.seed, summary, after, dropped, wall, flight.seconds, series, error)
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+ZENOH_WARM_UP = 0.5  # s of simulated time flown on the deterministic transport first
+ZENOH_START_MARGIN = 1.0  # s of wall time to build and start the services before bus time 0
+
+
+def fly_zenoh(cfg: StackConfig, seconds: float, time_scale: float) -> tuple[np.ndarray, dict[str, dict[str, int]]]:
+    """Fly cfg on real zenoh in this process: a router session on a free 127.0.0.1 port (multicast
+    off), one client session per service and one for a FlightRecorder, each bus spinning in its own
+    thread, bus time scaled by `time_scale`. Returns the recorder's rows and the drop counts."""
+    import zenoh
+
+    from common.bus.sim_bus import SimLoop
+    from common.bus.zenoh_bus import ZenohBus
+    from common.bus.zenoh_config import make_config
+    from common.keys import Keys, Topic
+    from common.messages import Setpoint
+    from services.graph import SERVICE_NAMES, build_service
+    from services.recorder import FlightRecorder
+
+    # Build and fly the graph briefly on a throwaway deterministic loop, so every first-use cost
+    # (imports, caches) is paid before the real flight's clock runs.
+    warm = SimLoop(cfg.seed)
+    for name in SERVICE_NAMES:
+        build_service(name, warm.bus(name, Keys(cfg.root, cfg.vehicle), bus_cfg=cfg.bus), cfg)
+    warm.run_until(ZENOH_WARM_UP)
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    keys = Keys(cfg.root, cfg.vehicle)
+    with zenoh.open(make_config(mode="router", listen=[endpoint], multicast=False)):
+        names = ("recorder", *(n for n in SERVICE_NAMES if n != "plant"), "plant")  # plant last: it starts the clock
+        sessions = {n: zenoh.open(make_config(mode="client", connect=[endpoint], multicast=False)) for n in names}
+        buses: dict[str, ZenohBus] = {}
+        threads: list[threading.Thread] = []
+        stop = threading.Event()
+        try:
+            # Bus time 0 lies START_MARGIN ahead: the other services are built and spinning (and
+            # their routes settled) before it; the plant, whose clock starts the flight, is built at 0.
+            epoch = time.time() + ZENOH_START_MARGIN
+            for n in names:
+                buses[n] = ZenohBus(n, keys, session=sessions[n], links=cfg.links if n != "recorder" else (),
+                                    bus_cfg=cfg.bus, time_scale=time_scale, epoch=epoch, seed=cfg.seed)
+            recorder = FlightRecorder(buses["recorder"], cfg.controller.reference)
+            for n in names[1:-1]:
+                build_service(n, buses[n], cfg)
+            buses["recorder"].publish(Topic.SETPOINT, Setpoint(stamp=buses["recorder"].now(),
+                                                               reference=list(cfg.controller.reference)))
+            for n, bus in buses.items():
+                if n == "plant":
+                    continue
+                th = threading.Thread(target=bus.spin, args=(stop,), name=f"zenoh-{n}", daemon=True)
+                th.start()
+                threads.append(th)
+            plant_bus = buses["plant"]
+            if plant_bus.now() < 0:
+                time.sleep(-plant_bus.now() / time_scale)
+            else:
+                log.warning("zenoh flight: services took longer than %.1f s to start; the plant starts %.2f s "
+                            "of bus time late", ZENOH_START_MARGIN, plant_bus.now())
+            build_service("plant", plant_bus, cfg)
+            th = threading.Thread(target=plant_bus.spin, args=(stop,), name="zenoh-plant", daemon=True)
+            th.start()
+            threads.append(th)
+            clock = buses["recorder"]
+            while not stop.is_set():
+                left = (seconds - clock.now()) / time_scale
+                if left <= 0:
+                    break
+                stop.wait(min(left, 0.5))
+        finally:
+            stop.set()
+            for th in threads:
+                th.join(timeout=5.0)
+            for bus in buses.values():
+                bus.close()
+            for s in sessions.values():
+                s.close()
+        data = recorder.array()
+        dropped = {n: bus.drop_counts() for n, bus in buses.items() if n != "recorder"}
+    t = data[:, COLUMNS.index("t")] if len(data) else data
+    return (data[t <= seconds] if len(data) else data), dropped
 
 
 class Progress:

@@ -5,74 +5,74 @@ publisher and topic, from 0) and `boot` (a random id of the publishing instance,
 publisher's sequence numbers are not mistaken for duplicates). The bus fills seq and boot.
 
 Wire layout: a msgpack map {"t": type name, "v": schema version, "stamp", "seq", "boot", fields...}.
-Vectors are msgpack arrays of floats. Units are SI; frames ENU (world) and FLU (body).
+Vectors are msgpack arrays of floats. Units are SI; frames ENU (world) and FLU (body). Structs are
+msgspec's, so decoding and most validation (types, lengths, finiteness, unknown fields) happen in C;
+cross-field rules live in each message's check().
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field, fields
-from typing import Any, ClassVar, TypeVar
+import re
+from typing import Annotated, Any, ClassVar, TypeVar
 
-import msgpack
+import msgspec
 
 from common.errors import MessageError
 
 SCHEMA_VERSION = 1
 
-# Field kinds used by the validator: ("f",) float, ("i",) int, ("b",) bool, ("s",) str,
-# ("vf", n) float vector of length n (n = -1: any length), ("vi", -1) int list, ("vb", -1) bool list,
-# ("di",) dict str -> int.
-_HEADER = ("stamp", "seq", "boot")
+_FLOAT_MAX = 1.7976931348623157e308
+# A finite float: NaN and +-inf fail these bounds, so msgspec rejects them while decoding.
+Finite = Annotated[float, msgspec.Meta(ge=-_FLOAT_MAX, le=_FLOAT_MAX)]
+Seq = Annotated[int, msgspec.Meta(ge=0)]
+Vec3 = Annotated[list[Finite], msgspec.Meta(min_length=3, max_length=3)]
+Vec5 = Annotated[list[Finite], msgspec.Meta(min_length=5, max_length=5)]
+Vec10 = Annotated[list[Finite], msgspec.Meta(min_length=10, max_length=10)]
+Vec100 = Annotated[list[Finite], msgspec.Meta(min_length=100, max_length=100)]
 
 
-@dataclass(slots=True)
-class Message:
+def _zeros3() -> list[float]:
+    return [0.0, 0.0, 0.0]
+
+
+class Message(msgspec.Struct, kw_only=True, tag_field="t", forbid_unknown_fields=True):
+    """Base of every message. `v` is the schema version of the sender."""
+
     TYPE: ClassVar[str] = ""
-    SPEC: ClassVar[dict[str, tuple[Any, ...]]] = {}
-    stamp: float
-    seq: int = field(default=0, kw_only=True)
-    boot: int = field(default=0, kw_only=True)
+    stamp: Finite
+    seq: Seq = 0
+    boot: int = 0
+    v: int = SCHEMA_VERSION
 
 
-@dataclass(slots=True)
-class TruthState(Message):
+class TruthState(Message, tag="truth"):
     """True vehicle state from the plant. position m ENU; velocity m/s ENU; attitude rad
     [roll, pitch, yaw] (ZYX Euler, body FLU); rates rad/s [roll, pitch, yaw] Euler-angle rates."""
 
     TYPE: ClassVar[str] = "truth"
-    SPEC: ClassVar[dict[str, tuple[Any, ...]]] = {
-        "position": ("vf", 3), "velocity": ("vf", 3), "attitude": ("vf", 3), "rates": ("vf", 3),
-    }
-    position: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    velocity: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    attitude: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    rates: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    position: Vec3 = msgspec.field(default_factory=_zeros3)
+    velocity: Vec3 = msgspec.field(default_factory=_zeros3)
+    attitude: Vec3 = msgspec.field(default_factory=_zeros3)
+    rates: Vec3 = msgspec.field(default_factory=_zeros3)
 
 
-@dataclass(slots=True)
-class ImuSample(Message):
+class ImuSample(Message, tag="imu"):
     """Attitude estimate of the autopilot's IMU. attitude rad [roll, pitch, yaw]; rates rad/s."""
 
     TYPE: ClassVar[str] = "imu"
-    SPEC: ClassVar[dict[str, tuple[Any, ...]]] = {"attitude": ("vf", 3), "rates": ("vf", 3)}
-    attitude: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    rates: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    attitude: Vec3 = msgspec.field(default_factory=_zeros3)
+    rates: Vec3 = msgspec.field(default_factory=_zeros3)
 
 
-@dataclass(slots=True)
-class RangeSet(Message):
+class RangeSet(Message, tag="ranges"):
     """One round of two-way ranges. ranges m (0.0 where not valid); valid: a range was obtained;
     nlos: the emulator's ground truth that the anchor is occluded (for display and evaluation only)."""
 
     TYPE: ClassVar[str] = "ranges"
-    SPEC: ClassVar[dict[str, tuple[Any, ...]]] = {
-        "anchor_ids": ("vi", -1), "ranges": ("vf", -1), "valid": ("vb", -1), "nlos": ("vb", -1),
-    }
-    anchor_ids: list[int] = field(default_factory=list)
-    ranges: list[float] = field(default_factory=list)
-    valid: list[bool] = field(default_factory=list)
-    nlos: list[bool] = field(default_factory=list)
+    anchor_ids: list[int] = msgspec.field(default_factory=list)
+    ranges: list[Finite] = msgspec.field(default_factory=list)
+    valid: list[bool] = msgspec.field(default_factory=list)
+    nlos: list[bool] = msgspec.field(default_factory=list)
 
     def check(self) -> None:
         n = len(self.anchor_ids)
@@ -82,79 +82,61 @@ class RangeSet(Message):
             raise MessageError("bad_value", "ranges: negative range")
 
 
-@dataclass(slots=True)
-class UwbFix(Message):
+class UwbFix(Message, tag="fix"):
     """A multilaterated tag position, m ENU. n_used anchors went into it (0 for a failed fix that the
     Pozyx behaviour publishes as zeros); residual_rms m; filtered: output of the moving median."""
 
     TYPE: ClassVar[str] = "fix"
-    SPEC: ClassVar[dict[str, tuple[Any, ...]]] = {
-        "position": ("vf", 3), "n_used": ("i",), "residual_rms": ("f",), "filtered": ("b",),
-    }
-    position: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    position: Vec3 = msgspec.field(default_factory=_zeros3)
     n_used: int = 0
-    residual_rms: float = 0.0
+    residual_rms: Finite = 0.0
     filtered: bool = False
 
 
-@dataclass(slots=True)
-class Estimate(Message):
+class Estimate(Message, tag="estimate"):
     """State estimate. state: the 10-state of common.model; covariance: 10x10 row-major;
     innovation: y - C x_pred over [phi, theta, psi, x, y]; nis: its R^-1-weighted squared norm for
     the MCC kernel (or S^-1 for the gate); mcc_weight: L_k (1 for the KF); accepted: the gate let
     the fix in; fix_stamp: stamp of the fix this update used (for latency), -1 for none."""
 
     TYPE: ClassVar[str] = "estimate"
-    SPEC: ClassVar[dict[str, tuple[Any, ...]]] = {
-        "estimator": ("s",), "state": ("vf", 10), "covariance": ("vf", 100), "innovation": ("vf", 5),
-        "nis": ("f",), "mcc_weight": ("f",), "trace_p": ("f",), "accepted": ("b",), "fix_stamp": ("f",),
-    }
     estimator: str = "kf"
-    state: list[float] = field(default_factory=lambda: [0.0] * 10)
-    covariance: list[float] = field(default_factory=lambda: [0.0] * 100)
-    innovation: list[float] = field(default_factory=lambda: [0.0] * 5)
-    nis: float = 0.0
-    mcc_weight: float = 1.0
-    trace_p: float = 0.0
+    state: Vec10 = msgspec.field(default_factory=lambda: [0.0] * 10)
+    covariance: Vec100 = msgspec.field(default_factory=lambda: [0.0] * 100)
+    innovation: Vec5 = msgspec.field(default_factory=lambda: [0.0] * 5)
+    nis: Finite = 0.0
+    mcc_weight: Finite = 1.0
+    trace_p: Finite = 0.0
     accepted: bool = True
-    fix_stamp: float = -1.0
+    fix_stamp: Finite = -1.0
 
 
-@dataclass(slots=True)
-class Command(Message):
+class Command(Message, tag="cmd"):
     """Inner-loop set-points u = [roll rad, pitch rad, yaw rate rad/s] after saturation."""
 
     TYPE: ClassVar[str] = "cmd"
-    SPEC: ClassVar[dict[str, tuple[Any, ...]]] = {"u": ("vf", 3), "saturated": ("b",), "fix_stamp": ("f",)}
-    u: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    u: Vec3 = msgspec.field(default_factory=_zeros3)
     saturated: bool = False
-    fix_stamp: float = -1.0
+    fix_stamp: Finite = -1.0
 
 
-@dataclass(slots=True)
-class Setpoint(Message):
+class Setpoint(Message, tag="setpoint"):
     """Reference r = [x m, y m, psi rad] (ENU)."""
 
     TYPE: ClassVar[str] = "setpoint"
-    SPEC: ClassVar[dict[str, tuple[Any, ...]]] = {"reference": ("vf", 3)}
-    reference: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    reference: Vec3 = msgspec.field(default_factory=_zeros3)
 
 
-@dataclass(slots=True)
-class AnchorCommand(Message):
+class AnchorCommand(Message, tag="anchor_cmd"):
     """Set one anchor's NLOS state: occluded on/off, bias m (>= 0), spread m (>= 0), extra dropout
     probability in [0, 1], heavy_tail: draw the NLOS excess from a Student-t instead of a Gaussian."""
 
     TYPE: ClassVar[str] = "anchor_cmd"
-    SPEC: ClassVar[dict[str, tuple[Any, ...]]] = {
-        "anchor_id": ("i",), "occluded": ("b",), "nlos_bias": ("f",), "nlos_spread": ("f",),
-        "nlos_dropout": ("f",), "heavy_tail": ("b",),
-    }
     anchor_id: int = 0
     occluded: bool = False
-    nlos_bias: float = 0.5
-    nlos_spread: float = 0.3
-    nlos_dropout: float = 0.3
+    nlos_bias: Finite = 0.5
+    nlos_spread: Finite = 0.3
+    nlos_dropout: Finite = 0.3
     heavy_tail: bool = False
 
     def check(self) -> None:
@@ -164,14 +146,12 @@ class AnchorCommand(Message):
             raise MessageError("bad_value", "anchor_cmd: nlos_dropout must be in [0, 1]")
 
 
-@dataclass(slots=True)
-class EstimatorCommand(Message):
+class EstimatorCommand(Message, tag="estimator_cmd"):
     """Switch estimator kind ("kf", "mcc_kf", "gated_kf"), set sigma (> 0), optionally reset."""
 
     TYPE: ClassVar[str] = "estimator_cmd"
-    SPEC: ClassVar[dict[str, tuple[Any, ...]]] = {"kind": ("s",), "sigma": ("f",), "reset": ("b",)}
     kind: str = "mcc_kf"
-    sigma: float = 3.0
+    sigma: Finite = 3.0
     reset: bool = False
 
     def check(self) -> None:
@@ -181,20 +161,16 @@ class EstimatorCommand(Message):
             raise MessageError("bad_value", "estimator_cmd: sigma must be > 0")
 
 
-@dataclass(slots=True)
-class LinkCommand(Message):
+class LinkCommand(Message, tag="link_cmd"):
     """Set the emulated link of `service`'s subscription to `topic`: delay s, jitter s (std of a
     truncated Gaussian added to the delay), loss probability in [0, 1]."""
 
     TYPE: ClassVar[str] = "link_cmd"
-    SPEC: ClassVar[dict[str, tuple[Any, ...]]] = {
-        "service": ("s",), "topic": ("s",), "delay": ("f",), "jitter": ("f",), "loss": ("f",),
-    }
     service: str = ""
     topic: str = ""
-    delay: float = 0.0
-    jitter: float = 0.0
-    loss: float = 0.0
+    delay: Finite = 0.0
+    jitter: Finite = 0.0
+    loss: Finite = 0.0
 
     def check(self) -> None:
         if self.delay < 0 or self.jitter < 0:
@@ -203,22 +179,17 @@ class LinkCommand(Message):
             raise MessageError("bad_value", "link_cmd: loss must be in [0, 1]")
 
 
-@dataclass(slots=True)
-class AnchorLayout(Message):
+class AnchorLayout(Message, tag="anchors"):
     """The UWB service's anchors, published about once a second: positions m ENU (3 per anchor,
     flattened), and each anchor's NLOS settings."""
 
     TYPE: ClassVar[str] = "anchors"
-    SPEC: ClassVar[dict[str, tuple[Any, ...]]] = {
-        "anchor_ids": ("vi", -1), "positions": ("vf", -1), "occluded": ("vb", -1),
-        "nlos_bias": ("vf", -1), "nlos_spread": ("vf", -1), "nlos_dropout": ("vf", -1),
-    }
-    anchor_ids: list[int] = field(default_factory=list)
-    positions: list[float] = field(default_factory=list)
-    occluded: list[bool] = field(default_factory=list)
-    nlos_bias: list[float] = field(default_factory=list)
-    nlos_spread: list[float] = field(default_factory=list)
-    nlos_dropout: list[float] = field(default_factory=list)
+    anchor_ids: list[int] = msgspec.field(default_factory=list)
+    positions: list[Finite] = msgspec.field(default_factory=list)
+    occluded: list[bool] = msgspec.field(default_factory=list)
+    nlos_bias: list[Finite] = msgspec.field(default_factory=list)
+    nlos_spread: list[Finite] = msgspec.field(default_factory=list)
+    nlos_dropout: list[Finite] = msgspec.field(default_factory=list)
 
     def check(self) -> None:
         n = len(self.anchor_ids)
@@ -229,19 +200,15 @@ class AnchorLayout(Message):
             raise MessageError("bad_shape", "anchors: per-anchor lists differ in length")
 
 
-@dataclass(slots=True)
-class ServiceHealth(Message):
+class ServiceHealth(Message, tag="health"):
     """A service's counters: messages received and published, and dropped messages keyed
     "topic/reason"; plus a free-form state string (the estimator's kind, say)."""
 
     TYPE: ClassVar[str] = "health"
-    SPEC: ClassVar[dict[str, tuple[Any, ...]]] = {
-        "service": ("s",), "received": ("i",), "published": ("i",), "dropped": ("di",), "state": ("s",),
-    }
     service: str = ""
     received: int = 0
     published: int = 0
-    dropped: dict[str, int] = field(default_factory=dict)
+    dropped: dict[str, int] = msgspec.field(default_factory=dict)
     state: str = ""
 
 
@@ -253,76 +220,57 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
 
 M = TypeVar("M", bound=Message)
 
+_encoder = msgspec.msgpack.Encoder()
+_decoders: dict[type[Message], msgspec.msgpack.Decoder[Any]] = {}
+
 
 def encode(msg: Message) -> bytes:
     """msgpack bytes of `msg` (its seq and boot as set)."""
-    body: dict[str, Any] = {"t": msg.TYPE, "v": SCHEMA_VERSION, "stamp": msg.stamp, "seq": msg.seq,
-                            "boot": msg.boot}
-    for name in msg.SPEC:
-        body[name] = getattr(msg, name)
-    return msgpack.packb(body, use_bin_type=True)
+    return _encoder.encode(msg)
 
 
-def _finite(x: Any) -> bool:
-    return isinstance(x, float) and math.isfinite(x)
+def _map_length(payload: bytes) -> int:
+    """Entries in the msgpack map `payload` starts with, or -1 if it does not start with a map."""
+    if not payload:
+        return -1
+    b = payload[0]
+    if 0x80 <= b <= 0x8F:
+        return b & 0x0F
+    if b == 0xDE:
+        return int.from_bytes(payload[1:3], "big")
+    if b == 0xDF:
+        return int.from_bytes(payload[1:5], "big")
+    return -1
 
 
-def _check_field(type_name: str, name: str, kind: tuple[Any, ...], value: Any) -> Any:
-    """Validate one field and return it normalised (ints accepted where floats are expected)."""
-    tag = kind[0]
-    where = f"{type_name}.{name}"
-    if tag == "f":
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise MessageError("bad_type", f"{where} must be a number, got {type(value).__name__}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise MessageError("non_finite", f"{where} is {value}")
-        return value
-    if tag == "i":
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise MessageError("bad_type", f"{where} must be an integer, got {type(value).__name__}")
-        return value
-    if tag == "b":
-        if not isinstance(value, bool):
-            raise MessageError("bad_type", f"{where} must be a bool, got {type(value).__name__}")
-        return value
-    if tag == "s":
-        if not isinstance(value, str):
-            raise MessageError("bad_type", f"{where} must be a string, got {type(value).__name__}")
-        return value
-    if tag == "di":
-        if not isinstance(value, dict) or not all(
-            isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool) for k, v in value.items()
-        ):
-            raise MessageError("bad_type", f"{where} must map strings to integers")
-        return value
-    # Lists.
-    if not isinstance(value, list):
-        raise MessageError("bad_type", f"{where} must be a list, got {type(value).__name__}")
-    n = kind[1]
-    if n >= 0 and len(value) != n:
-        raise MessageError("bad_shape", f"{where} must have {n} elements, got {len(value)}")
-    if tag == "vf":
-        out = []
-        for v in value:
-            if isinstance(v, float):
-                if not math.isfinite(v):
-                    raise MessageError("non_finite", f"{where} holds {v}")
-                out.append(v)
-            elif isinstance(v, int) and not isinstance(v, bool):
-                out.append(float(v))
-            else:
-                raise MessageError("bad_type", f"{where} must hold numbers, got {type(v).__name__}")
-        return out
-    if tag == "vi":
-        if not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
-            raise MessageError("bad_type", f"{where} must hold integers")
-        return value
-    if tag == "vb":
-        if not all(isinstance(v, bool) for v in value):
-            raise MessageError("bad_type", f"{where} must hold bools")
-        return value
-    raise AssertionError(f"unknown field kind {kind!r}")
+def _missing_fields(payload: bytes, expected: type[Message]) -> str:
+    """Slow path for an incomplete map: which fields are missing (or that keys repeat)."""
+    body = msgspec.msgpack.decode(payload)
+    wanted = {"t", *expected.__struct_fields__}
+    missing = sorted(wanted - set(body)) if isinstance(body, dict) else []
+    return f"{expected.TYPE}: missing {missing}" if missing else f"{expected.TYPE}: repeated keys"
+
+
+def _reason(error: msgspec.ValidationError) -> str:
+    """Map msgspec's validation message to our stable reason tags."""
+    text = str(error)
+    if text.startswith("Object missing required field"):
+        return "missing_field"
+    if text.startswith("Object contains unknown field"):
+        return "unknown_field"
+    if text.startswith("Invalid value") and text.endswith("`$.t`"):
+        return "wrong_type"
+    if text.startswith("Expected `object`") and "- at" not in text:
+        return "garbage"
+    if re.match(r"Expected `float` [<>]=", text):
+        return "non_finite"
+    if re.match(r"Expected `int` [<>]=", text):
+        return "bad_value"
+    if re.match(r"Expected `(array|object)` of length", text) or "of length" in text:
+        return "bad_shape"
+    if text.startswith("Expected `"):
+        return "bad_type"
+    return "bad_value"
 
 
 def decode(payload: bytes, expected: type[M]) -> M:
@@ -331,38 +279,22 @@ def decode(payload: bytes, expected: type[M]) -> M:
     Raises MessageError with a reason among: garbage, wrong_type, wrong_version, missing_field,
     unknown_field, bad_type, bad_shape, non_finite, bad_value.
     """
+    decoder = _decoders.get(expected)
+    if decoder is None:
+        decoder = _decoders[expected] = msgspec.msgpack.Decoder(expected)
     try:
-        body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-    except Exception as exc:  # msgpack raises several unrelated exception types on garbage
-        raise MessageError("garbage", f"not msgpack ({type(exc).__name__})") from None
-    if not isinstance(body, dict):
-        raise MessageError("garbage", f"top level is {type(body).__name__}, not a map")
-    if body.get("t") != expected.TYPE:
-        raise MessageError("wrong_type", f"expected {expected.TYPE!r}, got {body.get('t')!r}")
-    if body.get("v") != SCHEMA_VERSION:
-        raise MessageError("wrong_version", f"{expected.TYPE}: schema {body.get('v')!r}, expected {SCHEMA_VERSION}")
-    names = ("t", "v", *_HEADER, *expected.SPEC)
-    extra = set(body) - set(names)
-    if extra:
-        raise MessageError("unknown_field", f"{expected.TYPE}: unexpected fields {sorted(map(str, extra))}")
-    kwargs: dict[str, Any] = {}
-    for name in (*_HEADER, *expected.SPEC):
-        if name not in body:
-            raise MessageError("missing_field", f"{expected.TYPE}.{name} is missing")
-    kwargs["stamp"] = _check_field(expected.TYPE, "stamp", ("f",), body["stamp"])
-    seq = _check_field(expected.TYPE, "seq", ("i",), body["seq"])
-    boot = _check_field(expected.TYPE, "boot", ("i",), body["boot"])
-    if seq < 0:
-        raise MessageError("bad_value", f"{expected.TYPE}.seq is negative")
-    for name, kind in expected.SPEC.items():
-        kwargs[name] = _check_field(expected.TYPE, name, kind, body[name])
-    msg = expected(**kwargs, seq=seq, boot=boot)
+        msg = decoder.decode(payload)
+    except msgspec.ValidationError as exc:
+        raise MessageError(_reason(exc), f"{expected.TYPE}: {exc}") from None
+    except msgspec.DecodeError as exc:
+        raise MessageError("garbage", f"{expected.TYPE}: not msgpack ({exc})") from None
+    # Every field is required on the wire although constructors have defaults: unknown fields are
+    # refused above, so a complete message is a map of exactly one entry per field plus the tag.
+    if _map_length(payload) != len(expected.__struct_fields__) + 1:
+        raise MessageError("missing_field", _missing_fields(payload, expected))
+    if msg.v != SCHEMA_VERSION:
+        raise MessageError("wrong_version", f"{expected.TYPE}: schema {msg.v}, expected {SCHEMA_VERSION}")
     check = getattr(msg, "check", None)
     if check is not None:
         check()
     return msg
-
-
-def field_names(cls: type[Message]) -> list[str]:
-    """All field names of a message class, header first."""
-    return [f.name for f in fields(cls)]

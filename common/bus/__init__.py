@@ -1,9 +1,11 @@
 """The bus: one interface (Bus), a deterministic transport (SimLoop/SimBus) and a zenoh transport
-(ZenohBus, imported from common.bus.zenoh_bus so that simulation-only code does not load zenoh)."""
+(ZenohBus), sharing one receive path (BusCore) and one link emulation (links)."""
 
 from common.bus.base import Bus, BusCore, Subscription
 from common.bus.links import Link, LinkSettings, LinkTable, link_rng
 from common.bus.sim_bus import SimBus, SimLoop, key_matches
+from common.bus.zenoh_bus import ZenohBus
+from common.bus.zenoh_config import add_zenoh_args, config_from_args, make_config
 
 __all__ = [
     "Bus",
@@ -14,6 +16,10 @@ __all__ = [
     "SimBus",
     "SimLoop",
     "Subscription",
+    "ZenohBus",
+    "add_zenoh_args",
+    "config_from_args",
     "key_matches",
     "link_rng",
+    "make_config",
 ]

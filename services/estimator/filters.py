@@ -202,6 +202,7 @@ class KalmanFilter:
         self.model = model
         n, m = model.n_state, model.n_meas
         self._n = n
+        # ndarray.dot has a fraction of the call overhead of `@` on arrays this small.
         self._Phi = np.ascontiguousarray(model.Phi)
         self._PhiT = np.ascontiguousarray(model.Phi.T)
         self._Gamma = np.ascontiguousarray(model.Gamma)
@@ -212,7 +213,7 @@ class KalmanFilter:
         steps = {b - a for a, b in itertools.pairwise(idx)}
         sel: slice | np.ndarray
         if len(idx) == 1 or (len(steps) == 1 and min(steps) > 0):
-            # Evenly spaced increasing indices: basic slicing gives views (no copies).
+            # Evenly spaced increasing indices: C P = P[sel, :] and C P C^T = P[sel, sel] are views.
             step = idx[1] - idx[0] if len(idx) > 1 else 1
             sel = slice(idx[0], idx[-1] + 1, step)
             self._ix: tuple[slice, slice] | tuple[np.ndarray, ...] = (sel, sel)
@@ -220,22 +221,21 @@ class KalmanFilter:
             sel = np.array(idx)
             self._ix = np.ix_(sel, sel)
         self._sel = sel
-        # Joseph form (16) as one product: [I - K C, K] diag(P_pred, R) [I - K C, K]^T.
-        # _M's columns of unmeasured states stay those of I; _W keeps R and the zero blocks.
-        eye = np.eye(n)
-        self._I_sel = np.ascontiguousarray(eye[:, sel])
-        self._M = np.zeros((n, n + m))
-        self._M[:, :n] = eye
+        # Joseph form (16) as one product M W M^T with M = [I - K C, K] = E - K F, E = [I, 0],
+        # F = [C, -I] and W = diag(P_pred, R); W keeps R and its zero blocks, P_pred is written in.
+        self._E = np.hstack([np.eye(n), np.zeros((n, m))])
+        self._F = np.hstack([model.C, -np.eye(m)])
         self._W = np.zeros((n + m, n + m))
         self._W[n:, n:] = self._R
-        self._Wp = self._W[:n, :n]  # P_pred lives here during a step
-        # Right-hand side [L C P_pred | nu] of the gain solve, Fortran order so LAPACK works in place.
+        self._Wp = self._W[:n, :n]  # P_pred of the current step
+        # Right-hand side [C P_pred | nu] of the gain solve, Fortran order so LAPACK works in place.
         self._B = np.zeros((m, n + 1), order="F")
+        self._Bp = self._B[:, :n]
 
     def predict(self, x: np.ndarray, P: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One time update without a measurement: (x_pred, P_pred), new arrays."""
-        x_pred = self._Phi @ x + self._Gamma @ u  # (11)
-        P_pred = self._Phi @ P @ self._PhiT + self._Q  # (12)
+        x_pred = self._Phi.dot(x) + self._Gamma.dot(u)  # (11)
+        P_pred = self._Phi.dot(P).dot(self._PhiT) + self._Q  # (12)
         return x_pred, P_pred
 
     def step(
@@ -243,50 +243,46 @@ class KalmanFilter:
     ) -> tuple[np.ndarray, np.ndarray, StepDiagnostics]:
         """Predict with the applied input u, then update with measurement y: (x, P, diagnostics)."""
         _, x_pred, nu = self._prior(x, P, u, y)
-        X = self._solve(1.0, nu)
-        x_new, P_new = self._apply(X, x_pred, nu)
-        nis = float(nu @ X[:, self._n])  # nu^T S^-1 nu
-        return x_new, P_new, StepDiagnostics(nu, nis, 1.0, float(P_new.trace()), True)
+        K, s_inv_nu = self._gain_and_whitened(nu)
+        x_new, P_new = self._apply(K, x_pred, nu)
+        return x_new, P_new, StepDiagnostics(nu, float(nu.dot(s_inv_nu)), 1.0, _trace(P_new), True)
 
-    # The three parts of a step, shared by every filter.
+    # The parts of a step, shared by every filter. They work in the scratch buffers.
 
     def _prior(
         self, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(Gamma u, x_pred, innovation); leaves P_pred in self._Wp."""
-        gu = self._Gamma @ u
-        x_pred = self._Phi @ x + gu  # (11)
-        np.add(self._Phi @ P @ self._PhiT, self._Q, out=self._Wp)  # (12)
+        gu = self._Gamma.dot(u)
+        x_pred = self._Phi.dot(x) + gu  # (11)
+        self._Wp[...] = self._Phi.dot(P).dot(self._PhiT) + self._Q  # (12)
         nu = y - x_pred[self._sel]  # y - C x_pred
         for i in self._wrap:
             nu[i] = wrap_angle(nu.item(i))
         return gu, x_pred, nu
 
-    def _solve(self, weight: float, nu: np.ndarray | None) -> np.ndarray:
-        """[K^T | S^-1 nu] with S = L C P_pred C^T + R and K = L P_pred C^T S^-1, the gain form of (14)."""
-        Wp, B, n = self._Wp, self._B, self._n
-        if weight == 1.0:
-            S = Wp[self._ix] + self._R
-            B[:, :n] = Wp[self._sel, :]
-        else:
-            S = weight * Wp[self._ix] + self._R
-            np.multiply(Wp[self._sel, :], weight, out=B[:, :n])
-        if nu is not None:
-            B[:, n] = nu
-        # S is symmetric, so its transpose (Fortran-ordered, no copy) is the same matrix.
+    def _gain_and_whitened(self, nu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(K, S^-1 nu) of the KF: S = C P_pred C^T + R, K = P_pred C^T S^-1, by one Cholesky solve."""
+        Wp, B = self._Wp, self._B
+        S = Wp[self._ix] + self._R
+        self._Bp[...] = Wp[self._sel, :]
+        B[:, self._n] = nu
+        # S is symmetric, so its transpose (Fortran order, no copy) is the same matrix.
         _, X, info = dposv(S.T, B, overwrite_a=1, overwrite_b=1)
         if info != 0:
             raise np.linalg.LinAlgError(f"innovation covariance S is not positive definite (LAPACK info {info})")
-        return X
+        return X[:, : self._n].T, X[:, self._n]
 
-    def _apply(self, X: np.ndarray, x_pred: np.ndarray, nu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        n, M = self._n, self._M
-        K = X[:, :n].T
-        x_new = x_pred + K @ nu  # (15)
-        M[:, self._sel] = self._I_sel - K  # I - K C
-        M[:, n:] = K
-        P_new = M @ self._W @ M.T  # (16) (I - K C) P_pred (I - K C)^T + K R K^T
+    def _apply(self, K: np.ndarray, x_pred: np.ndarray, nu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(15) and (16) for gain K; new arrays."""
+        x_new = x_pred + K.dot(nu)  # (15)
+        M = self._E - K.dot(self._F)  # [I - K C, K]
+        P_new = M.dot(self._W).dot(M.T)  # (16) (I - K C) P_pred (I - K C)^T + K R K^T
         return x_new, P_new
+
+
+def _trace(P: np.ndarray) -> float:
+    return sum(P.ravel()[:: P.shape[0] + 1].tolist())
 
 
 class MccKalmanFilter(KalmanFilter):
@@ -333,26 +329,42 @@ class MccKalmanFilter(KalmanFilter):
             return -0.5 * a * a
         b = drift_norm / self.sigma
         log_w = 0.5 * (b - a) * (b + a)
-        if log_w != log_w:  # both terms overflowed to inf
-            log_w = 0.0 if drift_norm == innovation_norm else math.copysign(math.inf, drift_norm - innovation_norm)
+        if log_w != log_w:  # inf - inf or 0 * inf after an overflow of a or b
+            if drift_norm > innovation_norm:
+                log_w = math.inf
+            elif drift_norm == innovation_norm < math.inf:
+                log_w = 0.0
+            else:
+                log_w = -math.inf
         return min(log_w, self.max_log_weight)
 
     def step(
         self, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, StepDiagnostics]:
         gu, x_pred, nu = self._prior(x, P, u, y)
-        e2 = float(nu @ (self._Rinv @ nu))  # ||y - C x_pred||^2_{R^-1}
+        e2 = float(nu.dot(self._Rinv.dot(nu)))  # ||y - C x_pred||^2_{R^-1}
         d = 0.0
         if self._literal:
             # ||Gamma u||^2_{P_pred^-1}; a copy of P_pred is factorised, the step still needs it.
             _, z, info = dposv(self._Wp, gu)
             if info != 0:
                 raise np.linalg.LinAlgError(f"P_pred is not positive definite (LAPACK info {info})")
-            d = math.sqrt(max(float(gu @ z), 0.0))
+            d = math.sqrt(max(float(gu.dot(z)), 0.0))
         weight = math.exp(self.log_weight(math.sqrt(e2), d))  # (13); exp underflows to 0.0: K = 0
-        X = self._solve(weight, None)  # (14) in gain form
-        x_new, P_new = self._apply(X, x_pred, nu)  # (15), (16)
-        return x_new, P_new, StepDiagnostics(nu, e2, weight, float(P_new.trace()), True)
+        x_new, P_new = self._apply(self._mcc_gain(weight), x_pred, nu)  # (15), (16)
+        return x_new, P_new, StepDiagnostics(nu, e2, weight, _trace(P_new), True)
+
+    def _mcc_gain(self, weight: float) -> np.ndarray:
+        """(14) in the equivalent gain form K = L P_pred C^T (L C P_pred C^T + R)^-1, finite for L -> 0."""
+        if weight == 1.0:  # the KF's own operations, so L = 1 reproduces it bit for bit
+            return self._gain_and_whitened(np.zeros(self.model.n_meas))[0]
+        Wp = self._Wp
+        S = weight * Wp[self._ix] + self._R
+        rhs = weight * Wp[self._sel, :]
+        _, X, info = dposv(S.T, rhs, overwrite_a=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"innovation covariance S is not positive definite (LAPACK info {info})")
+        return X.T
 
 
 class GatedKalmanFilter(KalmanFilter):
@@ -373,13 +385,13 @@ class GatedKalmanFilter(KalmanFilter):
         self, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, StepDiagnostics]:
         _, x_pred, nu = self._prior(x, P, u, y)
-        X = self._solve(1.0, nu)
-        nis = float(nu @ X[:, self._n])  # nu^T S^-1 nu
+        K, s_inv_nu = self._gain_and_whitened(nu)
+        nis = float(nu.dot(s_inv_nu))  # nu^T S^-1 nu
         if not nis <= self.threshold:  # also rejects a NaN NIS
             P_pred = self._Wp.copy()
-            return x_pred, P_pred, StepDiagnostics(nu, nis, 1.0, float(P_pred.trace()), False)
-        x_new, P_new = self._apply(X, x_pred, nu)
-        return x_new, P_new, StepDiagnostics(nu, nis, 1.0, float(P_new.trace()), True)
+            return x_pred, P_pred, StepDiagnostics(nu, nis, 1.0, _trace(P_pred), False)
+        x_new, P_new = self._apply(K, x_pred, nu)
+        return x_new, P_new, StepDiagnostics(nu, nis, 1.0, _trace(P_new), True)
 
 
 FILTER_KINDS = ("kf", "mcc_kf", "gated_kf")

@@ -16,6 +16,7 @@ from `imu_rng`, whatever the noise levels (paired Monte Carlo).
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -24,13 +25,19 @@ import numpy as np
 
 from common.config import PlantConfig
 from common.errors import ConfigError
-from common.model import N_STATE, X_DOT, Y_DOT, X, Y, discretize
+from common.model import N_STATE, X_DOT, Y_DOT, VehicleParams, X, Y, discretize
 
 log = logging.getLogger(__name__)
 
 N_INNER = 6  # [phi, phi_dot, theta, theta_dot, psi, psi_dot]
 DRAWS_PER_SUBSTEP = 5  # 3 angular accelerations, 2 horizontal accelerations
 DRAWS_PER_IMU = 6  # 3 attitude, 3 rates
+_IMU_ORDER = np.array([0, 2, 4, 1, 3, 5])
+# The autopilot's own set-point limits (DJI Matrice 100: 35 deg tilt, 150 deg/s yaw rate): a
+# command beyond them is clamped, as the N1 does, so no finite command can flip the vehicle.
+AUTOPILOT_MAX_TILT = math.radians(35.0)       # rad, on u_phi and u_theta
+AUTOPILOT_MAX_YAW_RATE = math.radians(150.0)  # rad/s, on u_psidot
+_AUTOPILOT_LIMITS = np.array([AUTOPILOT_MAX_TILT, AUTOPILOT_MAX_TILT, AUTOPILOT_MAX_YAW_RATE])
 # Below this cos(phi) cos(theta) (tilt beyond about 80 deg) altitude hold is impossible: eq. 4 with
 # f_T = m g / (cos phi cos theta) no longer describes a flying vehicle.
 MIN_TILT_COSINE = 0.17
@@ -73,9 +80,8 @@ class _Chunk:
     accel_w: np.ndarray
 
 
-def _inner_loop_model(cfg: PlantConfig) -> tuple[np.ndarray, np.ndarray]:
+def _inner_loop_model(v: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
     """Continuous (A, [B G]) of the inner loops (eq. 6): inputs u (3) then angular noise w (3)."""
-    v = cfg.vehicle
     A = np.zeros((N_INNER, N_INNER))
     BG = np.zeros((N_INNER, 6))
     # (6) phi_ddot = -a0 phi - a1 phi_dot + b0 u_phi (+ w)
@@ -93,15 +99,76 @@ def _inner_loop_model(cfg: PlantConfig) -> tuple[np.ndarray, np.ndarray]:
     return A, BG
 
 
+@functools.lru_cache(maxsize=256)
+def _chunk(vehicle: VehicleParams, dt: float, attitude_noise_std: float, accel_noise_std: float,
+           m: int) -> _Chunk:
+    """Propagation of m substeps of dt (s); cached, so Monte Carlo plants share the matrices."""
+    A, BG = _inner_loop_model(vehicle)
+    Ad, BGd = discretize(A, BG, dt)
+    Bd, Gd = BGd[:, :3], BGd[:, 3:]
+    n1 = m + 1
+    n_in = N_INNER + 4 + 3 + 1 + DRAWS_PER_SUBSTEP * m
+    U, ONE, NOISE = N_INNER + 4, N_INNER + 7, N_INNER + 8
+    ang_scale = attitude_noise_std / math.sqrt(dt)
+    acc_scale = accel_noise_std / math.sqrt(dt)
+    # Inner loop at substep j: s_j = Ad^j s0 + sum_{l<j} Ad^l Bd u + sum_{i<j} Ad^(j-1-i) Gd w_i.
+    inner = np.zeros((n1, N_INNER, n_in))
+    powers = [np.eye(N_INNER)]
+    for _ in range(m):
+        powers.append(Ad @ powers[-1])
+    power_sum = np.zeros((N_INNER, N_INNER))
+    for j in range(n1):
+        inner[j, :, :N_INNER] = powers[j]
+        inner[j, :, U:U + 3] = power_sum @ Bd
+        for i in range(j):
+            col = NOISE + DRAWS_PER_SUBSTEP * i
+            inner[j, :, col:col + 3] = powers[j - 1 - i] @ Gd * ang_scale
+        power_sum = power_sum + powers[j]
+    # Translation without the attitude-driven acceleration: p += T v + held noise, v += noise.
+    T = m * dt
+    trans = np.zeros((4, n_in))
+    for r in range(4):
+        trans[r, N_INNER + r] = 1.0
+    trans[0, N_INNER + 2] = trans[1, N_INNER + 3] = T
+    for k in range(m):
+        col = NOISE + DRAWS_PER_SUBSTEP * k + 3
+        remaining = m - 1 - k  # substeps after this one that carry its velocity gain
+        trans[0, col] = trans[1, col + 1] = dt * dt * (0.5 + remaining) * acc_scale
+        trans[2, col] = trans[3, col + 1] = dt * acc_scale
+    phi_rows, theta_rows, psi_rows = inner[:, 0, :], inner[:, 2, :], inner[:, 4, :]
+    shift = np.zeros((n1, n_in))
+    shift[:, ONE] = 1.0
+    sin_rows = psi_rows - shift * (math.pi / 2)  # cos(psi - pi/2) = sin psi
+    affine = np.vstack([
+        theta_rows, phi_rows,                                    # -> tan
+        theta_rows, psi_rows, sin_rows, sin_rows, psi_rows + shift * math.pi,  # -> cos
+        inner[m], trans,
+    ])
+    # Acceleration linear on each substep [k, k+1]: v += dt (a_k + a_k+1) / 2,
+    # p += dt v_k + dt^2 (a_k / 3 + a_k+1 / 6); summed over k with v_k expanded.
+    accel_w = np.zeros((2, n1))
+    for k in range(m):
+        remaining = m - 1 - k
+        accel_w[0, k] += dt * dt * (1 / 3 + remaining / 2)
+        accel_w[0, k + 1] += dt * dt * (1 / 6 + remaining / 2)
+        accel_w[1, k] += dt / 2
+        accel_w[1, k + 1] += dt / 2
+    # Both T and P terms of an axis share the weights: [w, w] over the flattened [T | P] row.
+    accel_w = np.hstack([accel_w, accel_w]) * vehicle.g
+    affine.flags.writeable = False
+    accel_w.flags.writeable = False
+    return _Chunk(m, affine, accel_w)
+
+
 class PlantCore:
     """Truth dynamics and IMU of one vehicle.
 
     cfg: plant configuration; rng: process noise; imu_rng: IMU noise (default: a child spawned
-    from rng, so the IMU never shifts the process-noise stream).
+    from rng, so the IMU never shifts the process-noise stream); t0: start time (s, bus clock).
     """
 
     def __init__(self, cfg: PlantConfig, rng: np.random.Generator,
-                 imu_rng: np.random.Generator | None = None) -> None:
+                 imu_rng: np.random.Generator | None = None, t0: float = 0.0) -> None:
         if not isinstance(cfg, PlantConfig):
             raise ConfigError(f"plant: cfg must be a PlantConfig, got {type(cfg).__name__}")
         if not isinstance(rng, np.random.Generator):
@@ -110,14 +177,14 @@ class PlantCore:
             imu_rng = rng.spawn(1)[0]
         elif not isinstance(imu_rng, np.random.Generator):
             raise ConfigError(f"plant: imu_rng must be a numpy.random.Generator, got {type(imu_rng).__name__}")
+        t0 = float(t0)
+        if not math.isfinite(t0):
+            raise ConfigError(f"plant: t0 must be finite, got {t0!r}")
         self._cfg = cfg
+        self._t0 = t0
         self._rng = rng
         self._imu_rng = imu_rng
         self._dt = 1.0 / (cfg.rate_hz * cfg.substeps)
-        A, BG = _inner_loop_model(cfg)
-        Ad, BGd = discretize(A, BG, self._dt)
-        self._Ad, self._Bd, self._Gd = Ad, BGd[:, :3], BGd[:, 3:]
-        self._chunks: dict[int, _Chunk] = {}
         self._full = self._chunk(cfg.substeps)
         imu = cfg.imu
         self._imu_scale = np.array([imu.attitude_noise_std] * 3 + [imu.rate_noise_std] * 3)
@@ -126,11 +193,17 @@ class PlantCore:
         # [phi, phi_dot, theta, theta_dot, psi, psi_dot, x, y, x_dot, y_dot]
         self._state = np.zeros(N_INNER + 4)
         self._z = 0.0
-        self._k = 0  # whole substeps since t = 0
+        self._k = 0  # whole substeps since t0
         self.reset()
 
-    def reset(self) -> None:
-        """Back to t = 0: at rest, level, at cfg.initial_position with heading cfg.initial_yaw."""
+    def reset(self, t0: float | None = None) -> None:
+        """Back to time t0 (default: the constructor's): at rest, level, at cfg.initial_position
+        with heading cfg.initial_yaw. The random streams continue."""
+        if t0 is not None:
+            t0 = float(t0)
+            if not math.isfinite(t0):
+                raise ConfigError(f"plant: t0 must be finite, got {t0!r}")
+            self._t0 = t0
         x, y, z = self._cfg.initial_position
         self._state = np.zeros(N_INNER + 4)
         self._state[4] = self._cfg.initial_yaw
@@ -140,8 +213,8 @@ class PlantCore:
 
     @property
     def t(self) -> float:
-        """Time of the truth (s): a whole number of substeps."""
-        return self._k * self._dt
+        """Time of the truth (s): t0 plus a whole number of substeps."""
+        return self._t0 + self._k * self._dt
 
     @property
     def substep(self) -> float:
@@ -149,67 +222,13 @@ class PlantCore:
         return self._dt
 
     def _chunk(self, m: int) -> _Chunk:
-        chunk = self._chunks.get(m)
-        if chunk is not None:
-            return chunk
-        Ad, Bd, Gd = self._Ad, self._Bd, self._Gd
         cfg = self._cfg
-        dt = self._dt
-        n1 = m + 1
-        n_in = N_INNER + 4 + 3 + 1 + DRAWS_PER_SUBSTEP * m
-        U, ONE, NOISE = N_INNER + 4, N_INNER + 7, N_INNER + 8
-        ang_scale = cfg.attitude_noise_std / math.sqrt(dt)
-        acc_scale = cfg.accel_noise_std / math.sqrt(dt)
-        # Inner loop at substep j: s_j = Ad^j s0 + sum_{l<j} Ad^l Bd u + sum_{i<j} Ad^(j-1-i) Gd w_i.
-        inner = np.zeros((n1, N_INNER, n_in))
-        powers = [np.eye(N_INNER)]
-        for _ in range(m):
-            powers.append(Ad @ powers[-1])
-        power_sum = np.zeros((N_INNER, N_INNER))
-        for j in range(n1):
-            inner[j, :, :N_INNER] = powers[j]
-            inner[j, :, U:U + 3] = power_sum @ Bd
-            for i in range(j):
-                col = NOISE + DRAWS_PER_SUBSTEP * i
-                inner[j, :, col:col + 3] = powers[j - 1 - i] @ Gd * ang_scale
-            power_sum = power_sum + powers[j]
-        # Translation without the attitude-driven acceleration: p += T v + held noise, v += noise.
-        T = m * dt
-        trans = np.zeros((4, n_in))
-        for r in range(4):
-            trans[r, N_INNER + r] = 1.0
-        trans[0, N_INNER + 2] = trans[1, N_INNER + 3] = T
-        for k in range(m):
-            col = NOISE + DRAWS_PER_SUBSTEP * k + 3
-            remaining = m - 1 - k  # substeps after this one that carry its velocity gain
-            trans[0, col] = trans[1, col + 1] = dt * dt * (0.5 + remaining) * acc_scale
-            trans[2, col] = trans[3, col + 1] = dt * acc_scale
-        phi_rows, theta_rows, psi_rows = inner[:, 0, :], inner[:, 2, :], inner[:, 4, :]
-        shift = np.zeros((n1, n_in))
-        shift[:, ONE] = 1.0
-        sin_rows = psi_rows - shift * (math.pi / 2)  # cos(psi - pi/2) = sin psi
-        affine = np.vstack([
-            theta_rows, phi_rows,                                    # -> tan
-            theta_rows, psi_rows, sin_rows, sin_rows, psi_rows + shift * math.pi,  # -> cos
-            inner[m], trans,
-        ])
-        # Acceleration linear on each substep [k, k+1]: v += dt (a_k + a_k+1) / 2,
-        # p += dt v_k + dt^2 (a_k / 3 + a_k+1 / 6); summed over k with v_k expanded.
-        accel_w = np.zeros((2, n1))
-        for k in range(m):
-            remaining = m - 1 - k
-            accel_w[0, k] += dt * dt * (1 / 3 + remaining / 2)
-            accel_w[0, k + 1] += dt * dt * (1 / 6 + remaining / 2)
-            accel_w[1, k] += dt / 2
-            accel_w[1, k + 1] += dt / 2
-        # Both T and P terms of an axis share the weights: [w, w] over the flattened [T | P] row.
-        chunk = _Chunk(m, affine, np.hstack([accel_w, accel_w]) * cfg.vehicle.g)
-        self._chunks[m] = chunk  # at most cfg.substeps entries
-        return chunk
+        return _chunk(cfg.vehicle, self._dt, cfg.attitude_noise_std, cfg.accel_noise_std, m)
 
     def step(self, t_next: float, u: np.ndarray) -> None:
         """Advance the truth to t_next (s) in whole substeps, holding u = [u_phi rad, u_theta rad,
-        u_psidot rad/s]. t_next is rounded down to a whole substep; it must not precede the plant time."""
+        u_psidot rad/s] (clamped to the autopilot's limits). t_next is rounded down to a whole
+        substep; it must not precede the plant time."""
         t_next = float(t_next)
         if not math.isfinite(t_next):
             raise ValueError(f"plant.step: t_next must be finite, got {t_next!r}")
@@ -218,7 +237,10 @@ class PlantCore:
             raise ValueError(f"plant.step: u must have shape (3,), got {u.shape}")
         if not (math.isfinite(u[0]) and math.isfinite(u[1]) and math.isfinite(u[2])):
             raise ValueError(f"plant.step: u must be finite, got {u.tolist()}")
-        k_next = math.floor(t_next / self._dt + _TIME_SLACK)
+        if (abs(u[0]) > AUTOPILOT_MAX_TILT or abs(u[1]) > AUTOPILOT_MAX_TILT
+                or abs(u[2]) > AUTOPILOT_MAX_YAW_RATE):
+            u = np.minimum(np.maximum(u, -_AUTOPILOT_LIMITS), _AUTOPILOT_LIMITS)
+        k_next = math.floor((t_next - self._t0) / self._dt + _TIME_SLACK)
         if k_next < self._k:
             raise ValueError(f"plant.step: t_next {t_next!r} s is before the plant time {self.t!r} s")
         n = k_next - self._k
@@ -269,7 +291,6 @@ class PlantCore:
 
     def imu(self) -> ImuOut:
         """Attitude with white noise (cfg.imu.attitude_noise_std) plus bias; rates with white noise."""
-        s = self._state
-        reading = s[[0, 2, 4, 1, 3, 5]]
+        reading = self._state.take(_IMU_ORDER)  # [phi, theta, psi, phi_dot, theta_dot, psi_dot]
         reading += self._imu_rng.standard_normal(DRAWS_PER_IMU) * self._imu_scale + self._imu_bias
         return ImuOut(attitude=reading[:3], rates=reading[3:])

@@ -5,21 +5,20 @@ fix, with a closed-form linearised least-squares start when there is none or the
 "3d" solves (x, y, z); "2.5d" holds z at a known altitude and solves (x, y), which is what a flat
 anchor layout (all anchors at one height) allows.
 
-The 2x2 / 3x3 normal equations are solved in Python scalars: for these sizes a call into LAPACK costs
-more than the arithmetic, and a solve must stay well under the 50 ms of a 20 Hz fix.
+The iterations run on Python floats, not numpy arrays: with a handful of anchors each numpy call
+costs more in overhead than its arithmetic, and scalar code measured about twice as fast per iteration
+for 6 anchors (a solve takes tens of microseconds; see tests/unit/test_uwb_multilateration.py's
+module docstring for the measurement). Validation and geometry checks use numpy.
 """
 
 from __future__ import annotations
 
-import logging
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from common.errors import ConfigError, GeometryError
-
-log = logging.getLogger(__name__)
 
 MODES = ("3d", "2.5d")
 MIN_ANCHORS = {"3d": 4, "2.5d": 3}
@@ -30,11 +29,12 @@ _NAN3 = np.full(3, np.nan)
 _NAN3.flags.writeable = False
 
 
-@dataclass(frozen=True, slots=True)
-class Fix:
-    """One multilateration result. position m ENU (NaN when not ok); residual_rms m (RMS of the range
-    residuals over the anchors used); n_used anchors went into it; reason "ok", "too_few_anchors",
-    "degenerate" or "not_converged"; iterations of Gauss-Newton in the accepted run."""
+class Fix(NamedTuple):
+    """One multilateration result (a NamedTuple: immutable and cheap to build at every solve).
+
+    position m ENU (NaN when not ok); residual_rms m, RMS of the range residuals over the anchors used;
+    n_used anchors went into it; reason "ok", "too_few_anchors", "degenerate" or "not_converged";
+    iterations of Gauss-Newton in the accepted run."""
 
     position: np.ndarray
     residual_rms: float
@@ -115,34 +115,46 @@ def position_dop(anchor_positions: np.ndarray, point: np.ndarray, mode: str = "3
     return math.sqrt(tr) if tr > 0 and math.isfinite(tr) else math.inf
 
 
-def _solve2(G: list[list[float]]) -> tuple[float, float, bool]:
-    """Solve the 2x2 block of the augmented Gram matrix [[H, g], [g^T, .]] for H dp = g."""
-    h00, h01, g0 = G[0]
-    h11, g1 = G[1][1], G[1][2]
+def _solve2(h00: float, h01: float, h11: float, g0: float, g1: float) -> tuple[float, float] | None:
+    """H dp = g for symmetric 2x2 H; None when H is (nearly) singular."""
     det = h00 * h11 - h01 * h01
     tr = h00 + h11
-    if not det > _DEGENERATE_RATIO * (0.5 * tr) ** 2:
-        return 0.0, 0.0, False
-    return (h11 * g0 - h01 * g1) / det, (h00 * g1 - h01 * g0) / det, True
+    if not det > _DEGENERATE_RATIO * (0.5 * tr) ** 2:  # also False for NaN
+        return None
+    return (h11 * g0 - h01 * g1) / det, (h00 * g1 - h01 * g0) / det
 
 
-def _solve3(G: list[list[float]]) -> tuple[float, float, float, bool]:
-    """Solve the 3x3 block of the augmented Gram matrix for H dp = g (Cramer's rule, H symmetric)."""
-    h00, h01, h02, g0 = G[0]
-    h11, h12, g1 = G[1][1], G[1][2], G[1][3]
-    h22, g2 = G[2][2], G[2][3]
+def _solve3(h00: float, h01: float, h02: float, h11: float, h12: float, h22: float,
+            g0: float, g1: float, g2: float, positive_definite: bool = False
+            ) -> tuple[float, float, float] | None:
+    """H dp = g for symmetric 3x3 H by its adjugate; None when H is (nearly) singular, or, with
+    positive_definite, not positive definite (Sylvester: leading minors h00, c22, det all > 0)."""
+    c22 = h00 * h11 - h01 * h01
+    if positive_definite and not (h00 > 0.0 and c22 > 0.0):
+        return None
     c00 = h11 * h22 - h12 * h12
     c01 = h02 * h12 - h01 * h22
     c02 = h01 * h12 - h02 * h11
     det = h00 * c00 + h01 * c01 + h02 * c02
     tr = h00 + h11 + h22
-    if not det > _DEGENERATE_RATIO * (tr / 3.0) ** 3:
-        return 0.0, 0.0, 0.0, False
+    if not (tr > 0.0 and det > _DEGENERATE_RATIO * (tr / 3.0) ** 3):
+        return None
     c11 = h00 * h22 - h02 * h02
     c12 = h01 * h02 - h00 * h12
-    c22 = h00 * h11 - h01 * h01
     return ((c00 * g0 + c01 * g1 + c02 * g2) / det, (c01 * g0 + c11 * g1 + c12 * g2) / det,
-            (c02 * g0 + c12 * g1 + c22 * g2) / det, True)
+            (c02 * g0 + c12 * g1 + c22 * g2) / det)
+
+
+def _converged(step: float, prev: float, tol: float) -> bool:
+    """A step below tol, or a remaining error predicted below tol: with linear convergence at rate
+    c = step / prev the steps still to come sum to step * c / (1 - c) (Aitken). Quadratic convergence
+    (zero residual) only makes c fall faster, so the prediction is conservative there."""
+    if step <= tol:
+        return True
+    if prev == math.inf:
+        return False
+    c = step / prev
+    return c < 0.5 and step * c < tol * (1.0 - c)
 
 
 class Multilaterator:
@@ -152,13 +164,14 @@ class Multilaterator:
     and needs >= 3 valid ranges and anchors not collinear in xy. Layout problems raise GeometryError
     (ConfigError for malformed input) here; a solve that cannot give a fix returns ok False.
 
-    max_iter caps Gauss-Newton; it stops when a step is shorter than tol (m). A warm-started solution
-    whose residual RMS exceeds retry_residual (m) is solved again from the closed-form start and the
-    better of the two kept (guards against a local minimum after a jump of the tag).
+    max_iter caps Gauss-Newton; it stops when the remaining error, predicted from the last two steps,
+    is below tol (m) or below rtol times the residual RMS. A warm-started solution whose residual RMS
+    exceeds retry_residual (m) is solved again from the closed-form start and the better of the two
+    kept (guards against a local minimum after a jump of the tag).
     """
 
     def __init__(self, anchor_positions: np.ndarray, mode: str = "3d", known_altitude: float = 1.0, *,
-                 max_iter: int = 10, tol: float = 1e-6, retry_residual: float = 0.5,
+                 max_iter: int = 12, tol: float = 1e-9, rtol: float = 1e-3, retry_residual: float = 0.5,
                  planarity_tol: float = 0.01) -> None:
         if mode not in MODES:
             raise ConfigError(f"mode must be one of {MODES}, got {mode!r}")
@@ -166,27 +179,30 @@ class Multilaterator:
             raise ConfigError(f"known_altitude must be finite, got {known_altitude!r}")
         if max_iter < 1:
             raise ConfigError(f"max_iter must be >= 1, got {max_iter}")
-        for name, v in (("tol", tol), ("retry_residual", retry_residual), ("planarity_tol", planarity_tol)):
+        for name, v in (("tol", tol), ("rtol", rtol), ("retry_residual", retry_residual),
+                        ("planarity_tol", planarity_tol)):
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be a positive finite number, got {v!r}")
         a = _check_anchors(anchor_positions)
         check_geometry(a, mode, planarity_tol)
+        a.flags.writeable = False
         self.anchors = a
-        self.anchors.flags.writeable = False
         self.mode = mode
-        self.dim = 3 if mode == "3d" else 2
         self.known_altitude = float(known_altitude)
         self.min_anchors = MIN_ANCHORS[mode]
         self.max_iter = int(max_iter)
         self.tol = float(tol)
+        self.rtol = float(rtol)
         self.retry_residual = float(retry_residual)
-        self._last: np.ndarray | None = None
-        # Per-anchor constants: squared vertical offset to a 2.5d tag, and the closed-form start's
-        # |a|^2 / 2 (2.5d: minus a_z z, the known-altitude term).
-        self._dz2 = (self.known_altitude - a[:, 2]) ** 2
-        self._half_a2 = 0.5 * (a * a).sum(axis=1)
-        if mode == "2.5d":
-            self._half_a2 -= a[:, 2] * self.known_altitude
+        self._last: tuple[float, float, float] | None = None
+        z = self.known_altitude
+        # Per anchor, as Python floats: 3d (x, y, z, h); 2.5d (x, y, (z_tag - z)^2, h), the vertical
+        # term being constant; h = |a|^2 / 2 (2.5d: minus z z_tag) enters the closed-form start.
+        if mode == "3d":
+            self._rows = [(x, y, w, 0.5 * (x * x + y * y + w * w)) for x, y, w in a.tolist()]
+        else:
+            self._rows = [(x, y, (z - w) ** 2, 0.5 * (x * x + y * y + w * w) - w * z)
+                          for x, y, w in a.tolist()]
 
     @property
     def n_anchors(self) -> int:
@@ -195,7 +211,7 @@ class Multilaterator:
     @property
     def last_position(self) -> np.ndarray | None:
         """The last ok fix (m, ENU), the warm start of the next solve."""
-        return None if self._last is None else self._last.copy()
+        return None if self._last is None else np.array(self._last)
 
     def reset(self) -> None:
         """Forget the warm start."""
@@ -204,104 +220,198 @@ class Multilaterator:
     def solve(self, ranges: np.ndarray, valid: np.ndarray, guess: np.ndarray | None = None) -> Fix:
         """Fix from `ranges` (m, one per anchor) where `valid`; a NaN, inf or negative range counts as
         not valid. `guess` (m, ENU) overrides the warm start (the previous ok fix)."""
-        n = len(self.anchors)
-        ranges = np.asarray(ranges, dtype=float)
-        valid = np.asarray(valid, dtype=bool)
-        if ranges.shape != (n,) or valid.shape != (n,):
-            raise ConfigError(f"ranges and valid must have shape ({n},), got {ranges.shape} and {valid.shape}")
-        use = valid & np.isfinite(ranges) & (ranges >= 0.0)
-        m = int(np.count_nonzero(use))
+        n = len(self._rows)
+        r = np.asarray(ranges, dtype=float)
+        v = np.asarray(valid, dtype=bool)
+        if r.shape != (n,) or v.shape != (n,):
+            raise ConfigError(f"ranges and valid must have shape ({n},), got {r.shape} and {v.shape}")
+        rl, vl = r.tolist(), v.tolist()
+        if all(vl) and sum(rl) < math.inf and min(rl) >= 0.0:  # the usual case; a NaN fails the sum test
+            sel = list(zip(self._rows, rl, strict=True))
+        else:  # NaN fails both comparisons, inf the second
+            sel = [(row, x) for row, x, ok in zip(self._rows, rl, vl, strict=True) if ok and 0.0 <= x < math.inf]
+        m = len(sel)
         if m < self.min_anchors:
             return _failed("too_few_anchors", m)
-        if m == n:
-            A, rho = self.anchors, ranges
-        else:
-            A, rho = self.anchors[use], ranges[use]
+        start: tuple[float, float, float] | None
         if guess is None:
             start = self._last
         else:
-            start = np.asarray(guess, dtype=float).reshape(3)
-            if not np.all(np.isfinite(start)):
-                raise ConfigError(f"guess must be finite, got {start.tolist()}")
+            g = np.asarray(guess, dtype=float).reshape(3)
+            if not np.all(np.isfinite(g)):
+                raise ConfigError(f"guess must be finite, got {g.tolist()}")
+            start = (float(g[0]), float(g[1]), float(g[2]))
+        gn = self._gn3 if self.mode == "3d" else self._gn2
         first: Fix | None = None
         if start is not None:
-            first = self._gauss_newton(A, rho, use, start)
+            first = gn(sel, start)
             if first.ok and first.residual_rms <= self.retry_residual:
-                self._last = first.position
+                self._last = _start_of(first)
                 return first
-        init = self._linear_start(A, rho, use)
+        init = self._linear_start(sel)
         if init is None:
             best = first if first is not None and first.ok else _failed("degenerate", m)
         else:
-            second = self._gauss_newton(A, rho, use, init)
+            second = gn(sel, init)
             if first is not None and first.ok and (not second.ok or first.residual_rms <= second.residual_rms):
                 best = first
             else:
                 best = second
         if best.ok:
-            self._last = best.position
+            self._last = _start_of(best)
         return best
 
-    def _linear_start(self, A: np.ndarray, rho: np.ndarray, use: np.ndarray) -> np.ndarray | None:
+    def _linear_start(self, sel: list[tuple[tuple[float, float, float, float], float]]
+                      ) -> tuple[float, float, float] | None:
         """Closed-form start: subtracting the mean of rho_i^2 = |p|^2 - 2 a_i.p + |a_i|^2 over the
-        anchors removes |p|^2 and leaves (a_i - a_mean).p = b_i - b_mean, b_i = (|a_i|^2 - rho_i^2) / 2,
-        solved in least squares (2.5d: the known z term moved to the right-hand side)."""
-        dim = self.dim
-        X = np.empty((len(rho), dim + 1))
-        X[:, :dim] = A[:, :dim]
-        np.subtract(self._half_a2[use], 0.5 * rho * rho, out=X[:, dim])
-        X -= X.mean(axis=0)
-        G = (X.T @ X).tolist()  # [[Ac^T Ac, Ac^T b], ...]
-        if dim == 3:
-            x, y, z, ok = _solve3(G)
-            return np.array((x, y, z)) if ok else None
-        x, y, ok = _solve2(G)
-        return np.array((x, y, self.known_altitude)) if ok else None
+        anchors removes |p|^2 and leaves (a_i - a_mean).p = b_i - b_mean, b_i = |a_i|^2 / 2 - rho_i^2 / 2,
+        solved in least squares (2.5d: the known z term is in b, and only x, y are unknown)."""
+        m = len(sel)
+        rows3 = self.mode == "3d"
+        mx = my = mz = mb = 0.0
+        for (ax, ay, az, h), r in sel:  # in 2.5d az is the vertical term, unused here
+            mx += ax
+            my += ay
+            mz += az
+            mb += h - 0.5 * r * r
+        mx /= m
+        my /= m
+        mz /= m
+        mb /= m
+        s00 = s01 = s02 = s11 = s12 = s22 = t0 = t1 = t2 = 0.0
+        for (ax, ay, az, h), r in sel:
+            x = ax - mx
+            y = ay - my
+            b = h - 0.5 * r * r - mb
+            s00 += x * x
+            s01 += x * y
+            s11 += y * y
+            t0 += x * b
+            t1 += y * b
+            if rows3:
+                w = az - mz
+                s02 += x * w
+                s12 += y * w
+                s22 += w * w
+                t2 += w * b
+        if rows3:
+            return _solve3(s00, s01, s02, s11, s12, s22, t0, t1, t2)
+        p2 = _solve2(s00, s01, s11, t0, t1)
+        return None if p2 is None else (p2[0], p2[1], self.known_altitude)
 
-    def _gauss_newton(self, A: np.ndarray, rho: np.ndarray, use: np.ndarray, start: np.ndarray) -> Fix:
-        m = len(rho)
-        # M = [J | r]: M^T M holds J^T J, J^T r and r^T r in one product.
-        M = np.empty((m, self.dim + 1))
-        if self.dim == 3:
-            p = start.astype(float)
-            for it in range(1, self.max_iter + 1):
-                diff = p - A
-                # A tag exactly on an anchor gives a NaN row: _solve3 reports it degenerate, and the
-                # closed-form start takes over.
-                d = np.sqrt((diff * diff).sum(axis=1))
-                np.divide(diff, d[:, None], out=M[:, :3])
-                np.subtract(rho, d, out=M[:, 3])
-                G = (M.T @ M).tolist()
-                dx, dy, dz, ok = _solve3(G)
-                if not ok:
-                    return _failed("degenerate", m)
-                p = p + (dx, dy, dz)
-                step2 = dx * dx + dy * dy + dz * dz
-                if not math.isfinite(step2) or step2 > 1e12:
-                    return _failed("not_converged", m)
-                if step2 < self.tol * self.tol:
-                    # r^T r at the last linearisation point: it differs from the final one by O(step^2).
-                    return Fix(p, math.sqrt(G[3][3] / m), m, True, "ok", it)
-            return _failed("not_converged", m)
-        dz2 = self._dz2[use]
-        Axy = A[:, :2]
-        x, y = float(start[0]), float(start[1])
-        pxy = np.array((x, y))
+    def _gn3(self, sel: list[tuple[tuple[float, float, float, float], float]],
+             start: tuple[float, float, float]) -> Fix:
+        """Gauss-Newton on r_i = rho_i - ||p - a_i||, J_i = u_i^T = (p - a_i)^T / ||p - a_i||:
+        p += H^-1 J^T r with H = J^T J, or with the full Hessian of r^T r / 2,
+        H = J^T J - sum_i (r_i / d_i) (I - u_i u_i^T), whenever that one is positive definite.
+        Plain Gauss-Newton converges only linearly, at a rate of about |r| / (d lambda_min(J^T J)):
+        with the default room's weak vertical geometry and an anchor lost, 0.6 to 0.8 per iteration
+        (measured), which would need tens of iterations; the full Hessian converges quadratically."""
+        m = len(sel)
+        tol, rtol2 = self.tol, self.rtol * self.rtol / m
+        x, y, z = start
+        prev = math.inf
         for it in range(1, self.max_iter + 1):
-            diff = pxy - Axy
-            d = np.sqrt((diff * diff).sum(axis=1) + dz2)
-            np.divide(diff, d[:, None], out=M[:, :2])
-            np.subtract(rho, d, out=M[:, 2])
-            G = (M.T @ M).tolist()
-            dx, dy, ok = _solve2(G)
-            if not ok:
-                return _failed("degenerate", m)
-            x += dx
-            y += dy
-            pxy = np.array((x, y))
-            step2 = dx * dx + dy * dy
-            if not math.isfinite(step2) or step2 > 1e12:
+            h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = ss = 0.0
+            s00 = s01 = s02 = s11 = s12 = s22 = sw = 0.0
+            for (ax, ay, az, _), rho in sel:
+                dx = x - ax
+                dy = y - ay
+                dz = z - az
+                d = math.sqrt(dx * dx + dy * dy + dz * dz)
+                if d == 0.0:  # on an anchor: no direction; let the closed-form start take over
+                    return _failed("degenerate", m)
+                dx /= d
+                dy /= d
+                dz /= d
+                e = rho - d
+                w = e / d
+                h00 += dx * dx
+                h01 += dx * dy
+                h02 += dx * dz
+                h11 += dy * dy
+                h12 += dy * dz
+                h22 += dz * dz
+                g0 += dx * e
+                g1 += dy * e
+                g2 += dz * e
+                ss += e * e
+                wx = w * dx
+                wy = w * dy
+                wz = w * dz
+                s00 += wx * dx
+                s01 += wx * dy
+                s02 += wx * dz
+                s11 += wy * dy
+                s12 += wy * dz
+                s22 += wz * dz
+                sw += w
+            dp = _solve3(h00 - sw + s00, h01 + s01, h02 + s02, h11 - sw + s11, h12 + s12, h22 - sw + s22,
+                         g0, g1, g2, positive_definite=True)
+            if dp is None:
+                dp = _solve3(h00, h01, h02, h11, h12, h22, g0, g1, g2)
+                if dp is None:
+                    return _failed("degenerate", m)
+            x += dp[0]
+            y += dp[1]
+            z += dp[2]
+            step = math.sqrt(dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2])
+            if not step < 1e6:  # diverging (or NaN)
                 return _failed("not_converged", m)
-            if step2 < self.tol * self.tol:
-                return Fix(np.array((x, y, self.known_altitude)), math.sqrt(G[2][2] / m), m, True, "ok", it)
+            # Stop when the optimiser's error is below tol or negligible against the noise: rtol of
+            # the residual RMS, of the order of the fix's statistical error. Noiseless ranges
+            # (residual ~0) fall back to the absolute tol, so an exact fix stays exact.
+            if _converged(step, prev, max(tol, math.sqrt(rtol2 * ss))):
+                # ss is r^T r at the last linearisation point: off the final one by O(step^2).
+                return _ok(x, y, z, math.sqrt(ss / m), m, it)
+            prev = step
         return _failed("not_converged", m)
+
+    def _gn2(self, sel: list[tuple[tuple[float, float, float, float], float]],
+             start: tuple[float, float, float]) -> Fix:
+        """Gauss-Newton over (x, y) with z = known_altitude: d_i = sqrt(dx^2 + dy^2 + (z - a_iz)^2)."""
+        m = len(sel)
+        tol, rtol2 = self.tol, self.rtol * self.rtol / m
+        x, y = start[0], start[1]
+        prev = math.inf
+        for it in range(1, self.max_iter + 1):
+            h00 = h01 = h11 = g0 = g1 = ss = 0.0
+            for (ax, ay, dz2, _), rho in sel:
+                dx = x - ax
+                dy = y - ay
+                d = math.sqrt(dx * dx + dy * dy + dz2)
+                if d == 0.0:
+                    return _failed("degenerate", m)
+                dx /= d
+                dy /= d
+                e = rho - d
+                h00 += dx * dx
+                h01 += dx * dy
+                h11 += dy * dy
+                g0 += dx * e
+                g1 += dy * e
+                ss += e * e
+            dp = _solve2(h00, h01, h11, g0, g1)
+            if dp is None:
+                return _failed("degenerate", m)
+            x += dp[0]
+            y += dp[1]
+            step = math.sqrt(dp[0] * dp[0] + dp[1] * dp[1])
+            if not step < 1e6:
+                return _failed("not_converged", m)
+            if _converged(step, prev, max(tol, math.sqrt(rtol2 * ss))):
+                return _ok(x, y, self.known_altitude, math.sqrt(ss / m), m, it)
+            prev = step
+        return _failed("not_converged", m)
+
+
+def _ok(x: float, y: float, z: float, residual_rms: float, n_used: int, iterations: int) -> Fix:
+    p = np.array((x, y, z))
+    p.flags.writeable = False
+    return Fix(p, residual_rms, n_used, True, "ok", iterations)
+
+
+def _start_of(fix: Fix) -> tuple[float, float, float]:
+    """A fix's position as the Python floats the iterations start from."""
+    x, y, z = fix.position.tolist()
+    return (x, y, z)

@@ -1,0 +1,182 @@
+"""The estimator's pure core: one KF / MCC-KF / gated-KF step per UWB fix on the hover model.
+
+No I/O, no clock: time comes in with each call. State, input and measurement are those of
+common.model: x = [phi, phi_dot, theta, theta_dot, psi, psi_dot, x, x_dot, y, y_dot] (rad, rad/s, m,
+m/s; world ENU), u = [u_phi rad, u_theta rad, u_psidot rad/s], y = [phi, theta, psi, x, y].
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.config import ESTIMATOR_KINDS, EstimatorConfig
+from common.errors import ConfigError
+from common.model import N_INPUT, N_MEAS, N_STATE, VehicleParams, discrete_model, measurement_matrix
+from services.estimator.filters import (
+    KalmanFilter,
+    LinearModel,
+    StepDiagnostics,
+    as_covariance,
+    as_vector,
+    make_filter,
+)
+
+log = logging.getLogger(__name__)
+
+MAX_COAST_STEPS = 100  # extra predictions for missed fixes before the time base is re-initialised
+# A gap is counted in whole periods; this slack absorbs jitter in the stamps (fraction of a period).
+_PERIOD_ROUNDING = 0.5
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class EstimateOutput:
+    """One estimate at time t (s). state (10,), covariance (10, 10) in the units of the state;
+    kind: the filter that produced it; coasted: extra predictions made for missed periods."""
+
+    t: float
+    state: np.ndarray
+    covariance: np.ndarray
+    diagnostics: StepDiagnostics
+    kind: str
+    coasted: int = 0
+
+
+class EstimatorCore:
+    """KF, MCC-KF or gated KF on the discretised hover model, at one step per period h = 1/rate_hz.
+
+    Phi, Gamma from common.model.discrete_model(h, vehicle); Q = diag(cfg.process_noise);
+    R = diag(cfg.measurement_noise); x0 = cfg.initial_state; P0 = cfg.p0 I; the psi innovation is
+    wrapped to [-pi, pi).
+    """
+
+    def __init__(
+        self,
+        cfg: EstimatorConfig,
+        vehicle: VehicleParams | None = None,
+        *,
+        max_coast_steps: int = MAX_COAST_STEPS,
+    ) -> None:
+        if isinstance(max_coast_steps, bool) or not isinstance(max_coast_steps, int) or max_coast_steps < 0:
+            raise ConfigError(f"max_coast_steps must be an integer >= 0, got {max_coast_steps!r}")
+        self.cfg = cfg
+        self.period = 1.0 / cfg.rate_hz  # h, s
+        self.max_coast_steps = max_coast_steps
+        Phi, Gamma = discrete_model(self.period, vehicle)
+        self.model = LinearModel(
+            Phi=Phi,
+            Gamma=Gamma,
+            C=measurement_matrix(),
+            Q=np.diag(cfg.process_noise),
+            R=np.diag(cfg.measurement_noise),
+            wrap_indices=(2,),  # psi
+        )
+        self._x0 = as_vector("estimator.initial_state", cfg.initial_state, N_STATE)
+        self._P0 = as_covariance("P0", cfg.p0 * np.eye(N_STATE), N_STATE)
+        self._sigma = cfg.sigma
+        self._filter: KalmanFilter = self._make(cfg.kind, cfg.sigma)
+        self._x = self._x0.copy()
+        self._P = self._P0.copy()
+        self._t_prev: float | None = None
+
+    @property
+    def kind(self) -> str:
+        return self._filter.kind
+
+    @property
+    def sigma(self) -> float:
+        """MCC kernel size (kept while another kind runs, used when switching back)."""
+        return self._sigma
+
+    @property
+    def state(self) -> np.ndarray:
+        return self._x.copy()
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self._P.copy()
+
+    @property
+    def last_time(self) -> float | None:
+        """t of the last step or prediction (s), None before the first and after reset()."""
+        return self._t_prev
+
+    def step(self, t: float, u: np.ndarray, y: np.ndarray) -> EstimateOutput:
+        """Fuse measurement y taken at time t (s); u is the command applied over the last period."""
+        t = self._check_time(t)
+        u_arr = as_vector("u", u, N_INPUT)
+        y_arr = as_vector("y", y, N_MEAS)
+        coasted = self._coast(t, u_arr)
+        self._x, self._P, diag = self._filter.step(self._x, self._P, u_arr, y_arr)
+        self._t_prev = t
+        return EstimateOutput(t, self._x.copy(), self._P.copy(), diag, self.kind, coasted)
+
+    def predict_only(self, t: float, u: np.ndarray) -> EstimateOutput:
+        """Advance to time t (s) without a measurement (no fix this period)."""
+        t = self._check_time(t)
+        u_arr = as_vector("u", u, N_INPUT)
+        coasted = self._coast(t, u_arr)
+        self._x, self._P = self._filter.predict(self._x, self._P, u_arr)
+        self._t_prev = t
+        diag = StepDiagnostics(
+            innovation=np.zeros(N_MEAS), nis=0.0, mcc_weight=1.0, trace_p=float(np.trace(self._P)), accepted=False
+        )
+        return EstimateOutput(t, self._x.copy(), self._P.copy(), diag, self.kind, coasted)
+
+    def set_kind(self, kind: str, sigma: float | None = None) -> None:
+        """Switch filter at run time, keeping the current x and P; sigma (MCC kernel) if given."""
+        new_sigma = self._sigma if sigma is None else sigma
+        if isinstance(new_sigma, bool) or not isinstance(new_sigma, int | float) or not (
+            math.isfinite(new_sigma) and new_sigma > 0
+        ):
+            raise ConfigError(f"sigma must be a positive finite number, got {new_sigma!r}")
+        self._filter = self._make(kind, new_sigma)
+        self._sigma = float(new_sigma)
+
+    def reset(self) -> None:
+        """Back to x0, P0 and no time base; the filter kind and sigma stay."""
+        self._x = self._x0.copy()
+        self._P = self._P0.copy()
+        self._t_prev = None
+
+    def _make(self, kind: str, sigma: float) -> KalmanFilter:
+        if kind not in ESTIMATOR_KINDS:
+            raise ConfigError(f"kind must be one of {ESTIMATOR_KINDS}, got {kind!r}")
+        return make_filter(
+            kind,
+            self.model,
+            sigma=sigma,
+            denominator=self.cfg.mcc_denominator,
+            gate_probability=self.cfg.gate_probability,
+        )
+
+    def _check_time(self, t: float) -> float:
+        if isinstance(t, bool) or not isinstance(t, int | float | np.floating | np.integer) or not math.isfinite(t):
+            raise ConfigError(f"t must be a finite number of seconds, got {t!r}")
+        t = float(t)
+        if self._t_prev is not None and t < self._t_prev:
+            raise ConfigError(f"t = {t} s is earlier than the previous step's t = {self._t_prev} s")
+        return t
+
+    def _coast(self, t: float, u: np.ndarray) -> int:
+        """Predict once per period missed since the last step (holding u), before this step's own predict."""
+        if self._t_prev is None:
+            return 0
+        missed = math.floor((t - self._t_prev) / self.period + _PERIOD_ROUNDING) - 1
+        if missed <= 0:
+            return 0
+        if missed > self.max_coast_steps:
+            log.warning(
+                "%.3f s since the last step (%d periods): predicting %d and restarting the time base at %.3f s",
+                t - self._t_prev, missed + 1, self.max_coast_steps, t,
+            )
+            missed = self.max_coast_steps
+        predict = self._filter.predict
+        x, P = self._x, self._P
+        for _ in range(missed):
+            x, P = predict(x, P, u)
+        self._x, self._P = x, P
+        return missed

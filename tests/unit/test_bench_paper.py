@@ -1,0 +1,100 @@
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench import paper
+from bench.montecarlo import Outcome, fly, run_flights
+from common.config import StackConfig
+
+
+def _outcome(key: tuple[str, ...], seed: int, mse: float, diverged: bool = False) -> Outcome:
+    summary = {"mse_est_vs_ref": mse, "mse_true_vs_ref": mse, "rmse_est_vs_true": 0.1, "mean_mcc_weight": 1.0,
+               "zero_fixes": 0, "diverged": diverged}
+    return Outcome(key, seed, summary, {}, {}, 0.0, 5.0)
+
+
+def test_diverged_flights_are_counted_and_kept_in_the_mean() -> None:
+    outs = [_outcome(("paper", "none", "kf"), s, m, d)
+            for s, m, d in ((0, 0.1, False), (1, 0.2, False), (2, 50.0, True))]
+    got = paper.estimator_stats(outs)
+    assert got["diverged"] == 1 and got["diverged_seeds"] == [2]
+    assert got["metrics"]["mse_est_vs_ref"]["value"] == pytest.approx(np.mean([0.1, 0.2, 50.0]))
+    assert got["metrics_converged"]["mse_est_vs_ref"]["value"] == pytest.approx(0.15)
+
+
+def test_pair_stats_refuses_flights_not_paired_seed_by_seed() -> None:
+    kf = [_outcome(("paper", "none", "kf"), s, 0.1) for s in (0, 1)]
+    mcc = [_outcome(("paper", "none", "mcc_kf"), s, 0.05) for s in (0, 2)]
+    with pytest.raises(ValueError, match="not paired"):
+        paper.pair_stats(kf, mcc, ("paper", "none"))
+
+
+def test_pair_stats_decrease_of_proportional_pairs() -> None:
+    kf = [_outcome(("paper", "none", "kf"), s, m) for s, m in enumerate((0.1, 0.2, 0.12, 0.3))]
+    mcc = [_outcome(("paper", "none", "mcc_kf"), o.seed, 0.449 * o.summary["mse_est_vs_ref"]) for o in kf]
+    got = paper.pair_stats(kf, mcc, ("paper", "none"))
+    d = got["decrease"]["mse_est_vs_ref"]
+    assert d["value"] == pytest.approx(0.551) and d["lo"] == pytest.approx(0.551) and d["hi"] == pytest.approx(0.551)
+    assert got["mcc_better_seeds"]["mse_est_vs_ref"] == 4
+
+
+def test_scenarios_set_the_pre_filter_and_zero_fixes() -> None:
+    base = StackConfig()
+    med = paper.scenario_config(base, "median")
+    none = paper.scenario_config(base, "none")
+    assert med.uwb.median_window == 5 and none.uwb.median_window == 0
+    assert med.uwb.zero_on_failure and none.uwb.zero_on_failure
+
+
+def test_extra_rows_cover_both_readings_denominators_delays_and_anti_windup() -> None:
+    base = StackConfig()
+    rows = {r.name: r for r in paper.extra_rows(base)}
+    cfgs = {name: r.change(base) for name, r in rows.items()}
+    readings = {base.estimator.r_xy, *(c.estimator.r_xy for c in cfgs.values())}
+    assert readings == {500e-6, 500.0}
+    assert {base.estimator.mcc_denominator, *(c.estimator.mcc_denominator for c in cfgs.values())} == {
+        "izanloo", "literal"}
+    delays = sorted(lk.delay for c in cfgs.values() for lk in c.links
+                    if lk.service == "estimator" and lk.topic == "uwb/fix")
+    assert delays == pytest.approx([0.05, 0.10, 0.15])
+    assert {base.controller.anti_windup, *(c.controller.anti_windup for c in cfgs.values())} == {False, True}
+
+
+def test_smoke_run_writes_results_table_and_figures(tmp_path: Path) -> None:
+    res = paper.run(StackConfig(), [0, 1], 5.0, transport="deterministic", time_scale=1.0, jobs=2, extra=False,
+                    out=tmp_path, progress=False)
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["seeds"] == [0, 1] and len(saved["flights"]) == 8  # 2 scenarios x 2 estimators x 2 seeds
+    for scen in paper.SCENARIOS:
+        entry = saved["rows"]["paper"]["scenarios"][scen]
+        for est in paper.ESTIMATORS:
+            e = entry["estimators"][est]
+            assert e["n"] == 2
+            assert math.isfinite(float(e["metrics"]["mse_est_vs_ref"]["value"]))
+        assert "decrease" in entry["paired"]
+    table = (tmp_path / "table.md").read_text()
+    assert "0.066" in table and "55.1 %" in table
+    for fig in res["figures"].values():
+        assert (tmp_path / fig["figure"]).stat().st_size > 10_000
+    assert saved["versions"]["numpy"] == np.__version__
+
+
+def test_a_flight_in_a_spawned_worker_equals_the_same_flight_in_process() -> None:
+    flights = paper.build_flights(StackConfig(), paper.extra_rows(StackConfig())[2:3], [3], 3.0)[:2]
+    pooled = run_flights(flights, jobs=2, progress=False)
+    for f, o in zip(flights, pooled, strict=True):
+        here = fly(f)
+        assert o.summary == here.summary
+
+
+def test_kf_and_a_wide_kernel_mcc_kf_of_one_seed_see_the_same_noise() -> None:
+    # With sigma huge, L_k = 1 to rounding: the MCC-KF is the KF, so paired flights must agree.
+    base = replace(StackConfig(), estimator=replace(StackConfig().estimator, sigma=1e9))
+    flights = paper.build_flights(base, [paper.paper_row(base)], [5], 3.0)
+    kf, mcc = fly(flights[0]), fly(flights[1])
+    assert kf.key[2] == "kf" and mcc.key[2] == "mcc_kf"
+    assert mcc.metric("mse_est_vs_ref") == pytest.approx(kf.metric("mse_est_vs_ref"), rel=1e-9)

@@ -1,0 +1,217 @@
+"""EstimatorCore against filterpy and closed forms: model wiring, missed fixes, switching, reset."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter as FilterpyKF
+
+from common.config import EstimatorConfig, with_overrides
+from common.errors import ConfigError
+from common.model import VehicleParams, discrete_model, measurement_matrix
+from services.estimator.core import MAX_COAST_STEPS, EstimatorCore
+
+CFG = EstimatorConfig()
+H = 1.0 / CFG.rate_hz
+PHI, GAMMA = discrete_model(H)
+C = measurement_matrix()
+Q = np.diag(CFG.process_noise)
+R = np.diag(CFG.measurement_noise)
+X0 = np.array(CFG.initial_state)
+P0 = CFG.p0 * np.eye(10)
+HOVER_Y = np.array([0.0, 0.0, 0.0, 3.0, 3.0])
+
+
+def filterpy_kf(x: np.ndarray = X0, P: np.ndarray = P0, R_used: np.ndarray = R) -> FilterpyKF:
+    f = FilterpyKF(dim_x=10, dim_z=5, dim_u=3)
+    f.F, f.B, f.H, f.Q, f.R = PHI.copy(), GAMMA.copy(), C.copy(), Q.copy(), R_used.copy()
+    f.x = x.reshape(10, 1).copy()
+    f.P = P.copy()
+    return f
+
+
+def inputs(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    u = rng.uniform(-1.0, 1.0, 3) * np.array([0.1, 0.1, 2.0])
+    y = HOVER_Y + rng.normal(0.0, [0.01, 0.01, 0.01, 0.03, 0.03])
+    return u, y
+
+
+def test_core_builds_the_paper_model_from_the_config() -> None:
+    core = EstimatorCore(CFG)
+    np.testing.assert_array_equal(core.model.Phi, PHI)
+    np.testing.assert_array_equal(core.model.Gamma, GAMMA)
+    np.testing.assert_array_equal(core.model.C, C)
+    np.testing.assert_array_equal(core.model.Q, Q)
+    np.testing.assert_array_equal(core.model.R, R)
+    np.testing.assert_array_equal(core.state, X0)
+    np.testing.assert_array_equal(core.covariance, P0)
+    assert core.model.wrap_indices == (2,)
+    assert core.kind == CFG.kind and core.sigma == CFG.sigma
+    assert core.period == pytest.approx(0.05)
+
+
+def test_core_uses_the_vehicle_it_is_given() -> None:
+    heavy = VehicleParams(g=9.0)
+    core = EstimatorCore(CFG, heavy)
+    np.testing.assert_allclose(core.model.Phi, discrete_model(H, heavy)[0])
+    assert not np.allclose(core.model.Phi, PHI)
+
+
+def test_kf_core_matches_filterpy_over_a_flight() -> None:
+    core = EstimatorCore(with_overrides(CFG, kind="kf"))
+    ref = filterpy_kf()
+    rng = np.random.default_rng(10)
+    for k in range(100):
+        u, y = inputs(rng)
+        out = core.step(k * H, u, y)
+        ref.predict(u.reshape(3, 1))
+        ref.update(y.reshape(5, 1))
+        assert out.kind == "kf" and out.coasted == 0 and out.t == k * H
+        np.testing.assert_allclose(out.state, ref.x.ravel(), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(out.covariance, ref.P, rtol=1e-9, atol=1e-13)
+
+
+def test_missed_fixes_are_predicted_through() -> None:
+    core = EstimatorCore(with_overrides(CFG, kind="kf"))
+    ref = filterpy_kf()
+    u = np.array([0.02, -0.01, 0.3])
+    core.step(0.0, u, HOVER_Y)
+    ref.predict(u.reshape(3, 1))
+    ref.update(HOVER_Y.reshape(5, 1))
+    # Next fix four periods later (three lost, a little stamp jitter): three extra predictions first.
+    out = core.step(4 * H + 0.004, u, HOVER_Y + 0.01)
+    for _ in range(4):
+        ref.predict(u.reshape(3, 1))
+    ref.update((HOVER_Y + 0.01).reshape(5, 1))
+    assert out.coasted == 3
+    np.testing.assert_allclose(out.state, ref.x.ravel(), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(out.covariance, ref.P, rtol=1e-9)
+
+
+def test_a_long_gap_is_capped_and_restarts_the_time_base() -> None:
+    core = EstimatorCore(with_overrides(CFG, kind="kf"))
+    u = np.zeros(3)
+    core.step(0.0, u, HOVER_Y)
+    out = core.step(1000 * H, u, HOVER_Y)
+    assert out.coasted == MAX_COAST_STEPS
+    assert core.last_time == 1000 * H
+    assert core.step(1001 * H, u, HOVER_Y).coasted == 0
+    assert np.isfinite(out.covariance).all()
+
+
+def test_predict_only_advances_without_a_fix() -> None:
+    core = EstimatorCore(with_overrides(CFG, kind="mcc_kf"))
+    ref = filterpy_kf()
+    u = np.array([0.05, 0.0, -0.5])
+    out = core.predict_only(0.0, u)
+    ref.predict(u.reshape(3, 1))
+    np.testing.assert_allclose(out.state, ref.x.ravel(), rtol=1e-12)
+    np.testing.assert_allclose(out.covariance, ref.P, rtol=1e-12)
+    assert not out.diagnostics.accepted
+    assert out.diagnostics.trace_p == pytest.approx(np.trace(ref.P))
+    out = core.predict_only(3 * H, u)  # two periods skipped
+    for _ in range(3):
+        ref.predict(u.reshape(3, 1))
+    assert out.coasted == 2
+    np.testing.assert_allclose(out.state, ref.x.ravel(), rtol=1e-12)
+
+
+def test_set_kind_keeps_the_belief_and_the_next_step_uses_the_new_filter() -> None:
+    core = EstimatorCore(with_overrides(CFG, kind="kf"))
+    rng = np.random.default_rng(11)
+    for k in range(10):
+        core.step(k * H, *inputs(rng))
+    x, P = core.state, core.covariance
+    sigma = 40.0
+    core.set_kind("mcc_kf", sigma)
+    assert core.kind == "mcc_kf" and core.sigma == sigma
+    np.testing.assert_array_equal(core.state, x)
+    np.testing.assert_array_equal(core.covariance, P)
+    u, y = inputs(rng)
+    out = core.step(10 * H, u, y)
+    # The MCC-KF state is that of a KF with R / L, L from the closed form of (13).
+    nu = y - C @ (PHI @ x + GAMMA @ u)
+    L = math.exp(-float(nu @ np.linalg.solve(R, nu)) / (2.0 * sigma**2))
+    assert 0.0 < L < 1.0
+    assert out.diagnostics.mcc_weight == pytest.approx(L, rel=1e-10)
+    ref = filterpy_kf(x, P, R / L)
+    ref.predict(u.reshape(3, 1))
+    ref.update(y.reshape(5, 1))
+    np.testing.assert_allclose(out.state, ref.x.ravel(), rtol=1e-10, atol=1e-12)
+    core.set_kind("gated_kf")
+    assert core.kind == "gated_kf" and core.sigma == sigma
+
+
+def test_reset_returns_to_the_initial_belief_and_keeps_the_kind() -> None:
+    core = EstimatorCore(CFG)
+    rng = np.random.default_rng(12)
+    for k in range(5):
+        core.step(k * H, *inputs(rng))
+    core.set_kind("gated_kf")
+    core.reset()
+    np.testing.assert_array_equal(core.state, X0)
+    np.testing.assert_array_equal(core.covariance, P0)
+    assert core.last_time is None and core.kind == "gated_kf"
+    # Time may start again from anywhere, earlier included.
+    assert core.step(0.0, np.zeros(3), HOVER_Y).coasted == 0
+
+
+def test_config_selects_denominator_and_gate() -> None:
+    literal = EstimatorCore(with_overrides(CFG, kind="mcc_kf", mcc_denominator="literal", sigma=0.5))
+    izanloo = EstimatorCore(with_overrides(CFG, kind="mcc_kf", mcc_denominator="izanloo", sigma=0.5))
+    u = np.array([0.1, -0.1, 2.0])
+    y = C @ (PHI @ X0 + GAMMA @ u) + 0.001
+    assert literal.step(0.0, u, y).diagnostics.mcc_weight > izanloo.step(0.0, u, y).diagnostics.mcc_weight
+    gated = EstimatorCore(with_overrides(CFG, kind="gated_kf", gate_probability=0.5))
+    assert gated.step(0.0, np.zeros(3), HOVER_Y + 100.0).diagnostics.accepted is False
+
+
+def test_returned_arrays_are_copies() -> None:
+    core = EstimatorCore(CFG)
+    out = core.step(0.0, np.zeros(3), HOVER_Y)
+    out.state[:] = 99.0
+    out.covariance[:] = 99.0
+    assert not np.any(core.state == 99.0)
+    assert not np.any(core.covariance == 99.0)
+
+
+@pytest.mark.parametrize(
+    ("call", "name"),
+    [
+        (lambda c: c.step(0.0, np.zeros(3), np.zeros(4)), "y"),
+        (lambda c: c.step(0.0, np.zeros(3), np.array([0.0, 0.0, np.nan, 0.0, 0.0])), "y"),
+        (lambda c: c.step(0.0, np.zeros(2), HOVER_Y), "u"),
+        (lambda c: c.step(0.0, np.array([0.0, np.inf, 0.0]), HOVER_Y), "u"),
+        (lambda c: c.step(math.nan, np.zeros(3), HOVER_Y), "t"),
+        (lambda c: c.predict_only(math.inf, np.zeros(3)), "t"),
+        (lambda c: c.set_kind("ekf"), "kind"),
+        (lambda c: c.set_kind("mcc_kf", -1.0), "sigma"),
+        (lambda c: c.set_kind("mcc_kf", 0.0), "sigma"),
+        (lambda c: c.set_kind("kf", -1.0), "sigma"),
+    ],
+)
+def test_bad_inputs_raise_config_error_naming_the_argument(call: object, name: str) -> None:
+    core = EstimatorCore(CFG)
+    with pytest.raises(ConfigError, match=rf"^{name} "):
+        call(core)  # type: ignore[operator]
+
+
+def test_time_running_backwards_is_refused() -> None:
+    core = EstimatorCore(CFG)
+    core.step(1.0, np.zeros(3), HOVER_Y)
+    with pytest.raises(ConfigError, match=r"^t = 0\.5 s is earlier"):
+        core.step(0.5, np.zeros(3), HOVER_Y)
+
+
+def test_negative_max_coast_steps_is_refused() -> None:
+    with pytest.raises(ConfigError, match=r"^max_coast_steps "):
+        EstimatorCore(CFG, max_coast_steps=-1)
+
+
+def test_failed_set_kind_keeps_the_running_filter() -> None:
+    core = EstimatorCore(with_overrides(CFG, kind="kf"))
+    with pytest.raises(ConfigError):
+        core.set_kind("mcc_kf", math.nan)
+    assert core.kind == "kf" and core.sigma == CFG.sigma
