@@ -24,6 +24,7 @@ T = TypeVar("T")
 ESTIMATOR_KINDS = ("kf", "mcc_kf", "gated_kf")
 MCC_DENOMINATORS = ("izanloo", "literal")
 FIX_MODES = ("3d", "2.5d")
+CONTROLLER_FORMS = ("deviation", "literal")
 SERVICES = ("plant", "uwb", "estimator", "controller", "dashboard")
 
 
@@ -146,8 +147,8 @@ class PlantConfig:
     initial_yaw: float = 0.0               # rad
     rate_hz: float = 100.0                 # truth and IMU publication rate
     substeps: int = 10                     # integration steps per publication (10 -> 1 kHz)
-    accel_noise_std: float = 0.05          # m/s^2, white horizontal disturbance (air, thrust ripple)
-    attitude_noise_std: float = 0.02       # rad/s^2 per sqrt(Hz)-ish white angular-acceleration noise
+    accel_noise_std: float = 0.05          # m/s^2/sqrt(Hz), white horizontal disturbance (air, thrust ripple)
+    attitude_noise_std: float = 0.02       # rad/s^2/sqrt(Hz), white angular-acceleration noise
     imu: ImuConfig = field(default_factory=ImuConfig)
 
     def __post_init__(self) -> None:
@@ -214,6 +215,7 @@ class ControllerConfig:
     r_input: tuple[float, float, float] = (10.0, 10.0, 1.0)   # diag R (eq. 18)
     u_max: tuple[float, float, float] = (0.1, 0.1, 2.0)       # rad, rad, rad/s
     anti_windup: bool = False                                 # off reproduces the paper
+    form: str = "deviation"                                   # eq. 17 about the reference, or "literal"
     reference: tuple[float, float, float] = (2.0, 4.0, 0.0)   # x m, y m, psi rad
 
     def __post_init__(self) -> None:
@@ -229,6 +231,8 @@ class ControllerConfig:
         for i, u in enumerate(self.u_max):
             _positive(f"controller.u_max[{i}]", u)
         _finite_all("controller.reference", self.reference)
+        if self.form not in CONTROLLER_FORMS:
+            raise ConfigError(f"controller.form must be one of {CONTROLLER_FORMS}, got {self.form!r}")
 
 
 @dataclass(frozen=True)

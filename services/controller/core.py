@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 import scipy.linalg
@@ -128,12 +128,12 @@ class LqrController:
 
     @classmethod
     def from_config(cls, cfg: ControllerConfig, vehicle: VehicleParams | None = None,
-                    form: Form = "deviation", psi0: float | None = None) -> LqrController:
+                    form: Form | None = None, psi0: float | None = None) -> LqrController:
         """Build from the hover model discretised at h = 1 / cfg.rate_hz, linearised at heading psi0
-        (rad; default the configured reference heading)."""
+        (rad; default the configured reference heading); form defaults to cfg.form."""
         heading = cfg.reference[2] if psi0 is None else psi0
         Phi, Gamma = discrete_model(1.0 / cfg.rate_hz, vehicle, heading)
-        return cls(cfg, Phi, Gamma, form=form)
+        return cls(cfg, Phi, Gamma, form=form or cast(Form, cfg.form))
 
     @property
     def gain_state(self) -> np.ndarray:

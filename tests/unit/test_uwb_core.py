@@ -13,7 +13,7 @@ import scipy.stats
 
 from common.config import OcclusionEvent, UwbConfig
 from common.errors import ConfigError
-from services.uwb.core import UwbCore
+from services.uwb.core import UwbCore, UwbOutput
 
 TAG = np.array([2.0, 4.0, 1.0])
 
@@ -28,7 +28,12 @@ def true_ranges(core: UwbCore, tag: np.ndarray = TAG) -> np.ndarray:
     return np.linalg.norm(core.positions - tag, axis=1)
 
 
-def run(core: UwbCore, steps: int, tag: np.ndarray = TAG, t0: float = 0.0) -> list[Any]:
+def fix_of(out: UwbOutput) -> np.ndarray:
+    assert out.fix is not None, out.reason
+    return out.fix
+
+
+def run(core: UwbCore, steps: int, tag: np.ndarray = TAG, t0: float = 0.0) -> list[UwbOutput]:
     return [core.step(t0 + 0.05 * k, tag) for k in range(steps)]
 
 
@@ -94,10 +99,10 @@ def test_fix_is_the_multilaterated_tag_position() -> None:
     core = make(range_noise_std=0.0)
     out = core.step(0.0, TAG)
     assert out.reason == "ok" and out.n_used == 6 and not out.filtered
-    np.testing.assert_allclose(out.fix, TAG, atol=1e-9)
+    np.testing.assert_allclose(fix_of(out), TAG, atol=1e-9)
     np.testing.assert_array_equal(out.raw_fix, out.fix)
     core = make(range_noise_std=0.0, fix_mode="2.5d", known_altitude=1.0)
-    np.testing.assert_allclose(core.step(0.0, TAG).fix, TAG, atol=1e-9)
+    np.testing.assert_allclose(fix_of(core.step(0.0, TAG)), TAG, atol=1e-9)
 
 
 def test_a_missed_fix_is_published_as_zeros_or_not_at_all() -> None:
@@ -141,7 +146,7 @@ def test_median_of_five_removes_an_isolated_zero() -> None:
     assert outs[6].reason == "too_few_anchors" and outs[6].n_used == 0
     for out in outs:
         assert out.filtered
-        np.testing.assert_allclose(out.fix, TAG, atol=1e-9)
+        np.testing.assert_allclose(fix_of(out), TAG, atol=1e-9)
 
 
 def test_moving_median_is_numpy_median_of_the_last_k_published_fixes_zeros_included() -> None:
@@ -150,7 +155,7 @@ def test_moving_median_is_numpy_median_of_the_last_k_published_fixes_zeros_inclu
     for k in range(200):
         out = core.step(0.05 * k, TAG)
         published.append(out.raw_fix if out.raw_fix is not None else np.zeros(3))
-        np.testing.assert_allclose(out.fix, np.median(published[-5:], axis=0), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(fix_of(out), np.median(published[-5:], axis=0), rtol=0, atol=1e-15)
 
 
 def test_median_skips_unpublished_fixes_without_zero_on_failure() -> None:
@@ -162,7 +167,7 @@ def test_median_skips_unpublished_fixes_without_zero_on_failure() -> None:
             assert out.fix is None
             continue
         published.append(out.raw_fix)
-        np.testing.assert_allclose(out.fix, np.median(published[-3:], axis=0), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(fix_of(out), np.median(published[-3:], axis=0), rtol=0, atol=1e-15)
 
 
 def test_schedule_occludes_anchor_2_at_27_s_by_default() -> None:
