@@ -7,6 +7,7 @@ Input (3): [u_phi (rad), u_theta (rad), u_psidot (rad/s)], the set-points of the
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -123,7 +124,14 @@ def discretize(A: np.ndarray, B: np.ndarray, h: float) -> tuple[np.ndarray, np.n
 def discrete_model(
     h: float, params: VehicleParams | None = None, psi0: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(Phi, Gamma) of the hover model for period h (s)."""
+    """(Phi, Gamma) of the hover model for period h (s). Cached: Monte Carlo builds thousands of
+    estimators and controllers on the same model; each caller gets its own copies."""
+    Phi, Gamma = _discrete_model_cached(float(h), params or VehicleParams(), float(psi0))
+    return Phi.copy(), Gamma.copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _discrete_model_cached(h: float, params: VehicleParams, psi0: float) -> tuple[np.ndarray, np.ndarray]:
     A, B = continuous_model(params, psi0)
     return discretize(A, B, h)
 

@@ -85,6 +85,9 @@ class ZenohBus(BusCore):
         self._closed = False
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._handles: list[Any] = []  # zenoh subscribers and liveliness subscribers
+        self._liveliness: Any = None
+        self._liveliness_callbacks: list[LivelinessCallback] = []
+        self._alive: set[str] = set()
         self._owns_session = session is None
         self.session = session if session is not None else zenoh.open(conf if conf is not None
                                                                        else make_config())
@@ -148,28 +151,39 @@ class ZenohBus(BusCore):
         sub.handle = self.session.declare_subscriber(sub.key, on_sample)
         self._handles.append(sub.handle)
 
-    def watch_liveliness(self, callback: LivelinessCallback, *, history: bool = True) -> None:
+    def watch_liveliness(self, callback: LivelinessCallback | None = None) -> None:
         """Call callback(service_name, alive) in the service thread whenever a service of this
-        vehicle declares (True) or loses (False) its liveliness token; history: first report the
-        tokens that already exist."""
+        vehicle declares (True) or loses (False) its liveliness token; tokens that exist already
+        are reported first. Without a callback, only keeps alive_services() up to date."""
+        if callback is not None:
+            self._liveliness_callbacks.append(callback)
+        if self._liveliness is not None:
+            return
         put = self._queue.put
 
         def on_token(sample: zenoh.Sample) -> None:  # zenoh's thread: enqueue only
             name = str(sample.key_expr).rsplit("/", 1)[-1]
-            put((None, LIVELINESS, callback, (name, sample.kind == zenoh.SampleKind.PUT)))
+            put((None, LIVELINESS, self._on_liveliness, (name, sample.kind == zenoh.SampleKind.PUT)))
 
-        handle = self.session.liveliness().declare_subscriber(
-            self.keys.wildcard(Topic.ALIVE), on_token, history=history)
-        self._handles.append(handle)
+        # A subscription with history rather than liveliness().get(): in zenoh 1.10 the query
+        # sometimes returned before every reply had arrived (seen here through a router).
+        self._liveliness = self.session.liveliness().declare_subscriber(
+            self.keys.wildcard(Topic.ALIVE), on_token, history=True)
+        self._handles.append(self._liveliness)
 
-    def alive_services(self, timeout: float = 1.0) -> set[str]:
-        """Names of the services of this vehicle whose liveliness token exists now (a query that
-        blocks up to `timeout` s of wall time)."""
-        names: set[str] = set()
-        for reply in self.session.liveliness().get(self.keys.wildcard(Topic.ALIVE), timeout=timeout):
-            if reply.ok is not None:
-                names.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
-        return names
+    def _on_liveliness(self, name: str, alive: bool) -> None:
+        if alive:
+            self._alive.add(name)
+        else:
+            self._alive.discard(name)
+        for callback in self._liveliness_callbacks:
+            self._call(LIVELINESS, callback, (name, alive))
+
+    def alive_services(self) -> set[str]:
+        """Services of this vehicle whose liveliness token exists, as spin() has seen so far (the
+        first call starts watching; the view fills in once spin runs)."""
+        self.watch_liveliness()
+        return self._alive.copy()
 
     def call_soon(self, fn: Callable[..., None], *args: Any) -> None:
         """Run fn(*args) in the service thread (thread-safe); its exceptions are counted."""

@@ -64,7 +64,19 @@ def dlqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tup
 
     P solves P = A'PA - A'PB (R + B'PB)^-1 B'PA + Q; K = (R + B'PB)^-1 B'PA. Raises ConfigError
     when no stabilising solution exists (a marginal mode left unweighted, or not stabilisable).
+    Memoised on the matrices' bytes: Monte Carlo builds thousands of identical controllers.
     """
+    key = tuple(np.ascontiguousarray(M, dtype=float).tobytes() + bytes(str(M.shape), "ascii") for M in (A, B, Q, R))
+    if key not in _GAINS:
+        _GAINS[key] = _solve_dlqr(A, B, Q, R)
+    K, P = _GAINS[key]
+    return K.copy(), P.copy()
+
+
+_GAINS: dict[tuple[bytes, ...], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _solve_dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     try:
         P = scipy.linalg.solve_discrete_are(A, B, Q, R)
     except (np.linalg.LinAlgError, ValueError) as exc:

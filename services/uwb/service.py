@@ -24,6 +24,7 @@ class UwbService:
     def __init__(self, bus: Bus, cfg: UwbConfig, rng: np.random.Generator):
         self.bus = bus
         self.core = UwbCore(cfg, rng)
+        self.t0 = bus.now()  # the core's clock (and its occlusion schedule) starts with the service
         self.tag: np.ndarray | None = None
         bus.subscribe(Topic.TRUTH, TruthState, self._on_truth)
         bus.subscribe(Topic.ANCHOR_CMD, AnchorCommand, self._on_anchor_cmd)
@@ -46,7 +47,7 @@ class UwbService:
     def _tick(self, t: float) -> None:
         if self.tag is None:
             return  # no truth yet: nothing to range to
-        out = self.core.step(t, self.tag)
+        out = self.core.step(t - self.t0, self.tag)
         self.bus.publish(Topic.RANGES, RangeSet(
             stamp=t, anchor_ids=list(out.anchor_ids), ranges=[float(r) for r in out.ranges],
             valid=[bool(v) for v in out.valid], nlos=[bool(v) for v in out.nlos]))

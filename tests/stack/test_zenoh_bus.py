@@ -190,7 +190,7 @@ def test_liveliness_appears_and_disappears_when_a_bus_closes(zenoh_router: Route
             uwb.close()
             assert wait_until(lambda: ("uwb", False) in changes)
             assert dash.alive_services() == {"dashboard"}
-        assert ("dashboard", False) not in changes
+        assert changes == [("dashboard", True), ("uwb", True), ("uwb", False)]
 
 
 def test_stop_returns_spin_promptly_from_another_thread(zenoh_router: Router, keys: Keys) -> None:
