@@ -132,7 +132,7 @@ def _percentiles(samples: list[float]) -> dict[str, float]:
 _HOP_PUBLISHER = """
 import sys, time, struct, zenoh
 from common.bus.zenoh_config import make_config
-conf = make_config(mode="client", connect=[sys.argv[1]], connect_timeout_ms=-1)
+conf = make_config(mode="client", connect=[sys.argv[1]], wait_for_router=True)
 with zenoh.open(conf) as s:
     pub = s.declare_publisher(sys.argv[2], congestion_control=zenoh.CongestionControl.BLOCK)
     time.sleep(1.0)
@@ -187,7 +187,7 @@ def bench_chain(seconds: float) -> dict[str, Any]:
                                "--epoch", repr(epoch)]) for name in SERVICE_NAMES]
     latencies: list[float] = []
     try:
-        conf = make_config(mode="client", connect=[endpoint], connect_timeout_ms=-1)
+        conf = make_config(mode="client", connect=[endpoint], wait_for_router=True)
         with ZenohBus("bench", Keys(root, "uav0"), conf=conf, epoch=epoch) as bus:
             def on_cmd(cmd: Command) -> None:
                 if cmd.fix_stamp >= 0 and bus.now() > 5.0:  # after start-up transients

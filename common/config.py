@@ -176,6 +176,8 @@ class EstimatorConfig:
     p0: float = 4.0                        # P0 = p0 I
     initial_state: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 3.0, 0.0, 3.0, 0.0)
     gate_probability: float = 0.997        # chi-square gate of the gated KF
+    init_from_first_fix: bool = True       # start (and restart after reset) at the first real fix
+    relock_after: int = 40                 # MCC-KF steps with L_k < 1e-3 before re-initialising at the fix; 0 off
 
     def __post_init__(self) -> None:
         if self.kind not in ESTIMATOR_KINDS:
@@ -195,6 +197,8 @@ class EstimatorConfig:
         if len(self.initial_state) != 10:
             raise ConfigError(f"estimator.initial_state must have 10 entries, got {len(self.initial_state)}")
         _finite_all("estimator.initial_state", self.initial_state)
+        if self.relock_after < 0:
+            raise ConfigError(f"estimator.relock_after must be >= 0 steps, got {self.relock_after}")
         if not 0.0 < self.gate_probability < 1.0:
             raise ConfigError(f"estimator.gate_probability must be in (0, 1), got {self.gate_probability}")
 

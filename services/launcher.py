@@ -88,15 +88,15 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest) -> 
     with contextlib.ExitStack() as stack:
         if machine.router_listen:
             stack.enter_context(zenoh.open(make_config(mode="router", listen=[machine.router_listen])))
-        common = ["--connect", machine.endpoint, "--time-scale", str(machine.time_scale), "--epoch", repr(epoch),
-                  "--log-level", logging.getLevelName(logging.getLogger().level)]
+        common = ["--connect", machine.endpoint, "--time-scale", str(machine.time_scale), "--epoch", repr(epoch)]
+        log_level = ["--log-level", logging.getLevelName(logging.getLogger().level)]
         if config_path is not None:
             common += ["--config", str(config_path)]
         names = list(machine.services) + (["dashboard"] if machine.dashboard else [])
         for name in names:
             extra = (["--host", machine.dashboard_host, "--port", str(machine.dashboard_port)]
                      if name == "dashboard" else [])
-            cmd = [sys.executable, "-m", "services.cli", "run", name, *common, *extra]
+            cmd = [sys.executable, "-m", "services.cli", *log_level, "run", name, *common, *extra]
             children[name] = subprocess.Popen(cmd, env=dict(os.environ, PYTHONUNBUFFERED="1"))
         where = f"router on {machine.router_listen}" if machine.router_listen else f"router at {machine.endpoint}"
         print(f"uwbquad up ({machine.name}): {where}; running {', '.join(names) or 'nothing else'}; "

@@ -65,30 +65,35 @@ def make_config(mode: str | None = "peer", connect: Iterable[str] = (), listen: 
     return conf
 
 
-def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
-    """Add --mode --connect --listen --config --cfg to `parser` (read back with config_from_args)."""
+def add_zenoh_args(parser: argparse.ArgumentParser, default_mode: str = "peer") -> None:
+    """Add --mode --connect --listen --zenoh-config --cfg to `parser` (read back with config_from_args).
+    (--config is the stack configuration in uwbquad's commands, hence --zenoh-config.)"""
     group = parser.add_argument_group("zenoh")
+    group.set_defaults(default_zenoh_mode=default_mode)
     group.add_argument("--mode", choices=MODES, default=None,
-                       help="zenoh mode (default: peer, or the --config file's)")
+                       help=f"zenoh mode (default: {default_mode}, or the --zenoh-config file's)")
     group.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                        help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
     group.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
-    group.add_argument("--config", default=None, metavar="FILE", help="zenoh JSON5 configuration file")
+    group.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 configuration file")
     group.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
                        help='any zenoh config key with a JSON5 value, e.g. connect/timeout_ms:-1 '
                             '(repeatable, applied last)')
 
 
 def config_from_args(ns: argparse.Namespace) -> zenoh.Config:
-    """The zenoh.Config that the flags of add_zenoh_args describe."""
+    """The zenoh.Config that the flags of add_zenoh_args describe. A client waits for its router
+    (connect/timeout_ms -1) so a machine's services may start before the router does."""
     base = None
-    if ns.config is not None:
+    if ns.zenoh_config is not None:
         try:
-            base = zenoh.Config.from_file(ns.config)
+            base = zenoh.Config.from_file(ns.zenoh_config)
         except zenoh.ZError as exc:
-            raise ConfigError(f"zenoh --config file {ns.config!r} rejected: {exc}") from None
+            raise ConfigError(f"zenoh --zenoh-config file {ns.zenoh_config!r} rejected: {exc}") from None
     if base is not None:
         # The file's own mode and scouting stand unless a flag overrides them.
         return make_config(ns.mode, ns.connect, ns.listen, multicast=None, extra=ns.cfg, base=base)
-    return make_config(ns.mode or "peer", ns.connect, ns.listen, multicast=False, extra=ns.cfg)
+    mode = ns.mode or getattr(ns, "default_zenoh_mode", "peer")
+    return make_config(mode, ns.connect, ns.listen, multicast=False, extra=ns.cfg,
+                       wait_for_router=mode == "client")

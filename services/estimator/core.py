@@ -28,6 +28,7 @@ from services.estimator.filters import (
 log = logging.getLogger(__name__)
 
 MAX_COAST_STEPS = 100  # extra predictions for missed fixes before the time base is re-initialised
+LOCKED_WEIGHT = 1e-3   # an MCC weight below this means the measurement was, in effect, ignored
 # A gap is counted in whole periods; this slack absorbs jitter in the stamps (fraction of a period).
 _PERIOD_ROUNDING = 0.5
 
@@ -43,6 +44,7 @@ class EstimateOutput:
     diagnostics: StepDiagnostics
     kind: str
     coasted: int = 0
+    initialised: bool = False  # this step (re-)initialised the state at the measurement
 
 
 class EstimatorCore:
@@ -51,6 +53,12 @@ class EstimatorCore:
     Phi, Gamma from common.model.discrete_model(h, vehicle); Q = diag(cfg.process_noise);
     R = diag(cfg.measurement_noise); x0 = cfg.initial_state; P0 = cfg.p0 I; the psi innovation is
     wrapped to [-pi, pi).
+
+    With cfg.init_from_first_fix the first step (and the first after reset()) puts the measured
+    channels of x0 at the measurement instead of filtering it: an MCC-KF started far from the truth
+    otherwise rejects every fix, since its kernel sees the innovation against R, not against P.
+    With cfg.relock_after = n > 0, n consecutive MCC steps with L_k < LOCKED_WEIGHT (the filter has
+    locked out) re-initialise the same way; `relocks` counts them.
     """
 
     def __init__(
@@ -81,6 +89,14 @@ class EstimatorCore:
         self._x = self._x0.copy()
         self._P = self._P0.copy()
         self._t_prev: float | None = None
+        self._initialised = not cfg.init_from_first_fix
+        self._locked_steps = 0
+        self.relocks = 0
+
+    @property
+    def initialised(self) -> bool:
+        """False until the first fix when cfg.init_from_first_fix (and again after reset())."""
+        return self._initialised
 
     @property
     def kind(self) -> str:
@@ -109,10 +125,33 @@ class EstimatorCore:
         t = self._check_time(t)
         u_arr = as_vector("u", u, N_INPUT)
         y_arr = as_vector("y", y, N_MEAS)
+        if not self._initialised:
+            return self._initialise(t, y_arr)
         coasted = self._coast(t, u_arr)
         self._x, self._P, diag = self._filter.step(self._x, self._P, u_arr, y_arr)
         self._t_prev = t
+        if self.cfg.relock_after and diag.mcc_weight < LOCKED_WEIGHT:
+            self._locked_steps += 1
+            if self._locked_steps >= self.cfg.relock_after:
+                log.warning("MCC-KF locked out for %d steps at t = %.2f s: re-initialising at the fix",
+                            self._locked_steps, t)
+                self.relocks += 1
+                return self._initialise(t, y_arr)
+        else:
+            self._locked_steps = 0
         return EstimateOutput(t, self._x.copy(), self._P.copy(), diag, self.kind, coasted)
+
+    def _initialise(self, t: float, y: np.ndarray) -> EstimateOutput:
+        """x0 with its measured channels at y, P0; velocities and rates from x0 (zero by default)."""
+        x = self._x0.copy()
+        x[list(self.model.measured)] = y
+        self._x, self._P = x, self._P0.copy()
+        self._t_prev = t
+        self._initialised = True
+        self._locked_steps = 0
+        diag = StepDiagnostics(innovation=np.zeros(N_MEAS), nis=0.0, mcc_weight=1.0,
+                               trace_p=float(np.trace(self._P)), accepted=True)
+        return EstimateOutput(t, self._x.copy(), self._P.copy(), diag, self.kind, 0, initialised=True)
 
     def predict_only(self, t: float, u: np.ndarray) -> EstimateOutput:
         """Advance to time t (s) without a measurement (no fix this period)."""
@@ -137,10 +176,13 @@ class EstimatorCore:
         self._sigma = float(new_sigma)
 
     def reset(self) -> None:
-        """Back to x0, P0 and no time base; the filter kind and sigma stay."""
+        """Back to x0, P0 and no time base (re-initialised at the next fix if cfg.init_from_first_fix);
+        the filter kind and sigma stay."""
         self._x = self._x0.copy()
         self._P = self._P0.copy()
         self._t_prev = None
+        self._initialised = not self.cfg.init_from_first_fix
+        self._locked_steps = 0
 
     def _make(self, kind: str, sigma: float) -> KalmanFilter:
         if kind not in ESTIMATOR_KINDS:

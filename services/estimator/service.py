@@ -48,6 +48,8 @@ class EstimatorService:
         self._report_state()
 
     def _on_fix(self, fix: UwbFix) -> None:
+        if not self.core.initialised and fix.n_used == 0:
+            return  # never start at a failed fix published as zeros
         # y = [phi, theta, psi, x, y]: attitude from the IMU, horizontal position from the fix.
         y = np.array([self.attitude[0], self.attitude[1], self.attitude[2], fix.position[0], fix.position[1]])
         out = self.core.step(fix.stamp, self.u, y)

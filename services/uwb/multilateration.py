@@ -1,14 +1,15 @@
 """Multilateration of a UWB tag from two-way ranges to fixed anchors (positions m, ENU).
 
-Gauss-Newton least squares on the range residuals rho_i - ||p - a_i||, warm-started from the previous
-fix, with a closed-form linearised least-squares start when there is none or the warm start fails.
+Least squares on the range residuals rho_i - ||p - a_i||: Gauss-Newton iterations that use the full
+Hessian (Newton) whenever it is positive definite, warm-started from the previous fix, with a
+closed-form linearised least-squares start when there is none or the warm start fails.
 "3d" solves (x, y, z); "2.5d" holds z at a known altitude and solves (x, y), which is what a flat
 anchor layout (all anchors at one height) allows.
 
 The iterations run on Python floats, not numpy arrays: with a handful of anchors each numpy call
 costs more in overhead than its arithmetic, and scalar code measured about twice as fast per iteration
-for 6 anchors (a solve takes tens of microseconds; see tests/unit/test_uwb_multilateration.py's
-module docstring for the measurement). Validation and geometry checks use numpy.
+for 6 anchors (about 7 us against 16 us on the same loaded 2-core machine); a warm-started solve for
+6 anchors takes 10 to 60 us (bench/perf.py measures it). Validation and geometry checks use numpy.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ class Fix(NamedTuple):
 
     position m ENU (NaN when not ok); residual_rms m, RMS of the range residuals over the anchors used;
     n_used anchors went into it; reason "ok", "too_few_anchors", "degenerate" or "not_converged";
-    iterations of Gauss-Newton in the accepted run."""
+    iterations in the accepted run."""
 
     position: np.ndarray
     residual_rms: float
@@ -115,11 +116,15 @@ def position_dop(anchor_positions: np.ndarray, point: np.ndarray, mode: str = "3
     return math.sqrt(tr) if tr > 0 and math.isfinite(tr) else math.inf
 
 
-def _solve2(h00: float, h01: float, h11: float, g0: float, g1: float) -> tuple[float, float] | None:
-    """H dp = g for symmetric 2x2 H; None when H is (nearly) singular."""
+def _solve2(h00: float, h01: float, h11: float, g0: float, g1: float, positive_definite: bool = False
+            ) -> tuple[float, float] | None:
+    """H dp = g for symmetric 2x2 H; None when H is (nearly) singular, or, with positive_definite,
+    not positive definite."""
     det = h00 * h11 - h01 * h01
     tr = h00 + h11
-    if not det > _DEGENERATE_RATIO * (0.5 * tr) ** 2:  # also False for NaN
+    if positive_definite and not h00 > 0.0:
+        return None
+    if not (tr > 0.0 and det > _DEGENERATE_RATIO * (0.5 * tr) ** 2):  # also False for NaN
         return None
     return (h11 * g0 - h01 * g1) / det, (h00 * g1 - h01 * g0) / det
 
@@ -147,8 +152,8 @@ def _solve3(h00: float, h01: float, h02: float, h11: float, h12: float, h22: flo
 
 def _converged(step: float, prev: float, tol: float) -> bool:
     """A step below tol, or a remaining error predicted below tol: with linear convergence at rate
-    c = step / prev the steps still to come sum to step * c / (1 - c) (Aitken). Quadratic convergence
-    (zero residual) only makes c fall faster, so the prediction is conservative there."""
+    c = step / prev the steps still to come sum to step * c / (1 - c) (Aitken). Newton steps converge
+    quadratically, c falls at each step, and the prediction is conservative once the steps are small."""
     if step <= tol:
         return True
     if prev == math.inf:
@@ -164,7 +169,7 @@ class Multilaterator:
     and needs >= 3 valid ranges and anchors not collinear in xy. Layout problems raise GeometryError
     (ConfigError for malformed input) here; a solve that cannot give a fix returns ok False.
 
-    max_iter caps Gauss-Newton; it stops when the remaining error, predicted from the last two steps,
+    max_iter caps the iterations; they stop when the remaining error, predicted from the last two steps,
     is below tol (m) or below rtol times the residual RMS. A warm-started solution whose residual RMS
     exceeds retry_residual (m) is solved again from the closed-form start and the better of the two
     kept (guards against a local minimum after a jump of the tag).
@@ -241,10 +246,10 @@ class Multilaterator:
             if not np.all(np.isfinite(g)):
                 raise ConfigError(f"guess must be finite, got {g.tolist()}")
             start = (float(g[0]), float(g[1]), float(g[2]))
-        gn = self._gn3 if self.mode == "3d" else self._gn2
+        iterate = self._iterate3 if self.mode == "3d" else self._iterate2
         first: Fix | None = None
         if start is not None:
-            first = gn(sel, start)
+            first = iterate(sel, start)
             if first.ok and first.residual_rms <= self.retry_residual:
                 self._last = _start_of(first)
                 return first
@@ -252,7 +257,7 @@ class Multilaterator:
         if init is None:
             best = first if first is not None and first.ok else _failed("degenerate", m)
         else:
-            second = gn(sel, init)
+            second = iterate(sel, init)
             if first is not None and first.ok and (not second.ok or first.residual_rms <= second.residual_rms):
                 best = first
             else:
@@ -299,11 +304,11 @@ class Multilaterator:
         p2 = _solve2(s00, s01, s11, t0, t1)
         return None if p2 is None else (p2[0], p2[1], self.known_altitude)
 
-    def _gn3(self, sel: list[tuple[tuple[float, float, float, float], float]],
-             start: tuple[float, float, float]) -> Fix:
-        """Gauss-Newton on r_i = rho_i - ||p - a_i||, J_i = u_i^T = (p - a_i)^T / ||p - a_i||:
-        p += H^-1 J^T r with H = J^T J, or with the full Hessian of r^T r / 2,
-        H = J^T J - sum_i (r_i / d_i) (I - u_i u_i^T), whenever that one is positive definite.
+    def _iterate3(self, sel: list[tuple[tuple[float, float, float, float], float]],
+                  start: tuple[float, float, float]) -> Fix:
+        """Iterations on r_i = rho_i - ||p - a_i||, J_i = u_i^T = (p - a_i)^T / ||p - a_i||:
+        p += H^-1 J^T r with the full Hessian of r^T r / 2, H = J^T J - sum_i (r_i / d_i) (I - u_i u_i^T),
+        when it is positive definite, else with the Gauss-Newton H = J^T J.
         Plain Gauss-Newton converges only linearly, at a rate of about |r| / (d lambda_min(J^T J)):
         with the default room's weak vertical geometry and an anchor lost, 0.6 to 0.8 per iteration
         (measured), which would need tens of iterations; the full Hessian converges quadratically."""
@@ -362,20 +367,25 @@ class Multilaterator:
             # the residual RMS, of the order of the fix's statistical error. Noiseless ranges
             # (residual ~0) fall back to the absolute tol, so an exact fix stays exact.
             if _converged(step, prev, max(tol, math.sqrt(rtol2 * ss))):
-                # ss is r^T r at the last linearisation point: off the final one by O(step^2).
+                ss = 0.0
+                for (ax, ay, az, _), rho in sel:
+                    e = rho - math.sqrt((x - ax) ** 2 + (y - ay) ** 2 + (z - az) ** 2)
+                    ss += e * e
                 return _ok(x, y, z, math.sqrt(ss / m), m, it)
             prev = step
         return _failed("not_converged", m)
 
-    def _gn2(self, sel: list[tuple[tuple[float, float, float, float], float]],
-             start: tuple[float, float, float]) -> Fix:
-        """Gauss-Newton over (x, y) with z = known_altitude: d_i = sqrt(dx^2 + dy^2 + (z - a_iz)^2)."""
+    def _iterate2(self, sel: list[tuple[tuple[float, float, float, float], float]],
+                  start: tuple[float, float, float]) -> Fix:
+        """As _iterate3 over (x, y) with z = known_altitude: d_i = sqrt(dx^2 + dy^2 + (z - a_iz)^2), u_i the
+        horizontal part of the line of sight, and the full Hessian J^T J - sum_i (r_i / d_i) (I - u_i u_i^T)
+        (the Hessian of d_i over x, y is (I - u_i u_i^T) / d_i here too)."""
         m = len(sel)
         tol, rtol2 = self.tol, self.rtol * self.rtol / m
         x, y = start[0], start[1]
         prev = math.inf
         for it in range(1, self.max_iter + 1):
-            h00 = h01 = h11 = g0 = g1 = ss = 0.0
+            h00 = h01 = h11 = g0 = g1 = ss = s00 = s01 = s11 = sw = 0.0
             for (ax, ay, dz2, _), rho in sel:
                 dx = x - ax
                 dy = y - ay
@@ -385,21 +395,33 @@ class Multilaterator:
                 dx /= d
                 dy /= d
                 e = rho - d
+                w = e / d
                 h00 += dx * dx
                 h01 += dx * dy
                 h11 += dy * dy
                 g0 += dx * e
                 g1 += dy * e
                 ss += e * e
-            dp = _solve2(h00, h01, h11, g0, g1)
+                wx = w * dx
+                s00 += wx * dx
+                s01 += wx * dy
+                s11 += w * dy * dy
+                sw += w
+            dp = _solve2(h00 - sw + s00, h01 + s01, h11 - sw + s11, g0, g1, positive_definite=True)
             if dp is None:
-                return _failed("degenerate", m)
+                dp = _solve2(h00, h01, h11, g0, g1)
+                if dp is None:
+                    return _failed("degenerate", m)
             x += dp[0]
             y += dp[1]
             step = math.sqrt(dp[0] * dp[0] + dp[1] * dp[1])
             if not step < 1e6:
                 return _failed("not_converged", m)
             if _converged(step, prev, max(tol, math.sqrt(rtol2 * ss))):
+                ss = 0.0
+                for (ax, ay, dz2, _), rho in sel:
+                    e = rho - math.sqrt((x - ax) ** 2 + (y - ay) ** 2 + dz2)
+                    ss += e * e
                 return _ok(x, y, self.known_altitude, math.sqrt(ss / m), m, it)
             prev = step
         return _failed("not_converged", m)

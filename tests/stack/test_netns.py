@@ -108,7 +108,7 @@ def test_flight_across_three_namespaces_recovers_after_a_service_is_killed_and_r
     start("uwb", "anchors", "10.77.2.1")
     ref = cfg.controller.reference[:2]
     try:
-        conf = make_config(mode="client", connect=[f"tcp/10.77.3.2:{PORT}"], connect_timeout_ms=-1)
+        conf = make_config(mode="client", connect=[f"tcp/10.77.3.2:{PORT}"], wait_for_router=True)
         with ZenohBus("probe", Keys(cfg.root, cfg.vehicle), conf=conf, time_scale=TIME_SCALE, epoch=epoch) as bus:
             probe = Probe(bus)
             stop = threading.Event()

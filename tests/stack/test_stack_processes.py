@@ -49,7 +49,7 @@ def test_processes_through_a_router_fly_the_hover_and_stop_cleanly_on_sigterm(tm
                               "--time-scale", str(TIME_SCALE), "--epoch", repr(epoch)])
                 for name in SERVICE_NAMES}
     try:
-        conf = make_config(mode="client", connect=[endpoint], connect_timeout_ms=-1)
+        conf = make_config(mode="client", connect=[endpoint], wait_for_router=True)
         with ZenohBus("probe", Keys(cfg.root, cfg.vehicle), conf=conf, time_scale=TIME_SCALE, epoch=epoch) as bus:
             probe = Probe(bus)
             import threading

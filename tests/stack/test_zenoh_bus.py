@@ -54,10 +54,13 @@ def spinning(*buses: ZenohBus) -> Iterator[None]:
         assert not any(t.is_alive() for t in threads), "spin did not return after stop()"
 
 
-def fix_publisher(bus: ZenohBus, period: float = 0.05) -> None:
-    """Publish a fix every `period` s until the test ends (subscriptions take a moment to route)."""
+def fix_publisher(bus: ZenohBus, period: float = 0.05) -> float:
+    """Publish a fix every `period` s until the test ends (subscriptions take a moment to route);
+    returns the time of the first tick."""
+    start = bus.now()
     bus.every(period, lambda now: bus.publish(Topic.FIX, UwbFix(stamp=now, n_used=4, position=[1.0, 2.0, 3.0])),
-              start=bus.now())
+              start=start)
+    return start
 
 
 class Inbox:
@@ -120,13 +123,13 @@ def test_time_scale_paces_timers_and_links_in_bus_time(zenoh_router: Router, key
         assert 0.0 <= est.now() < 4.0 * DEADLINE
         inbox = Inbox(est, n=4)
         est.subscribe(Topic.FIX, UwbFix, inbox)
-        fix_publisher(uwb, period=0.4)
+        start = fix_publisher(uwb, period=0.4)
         with spinning(uwb, est):
             assert inbox.full.wait(DEADLINE)
         latencies = [t - msg.stamp for t, msg in inbox.got]
         assert all(0.79 <= lat <= 2.4 for lat in latencies), latencies
-        stamps = [msg.stamp for _, msg in inbox.got]
-        assert all(0.39 <= b - a <= 1.2 for a, b in zip(stamps, stamps[1:], strict=False)), stamps
+        # The k-th tick (seq k, or later if ticks were skipped) never runs before start + k * 0.4.
+        assert all(msg.stamp >= start + msg.seq * 0.4 for _, msg in inbox.got), (start, inbox.got)
 
 
 def test_link_command_over_zenoh_reconfigures_the_named_service(zenoh_router: Router, keys: Keys) -> None:
@@ -156,26 +159,38 @@ def test_malformed_payloads_from_a_raw_publisher_are_dropped_and_counted(
         inbox = Inbox(est, n=1)
         est.subscribe(Topic.FIX, UwbFix, inbox)
         pub = raw.declare_publisher(keys.key(Topic.FIX), congestion_control=zenoh.CongestionControl.BLOCK)
-        assert wait_until(lambda: pub.matching_status)
-        now = time.time()
-        payloads = [
-            b"\xc1 not msgpack", raw_fix(v=7), raw_fix(t="cmd"), raw_fix(position=[1.0, 2.0]),
-            raw_fix(residual_rms=math.nan), raw_fix(n_used=None), raw_fix(stamp=now + 60.0),
-            raw_fix(stamp=now - 60.0), raw_fix(seq=5), raw_fix(seq=5), raw_fix(seq=4),
-            raw_fix(seq=6, stamp=time.time()),  # the only good one after seq 5: last, so it marks the end
-        ]
-        for payload in payloads:
-            pub.put(payload)
         with spinning(est):
-            assert wait_until(lambda: len(inbox.got) >= 2)
+            # Probe with good fixes (boot 98) until one gets through (zenoh drops what is put while
+            # the route is still being set up, matching_status notwithstanding); then one last probe,
+            # after which nothing of ours is in flight; then the batch, once.
+            sent: list[int] = []
+
+            def probe() -> bool:
+                sent.append(len(sent))
+                pub.put(raw_fix(boot=98, seq=sent[-1]))
+                return bool(inbox.got)
+
+            assert wait_until(probe)
+            pub.put(raw_fix(boot=98, seq=len(sent)))
+            assert wait_until(lambda: inbox.got[-1][1].seq == len(sent))
+            received_before = est.received
+            now = time.time()
+            payloads = [
+                b"\xc1 not msgpack", raw_fix(v=7), raw_fix(t="cmd"), raw_fix(position=[1.0, 2.0]),
+                raw_fix(residual_rms=math.nan), raw_fix(n_used=None), raw_fix(stamp=now + 60.0),
+                raw_fix(stamp=now - 60.0), raw_fix(seq=5), raw_fix(seq=5), raw_fix(seq=4),
+                raw_fix(seq=6),  # the only good one after seq 5: last, so it marks the end
+            ]
+            for payload in payloads:
+                pub.put(payload)
+            assert wait_until(lambda: [m.seq for _, m in inbox.got if m.boot == 99] == [5, 6]), inbox.got
         pub.undeclare()
-        assert [msg.seq for _, msg in inbox.got] == [5, 6]
         assert {k: v for k, v in est.drop_counts().items() if k.startswith("uwb/fix/")} == {
             "uwb/fix/garbage": 1, "uwb/fix/wrong_version": 1, "uwb/fix/wrong_type": 1,
             "uwb/fix/bad_shape": 1, "uwb/fix/non_finite": 1, "uwb/fix/bad_type": 1,
             "uwb/fix/future_stamp": 1, "uwb/fix/stale_stamp": 1, "uwb/fix/duplicate_seq": 1,
             "uwb/fix/out_of_order": 1}
-        assert est.received == len(payloads)
+        assert est.received == received_before + len(payloads)
 
 
 def test_liveliness_appears_and_disappears_when_a_bus_closes(zenoh_router: Router, keys: Keys) -> None:
@@ -312,9 +327,14 @@ def test_cli_flags_build_the_same_config(tmp_path: Any) -> None:
     assert json.loads(conf.get_json("metadata")) == {"name": "x:y"}
     path = tmp_path / "zenoh.json5"
     path.write_text('{ mode: "client", connect: { endpoints: ["tcp/10.0.0.1:7447"] } }')
-    conf = config_from_args(parser.parse_args(["--config", str(path), "--connect", "tcp/127.0.0.1:9"]))
+    conf = config_from_args(parser.parse_args(["--zenoh-config", str(path), "--connect", "tcp/127.0.0.1:9"]))
     assert json.loads(conf.get_json("mode")) == "client"
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9"]
     assert json.loads(config_from_args(parser.parse_args([])).get_json("mode")) == "peer"
+    client = config_from_args(parser.parse_args(["--mode", "client", "--connect", "tcp/127.0.0.1:9"]))
+    assert json.loads(client.get_json("connect/timeout_ms")) == -1  # a client waits for its router
+    service_parser = argparse.ArgumentParser()
+    add_zenoh_args(service_parser, default_mode="client")
+    assert json.loads(config_from_args(service_parser.parse_args([])).get_json("mode")) == "client"
     with pytest.raises(ConfigError, match="missing.json5"):
-        config_from_args(parser.parse_args(["--config", str(tmp_path / "missing.json5")]))
+        config_from_args(parser.parse_args(["--zenoh-config", str(tmp_path / "missing.json5")]))

@@ -10,10 +10,14 @@ from filterpy.kalman import KalmanFilter as FilterpyKF
 
 from common.config import EstimatorConfig, with_overrides
 from common.errors import ConfigError
-from common.model import VehicleParams, discrete_model, measurement_matrix
+from common.model import MEASURED, VehicleParams, discrete_model, measurement_matrix
+from common.model import X as XI
+from common.model import Y as YI
 from services.estimator.core import MAX_COAST_STEPS, EstimatorCore
 
-CFG = EstimatorConfig()
+# Filtering from x0 on the first step, as the paper does, so the filter can be compared step by step.
+CFG = EstimatorConfig(init_from_first_fix=False)
+CFG_PERIOD = 1.0 / CFG.rate_hz
 H = 1.0 / CFG.rate_hz
 PHI, GAMMA = discrete_model(H)
 C = measurement_matrix()
@@ -215,3 +219,48 @@ def test_failed_set_kind_keeps_the_running_filter() -> None:
     with pytest.raises(ConfigError):
         core.set_kind("mcc_kf", math.nan)
     assert core.kind == "kf" and core.sigma == CFG.sigma
+
+
+def test_first_fix_initialises_the_measured_channels_instead_of_filtering() -> None:
+    core = EstimatorCore(EstimatorConfig(kind="mcc_kf"))
+    assert not core.initialised
+    y = np.array([0.01, -0.02, 0.3, 2.0, 4.0])
+    out = core.step(0.0, np.zeros(3), y)
+    assert out.initialised and core.initialised
+    np.testing.assert_array_equal(out.state[list(MEASURED)], y)
+    np.testing.assert_array_equal(out.covariance, CFG.p0 * np.eye(10))
+    # The next step filters as usual.
+    assert not core.step(CFG_PERIOD, np.zeros(3), y).initialised
+
+
+def test_reset_waits_for_the_next_fix_to_reinitialise() -> None:
+    core = EstimatorCore(EstimatorConfig(kind="mcc_kf"))
+    core.step(0.0, np.zeros(3), np.array([0.0, 0.0, 0.0, 3.0, 3.0]))
+    core.reset()
+    out = core.step(1.0, np.zeros(3), np.array([0.0, 0.0, 0.0, 2.0, 4.0]))
+    assert out.initialised
+    assert (out.state[XI], out.state[YI]) == (2.0, 4.0)
+
+
+def test_a_locked_out_mcc_kf_reinitialises_at_the_fix_after_relock_after_steps() -> None:
+    # Started at (3, 3) while every fix says (2, 4): the innovation is ~60 in R^-1 units, so L_k ~ 0.
+    cfg = EstimatorConfig(kind="mcc_kf", sigma=3.0, init_from_first_fix=False, relock_after=5,
+                          process_noise=(1e-6,) * 10)
+    core = EstimatorCore(cfg)
+    y = np.array([0.0, 0.0, 0.0, 2.0, 4.0])
+    weights = []
+    for k in range(5):
+        out = core.step(k * CFG_PERIOD, np.zeros(3), y)
+        weights.append(out.diagnostics.mcc_weight)
+    assert max(weights[:4]) < 1e-3
+    assert out.initialised and core.relocks == 1
+    assert abs(out.state[XI] - 2.0) < 1e-12 and abs(out.state[YI] - 4.0) < 1e-12
+
+
+def test_relock_is_off_with_zero() -> None:
+    cfg = EstimatorConfig(kind="mcc_kf", sigma=3.0, init_from_first_fix=False, relock_after=0,
+                          process_noise=(1e-6,) * 10)
+    core = EstimatorCore(cfg)
+    for k in range(50):
+        out = core.step(k * CFG_PERIOD, np.zeros(3), np.array([0.0, 0.0, 0.0, 2.0, 4.0]))
+    assert core.relocks == 0 and abs(out.state[XI] - 3.0) < 0.05
