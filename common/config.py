@@ -150,8 +150,10 @@ class PlantConfig:
     accel_noise_std: float = 0.05          # m/s^2/sqrt(Hz), white horizontal disturbance (air, thrust ripple)
     attitude_noise_std: float = 0.02       # rad/s^2/sqrt(Hz), white angular-acceleration noise
     imu: ImuConfig = field(default_factory=ImuConfig)
+    cmd_timeout: float = 1.0               # s without a command before the autopilot levels off (u = 0)
 
     def __post_init__(self) -> None:
+        _positive("plant.cmd_timeout", self.cmd_timeout)
         _finite_all("plant.initial_position", self.initial_position)
         _finite_all("plant.initial_yaw", (self.initial_yaw,))
         _positive("plant.rate_hz", self.rate_hz)
@@ -218,7 +220,7 @@ class ControllerConfig:
     q_integral: tuple[float, float, float] = (1e-4, 1e-4, 1e-4)  # not in the paper: chosen by sweep
     r_input: tuple[float, float, float] = (10.0, 10.0, 1.0)   # diag R (eq. 18)
     u_max: tuple[float, float, float] = (0.1, 0.1, 2.0)       # rad, rad, rad/s
-    anti_windup: bool = False                                 # off reproduces the paper
+    anti_windup: bool = True                                  # off reproduces the paper (bench paper sets it)
     form: str = "deviation"                                   # eq. 17 about the reference, or "literal"
     reference: tuple[float, float, float] = (2.0, 4.0, 0.0)   # x m, y m, psi rad
 

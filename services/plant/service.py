@@ -15,21 +15,36 @@ from services.plant.core import PlantCore
 log = logging.getLogger(__name__)
 
 
+_LEVEL = np.zeros(3)
+
+
 class PlantService:
-    """Applies the latest command (zero-order hold) and publishes truth and IMU at cfg.rate_hz."""
+    """Applies the latest command (zero-order hold) and publishes truth and IMU at cfg.rate_hz.
+    Like the autopilot's SDK failsafe, a command older than cfg.cmd_timeout is replaced by level
+    attitude and zero yaw rate until commands resume."""
 
     def __init__(self, bus: Bus, cfg: PlantConfig, rng: np.random.Generator, imu_rng: np.random.Generator):
         self.bus = bus
+        self.cfg = cfg
         self.core = PlantCore(cfg, rng, imu_rng=imu_rng, t0=bus.now())
-        self.u = np.zeros(3)
+        self.u = _LEVEL
+        self.cmd_time = bus.now()
+        self.failsafe = False
         bus.subscribe(Topic.CMD, Command, self._on_cmd)
         bus.every(1.0 / cfg.rate_hz, self._tick)
 
     def _on_cmd(self, cmd: Command) -> None:
         self.u = np.asarray(cmd.u)
+        self.cmd_time = self.bus.now()
+        if self.failsafe:
+            log.info("commands resumed")
+            self.failsafe = False
 
     def _tick(self, t: float) -> None:
-        self.core.step(t, self.u)
+        if not self.failsafe and t - self.cmd_time > self.cfg.cmd_timeout:
+            log.warning("no command for %.1f s: levelling off", t - self.cmd_time)
+            self.failsafe = True
+        self.core.step(t, _LEVEL if self.failsafe else self.u)
         truth = self.core.truth()
         imu = self.core.imu()
         self.bus.publish(Topic.TRUTH, TruthState(
