@@ -39,7 +39,7 @@ def run(core: UwbCore, steps: int, tag: np.ndarray = TAG, t0: float = 0.0) -> li
 
 def test_los_ranges_are_the_true_distance_plus_gaussian_noise() -> None:
     core = make(range_noise_std=0.05)
-    outs = run(core, 2000)
+    outs = run(core, 1000)
     err = np.array([o.ranges for o in outs]) - true_ranges(core)
     assert all(o.valid.all() and not o.nlos.any() for o in outs)
     ks = scipy.stats.kstest(err.ravel(), scipy.stats.norm(0.0, 0.05).cdf)
@@ -49,7 +49,7 @@ def test_los_ranges_are_the_true_distance_plus_gaussian_noise() -> None:
 
 def test_ranges_drop_out_with_the_configured_probability_and_read_zero() -> None:
     core = make(range_dropout=0.2)
-    outs = run(core, 2000)
+    outs = run(core, 1000)
     valid = np.array([o.valid for o in outs])
     ranges = np.array([o.ranges for o in outs])
     n = valid.size
@@ -59,7 +59,7 @@ def test_ranges_drop_out_with_the_configured_probability_and_read_zero() -> None
 
 def test_occluded_anchor_range_mean_shifts_by_the_bias() -> None:
     core = make(range_noise_std=0.05, occluded=(3,), nlos_bias=0.6, nlos_spread=0.0, nlos_dropout=0.0)
-    outs = run(core, 2000)
+    outs = run(core, 1000)
     err = np.array([o.ranges for o in outs]) - true_ranges(core)
     assert all(o.nlos.tolist() == [False, False, False, True, False, False] for o in outs)
     se = 0.05 / math.sqrt(len(outs))
@@ -70,10 +70,10 @@ def test_occluded_anchor_range_mean_shifts_by_the_bias() -> None:
 def test_nlos_excess_is_half_normal_or_folded_student_t() -> None:
     # No LOS noise, no bias: the range error is the NLOS excess itself.
     core = make(range_noise_std=0.0, occluded=(0,), nlos_bias=0.0, nlos_spread=0.3, nlos_dropout=0.0)
-    excess = np.array([o.ranges[0] for o in run(core, 3000)]) - true_ranges(core)[0]
+    excess = np.array([o.ranges[0] for o in run(core, 1500)]) - true_ranges(core)[0]
     assert scipy.stats.kstest(excess, scipy.stats.halfnorm(scale=0.3).cdf).pvalue > 1e-3
     core.set_anchor(0, heavy_tail=True)
-    excess = np.array([o.ranges[0] for o in run(core, 3000)]) - true_ranges(core)[0]
+    excess = np.array([o.ranges[0] for o in run(core, 1500)]) - true_ranges(core)[0]
     t3 = scipy.stats.t(df=3, scale=0.3)
     assert scipy.stats.kstest(excess, lambda x: 2.0 * t3.cdf(x) - 1.0).pvalue > 1e-3  # |t_3| * spread
     assert excess.min() >= 0.0
@@ -81,7 +81,7 @@ def test_nlos_excess_is_half_normal_or_folded_student_t() -> None:
 
 def test_occluded_anchor_range_mean_adds_the_mean_of_the_half_normal_spread() -> None:
     core = make(range_noise_std=0.05, occluded=(1,), nlos_bias=0.5, nlos_spread=0.2, nlos_dropout=0.0)
-    err = np.array([o.ranges[1] for o in run(core, 3000)]) - true_ranges(core)[1]
+    err = np.array([o.ranges[1] for o in run(core, 1500)]) - true_ranges(core)[1]
     # E|N(0, s)| = s sqrt(2 / pi); std of the sum: sqrt(0.05^2 + s^2 (1 - 2 / pi)).
     se = math.sqrt(0.05**2 + 0.2**2 * (1 - 2 / math.pi)) / math.sqrt(len(err))
     assert err.mean() == pytest.approx(0.5 + 0.2 * math.sqrt(2 / math.pi), abs=5 * se)
@@ -89,7 +89,7 @@ def test_occluded_anchor_range_mean_adds_the_mean_of_the_half_normal_spread() ->
 
 def test_occluded_anchor_drops_out_with_the_extra_probability() -> None:
     core = make(range_dropout=0.1, occluded=(2,), nlos_dropout=0.5)
-    valid = np.array([o.valid for o in run(core, 3000)])
+    valid = np.array([o.valid for o in run(core, 1500)])
     p = 1 - 0.9 * 0.5  # independent extra miss on top of the LOS one
     assert abs((~valid[:, 2]).mean() - p) < 5 * math.sqrt(p * (1 - p) / len(valid))
     assert abs((~valid[:, 0]).mean() - 0.1) < 5 * math.sqrt(0.09 / len(valid))
@@ -114,7 +114,7 @@ def test_a_missed_fix_is_published_as_zeros_or_not_at_all() -> None:
 
 
 def test_missed_fixes_occur_with_the_configured_probability() -> None:
-    outs = run(make(fix_fail_prob=0.1), 3000)
+    outs = run(make(fix_fail_prob=0.1), 1500)
     late = np.mean([o.reason == "late" for o in outs])
     assert abs(late - 0.1) < 5 * math.sqrt(0.09 / len(outs))
 

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+import scipy.optimize
 
 from common.config import UwbConfig
 from common.errors import ConfigError, GeometryError
@@ -65,6 +66,41 @@ def test_25d_fix_works_on_coplanar_anchors_with_the_tag_below_them() -> None:
     p = np.array([2.2, 3.1, 1.0])
     fix = Multilaterator(flat, "2.5d", known_altitude=1.0).solve(true_ranges(flat, p), np.ones(5, bool))
     np.testing.assert_allclose(fix.position, p, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("mode", ["3d", "2.5d"])
+@pytest.mark.parametrize("bias", [0.0, 0.8])
+def test_fix_on_noisy_biased_ranges_is_scipys_least_squares_minimiser(mode: str, bias: float) -> None:
+    # Includes 5-anchor subsets, where plain Gauss-Newton converges slowly in 3d, and NLOS-like
+    # biases on 20 % of the ranges, where the full Hessian is not always positive definite. Each
+    # solve starts as in tracking: from a previous fix 10 cm off, given to scipy too. The default
+    # stopping rule leaves an error of about rtol (1e-3) times the residual RMS; a tight rtol reaches
+    # scipy's minimiser.
+    rng = np.random.default_rng(5)
+    fast = Multilaterator(ROOM, mode, known_altitude=1.1)
+    tight = Multilaterator(ROOM, mode, known_altitude=1.1, rtol=1e-9, max_iter=50)
+    dims = 3 if mode == "3d" else 2
+    for _ in range(30):
+        p = rng.uniform([1.0, 1.0, 0.5], [5.0, 5.0, 2.0])
+        if mode == "2.5d":
+            p[2] = 1.1
+        guess = p + rng.normal(0.0, 0.1, 3)
+        valid = np.ones(6, dtype=bool)
+        valid[rng.integers(6)] = rng.random() < 0.5
+        r = true_ranges(ROOM, p) + 0.05 * rng.standard_normal(6) + np.where(rng.random(6) < 0.2, bias, 0.0)
+
+        def residual(q: np.ndarray, r: np.ndarray = r, valid: np.ndarray = valid) -> np.ndarray:
+            full = np.append(q, 1.1) if dims == 2 else q
+            return (r - true_ranges(ROOM, full))[valid]
+
+        ref = scipy.optimize.least_squares(residual, guess[:dims], xtol=1e-15, ftol=1e-15, gtol=1e-15)
+        rms = math.sqrt(np.mean(ref.fun**2))
+        fix = fast.solve(r, valid, guess=guess)
+        assert fix.ok
+        assert np.abs(fix.position[:dims] - ref.x).max() < 3e-3 * rms
+        assert fix.residual_rms == pytest.approx(rms, rel=1e-3)
+        fix = tight.solve(r, valid, guess=guess)
+        np.testing.assert_allclose(fix.position[:dims], ref.x, atol=1e-7, rtol=0)  # scipy's own precision
 
 
 def test_invalid_nan_and_negative_ranges_are_left_out_of_the_fix() -> None:
