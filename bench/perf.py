@@ -65,12 +65,13 @@ def bench_estimators(number: int, repeat: int) -> dict[str, float]:
     out: dict[str, float] = {}
 
     def ours(filt: KalmanFilter) -> Callable[[], None]:
-        state = {"x": x0.copy(), "P": P0.copy(), "k": 0}
+        belief = [x0.copy(), P0.copy()]
+        counter = [0]
 
         def step() -> None:
-            k = state["k"] % number
-            state["x"], state["P"], _ = filt.step(state["x"], state["P"], u[k], y[k])
-            state["k"] = k + 1
+            k = counter[0] % number
+            belief[0], belief[1], _ = filt.step(belief[0], belief[1], u[k], y[k])
+            counter[0] = k + 1
         return step
 
     out["mcc_kf_step_us"] = _per_call_us(ours(MccKalmanFilter(model, cfg.sigma)), number, repeat)

@@ -46,7 +46,6 @@ def _cmd_up(ns: argparse.Namespace) -> int:
 
 def _cmd_run(ns: argparse.Namespace) -> int:
     from common.bus.zenoh_config import config_from_args
-
     from services.launcher import run_service
 
     run_service(ns.service, _config(ns.config), config_from_args(ns), time_scale=ns.time_scale, epoch=ns.epoch,
@@ -56,7 +55,6 @@ def _cmd_run(ns: argparse.Namespace) -> int:
 
 def _cmd_router(ns: argparse.Namespace) -> int:
     from common.bus.zenoh_config import config_from_args
-
     from services.launcher import run_router
 
     if not ns.listen:

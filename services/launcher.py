@@ -15,9 +15,9 @@ from pathlib import Path
 from types import FrameType
 
 import zenoh
+
 from common.bus.zenoh_bus import ZenohBus
 from common.bus.zenoh_config import make_config
-
 from common.config import StackConfig
 from common.errors import ConfigError
 from common.keys import Keys
