@@ -59,8 +59,8 @@ class Bus(ABC):
     def subscribe(self, topic: Topic | str, msg_type: type[M], callback: Callable[[M], None],
                   *, service: str | None = None) -> None:
         """Deliver valid `msg_type` messages on `topic` to `callback` (in the service's thread),
-        through the link (self.service, topic). With service given for HEALTH/ALIVE topics, that
-        service's key; "*" subscribes to all services."""
+        through the link (self.service, topic). For HEALTH, `service` picks one service's key;
+        None or "*" subscribes to all services. (ALIVE holds liveliness tokens, not messages.)"""
 
     @abstractmethod
     def every(self, period: float, callback: TimerCallback, *, start: float | None = None) -> None:

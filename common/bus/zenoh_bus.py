@@ -185,7 +185,7 @@ class ZenohBus(BusCore):
         self.watch_liveliness()
         return self._alive.copy()
 
-    def call_soon(self, fn: Callable[..., None], *args: Any) -> None:
+    def call_soon(self, fn: Callable[..., object], *args: Any) -> None:
         """Run fn(*args) in the service thread (thread-safe); its exceptions are counted."""
         self._queue.put((None, CALL, fn, args))
 
@@ -240,7 +240,7 @@ class ZenohBus(BusCore):
         else:
             self._push(t + delay, self._deliver, sub, key, payload)
 
-    def _call(self, what: str, fn: Callable[..., None], args: tuple[Any, ...]) -> None:
+    def _call(self, what: str, fn: Callable[..., object], args: tuple[Any, ...]) -> None:
         try:
             fn(*args)
         except Exception as exc:  # counted and logged like a subscription callback

@@ -80,9 +80,13 @@ def test_malformed_messages_on_every_key_are_dropped_and_counted_while_the_loop_
             return h is not None and all(h.dropped.get(f"{Topic.FIX.value}/{r}", 0) >= 3
                                          for r in _garbage_payloads(0.0))
         wait_for(counted, 15, "the estimator to count every class of malformed fix")
-        plant = probe.health["plant"].dropped
-        assert plant.get(f"{Topic.CMD.value}/duplicate_seq", 0) >= 1, plant
-        assert plant.get(f"{Topic.CMD.value}/out_of_order", 0) >= 1, plant
+
+        def plant_counted() -> bool:
+            h = probe.health.get("plant")
+            return h is not None and all(h.dropped.get(f"{Topic.CMD.value}/{r}", 0) >= 1
+                                         for r in ("duplicate_seq", "out_of_order"))
+        wait_for(plant_counted, 15, "the plant to count the duplicated and the reordered command")
         for name in ("uwb", "controller"):
-            assert sum(probe.health[name].dropped.values()) > 0, (name, probe.health[name].dropped)
+            wait_for(lambda name=name: sum(probe.health[name].dropped.values()) > 0 if name in probe.health
+                     else False, 15, f"{name} to report its drops")
         wait_for(lambda: horizontal_error(probe, ref[:2]) < 0.15, 60, "the vehicle to reach the setpoint anyway")

@@ -5,6 +5,7 @@ wall-time bounds are loose (a 200 ms injected delay must show between 190 and 60
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import threading
@@ -160,8 +161,8 @@ def test_malformed_payloads_from_a_raw_publisher_are_dropped_and_counted(
         est.subscribe(Topic.FIX, UwbFix, inbox)
         pub = raw.declare_publisher(keys.key(Topic.FIX), congestion_control=zenoh.CongestionControl.BLOCK)
         with spinning(est):
-            # Probe with good fixes (boot 98) until one gets through (zenoh drops what is put while
-            # the route is still being set up, matching_status notwithstanding); then one last probe,
+            # Probe with good fixes (boot 98) until one gets through (zenoh may drop what is put while
+            # the route is still being set up, even once matching_status is true); then one last probe,
             # after which nothing of ours is in flight; then the batch, once.
             sent: list[int] = []
 
@@ -236,7 +237,7 @@ def test_spin_returns_when_its_stop_event_is_set_or_its_timeout_passes(
         bus.every(0.02, ticks.append)
         bus.spin(timeout=0.3)
         assert ticks  # it ran timers while spinning
-        assert all(b > a for a, b in zip(ticks, ticks[1:], strict=False))
+        assert all(b > a for a, b in itertools.pairwise(ticks))
 
 
 def test_callbacks_and_call_soon_run_in_the_spinning_thread_and_errors_are_counted(
@@ -336,5 +337,5 @@ def test_cli_flags_build_the_same_config(tmp_path: Any) -> None:
     service_parser = argparse.ArgumentParser()
     add_zenoh_args(service_parser, default_mode="client")
     assert json.loads(config_from_args(service_parser.parse_args([])).get_json("mode")) == "client"
-    with pytest.raises(ConfigError, match="missing.json5"):
+    with pytest.raises(ConfigError, match=r"missing\.json5"):
         config_from_args(parser.parse_args(["--zenoh-config", str(tmp_path / "missing.json5")]))

@@ -3,8 +3,10 @@ and the receive path's rejection of every class of malformed payload."""
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
+from collections.abc import Callable
 from typing import Any
 
 import msgpack
@@ -83,9 +85,11 @@ def test_subscribers_receive_each_message_in_subscription_order() -> None:
     loop = SimLoop(0)
     uwb = loop.bus("uwb", KEYS)
     log: list[tuple[str, int]] = []
+    def logger(name: str) -> Callable[[UwbFix], None]:
+        return lambda m: log.append((name, m.seq))
+
     for name in ("estimator", "dashboard", "controller"):
-        bus = loop.bus(name, KEYS)
-        bus.subscribe(Topic.FIX, UwbFix, lambda m, name=name: log.append((name, m.seq)))
+        loop.bus(name, KEYS).subscribe(Topic.FIX, UwbFix, logger(name))
     publish_fixes(uwb, 0.1, start=0.0)
     loop.run_until(0.15)
     assert log == [("estimator", 0), ("dashboard", 0), ("controller", 0),
@@ -237,7 +241,7 @@ def test_jitter_that_reorders_drops_the_late_messages_as_out_of_order() -> None:
     drops = fix_drops(est)
     assert drops["uwb/fix/out_of_order"] > 0
     assert len(rec.got) + drops["uwb/fix/link_loss"] + drops["uwb/fix/out_of_order"] == len(published)
-    assert all(a < b for a, b in zip(rec.seqs, rec.seqs[1:], strict=False))
+    assert all(a < b for a, b in itertools.pairwise(rec.seqs))
 
 
 def test_link_command_changes_the_named_service_link_at_run_time() -> None:
@@ -273,13 +277,16 @@ def run_flight(seed: int) -> list[tuple[Any, ...]]:
              LinkConfig("controller", "uwb/fix", delay=0.0, jitter=0.005, loss=0.3)]
     uwb = loop.bus("uwb", KEYS, links)
     log: list[tuple[Any, ...]] = []
-    for name in ("estimator", "controller", "dashboard"):
-        bus = loop.bus(name, KEYS, links)
+
+    def listen(bus: SimBus) -> None:
         bus.subscribe(Topic.FIX, UwbFix,
-                      lambda m, bus=bus: log.append((bus.service, bus.now(), m.seq, m.boot, m.stamp)))
+                      lambda m: log.append((bus.service, bus.now(), m.seq, m.boot, m.stamp)))
         bus.subscribe(Topic.HEALTH, ServiceHealth,
-                      lambda m, bus=bus: log.append((bus.service, bus.now(), m.service, m.received,
-                                                     sorted(m.dropped.items()))), service="*")
+                      lambda m: log.append((bus.service, bus.now(), m.service, m.received,
+                                            sorted(m.dropped.items()))), service="*")
+
+    for name in ("estimator", "controller", "dashboard"):
+        listen(loop.bus(name, KEYS, links))
     publish_fixes(uwb, 0.05)
     loop.run_until(30.0)
     return log

@@ -20,6 +20,11 @@ START = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 3.0, 0.0, 3.0, 0.0])  # paper x0
 REFERENCE = np.array([2.0, 4.0, 0.0])                                  # paper r
 
 
+def paper_config(**changes: object) -> ControllerConfig:
+    """The paper's controller: no anti-windup (the stack's default has it on)."""
+    return ControllerConfig(**{"anti_windup": False, **changes})  # type: ignore[arg-type]
+
+
 def paper_augmented(psi0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """[x; i] with i+ = i - [x, y, psi] (17), built here independently of the controller module."""
     Phi, Gamma = discrete_model(H, psi0=psi0)
@@ -51,7 +56,7 @@ def simulate(ctl: LqrController, steps: int, x0: np.ndarray = START, input_bias:
 
 @pytest.mark.parametrize("psi0", [0.0, 0.8])
 def test_gain_equals_python_control_dlqr_on_the_augmented_system(psi0: float) -> None:
-    cfg = ControllerConfig(q_integral=(2e-4, 5e-5, 1e-3))
+    cfg = paper_config(q_integral=(2e-4, 5e-5, 1e-3))
     ctl = LqrController.from_config(cfg, psi0=psi0)
     A, B = paper_augmented(psi0)
     Q = np.diag([*cfg.q_state, *cfg.q_integral])
@@ -80,14 +85,14 @@ def test_scalar_gain_solves_the_scalar_riccati_equation_in_closed_form(a: float,
 
 @pytest.mark.parametrize("q_integral", [1e-6, 1e-4, 1e-2])
 def test_augmented_closed_loop_eigenvalues_are_inside_the_unit_circle(q_integral: float) -> None:
-    ctl = LqrController.from_config(ControllerConfig(q_integral=(q_integral,) * 3))
+    ctl = LqrController.from_config(paper_config(q_integral=(q_integral,) * 3))
     A, B = paper_augmented()
     K = np.hstack([ctl.gain_state, ctl.gain_integral])
     assert np.max(np.abs(np.linalg.eigvals(A - B @ K))) < 1.0
 
 
 def test_deviation_form_reaches_the_reference_with_zero_steady_state_error() -> None:
-    ctl = LqrController.from_config(ControllerConfig())
+    ctl = LqrController.from_config(paper_config())
     xs, _, _ = simulate(ctl, 1600)
     final = xs[-1]
     np.testing.assert_allclose(final[[X, Y, PSI]], REFERENCE, atol=1e-4)
@@ -97,7 +102,7 @@ def test_deviation_form_reaches_the_reference_with_zero_steady_state_error() -> 
 
 def test_integrator_removes_the_offset_of_a_constant_input_bias() -> None:
     bias = np.array([0.02, -0.015, 0.05])
-    ctl = LqrController.from_config(ControllerConfig())
+    ctl = LqrController.from_config(paper_config())
     xs, us, _ = simulate(ctl, 2400, input_bias=bias)
     np.testing.assert_allclose(xs[-1][[X, Y, PSI]], REFERENCE, atol=1e-4)
     # At rest u + bias = 0, supplied by the integral term alone: -L_i i = -bias.
@@ -107,7 +112,7 @@ def test_integrator_removes_the_offset_of_a_constant_input_bias() -> None:
 
 def test_integrator_removes_the_offset_of_a_constant_push() -> None:
     push = (0.15, -0.1)  # m/s^2, like a steady draught
-    ctl = LqrController.from_config(ControllerConfig())
+    ctl = LqrController.from_config(paper_config())
     xs, _, _ = simulate(ctl, 2400, accel_bias=push)
     np.testing.assert_allclose(xs[-1][[X, Y, PSI]], REFERENCE, atol=1e-4)
     # The vehicle leans into the push (eq. 5 at psi = 0): g theta + 0.15 = 0, -g phi - 0.1 = 0.
@@ -116,7 +121,7 @@ def test_integrator_removes_the_offset_of_a_constant_push() -> None:
 
 
 def test_literal_form_first_heads_for_the_origin_then_winds_up_to_the_reference() -> None:
-    ctl = LqrController.from_config(ControllerConfig(), form="literal")
+    ctl = LqrController.from_config(paper_config(), form="literal")
     xs, _, _ = simulate(ctl, 3000)
     assert np.min(xs[:, Y]) < 2.0      # pulled toward y = 0 although the reference is y = 4
     assert np.min(xs[:, X]) < 1.0
@@ -128,7 +133,7 @@ def test_literal_form_first_heads_for_the_origin_then_winds_up_to_the_reference(
 
 
 def test_forms_differ_only_by_the_reference_term() -> None:
-    cfg = ControllerConfig(reference=(0.2, -0.1, 0.05))  # near the origin: neither form saturates
+    cfg = paper_config(reference=(0.2, -0.1, 0.05))  # near the origin: neither form saturates
     dev = LqrController.from_config(cfg, form="deviation")
     lit = LqrController.from_config(cfg, form="literal")
     x = 0.01 * np.arange(N_STATE)
@@ -141,7 +146,7 @@ def test_forms_differ_only_by_the_reference_term() -> None:
 
 
 def test_hover_at_the_reference_needs_no_input() -> None:
-    ctl = LqrController.from_config(ControllerConfig())
+    ctl = LqrController.from_config(paper_config())
     x = np.zeros(N_STATE)
     x[[X, Y, PSI]] = REFERENCE
     for k in range(10):
@@ -151,7 +156,7 @@ def test_hover_at_the_reference_needs_no_input() -> None:
 
 
 def test_commands_stay_within_the_input_limits() -> None:
-    cfg = ControllerConfig(reference=(25.0, -20.0, 1.5))
+    cfg = paper_config(reference=(25.0, -20.0, 1.5))
     ctl = LqrController.from_config(cfg)
     _, us, sat = simulate(ctl, 1200)
     limits = np.array(cfg.u_max)
@@ -182,12 +187,12 @@ def test_conditional_integration_holds_the_integral_while_saturated() -> None:
     first = ctl.step(0.0, START)
     assert first.saturated
     np.testing.assert_array_equal(first.integral, np.zeros(3))
-    ctl_plain = LqrController.from_config(ControllerConfig(reference=(30.0, 3.0, 0.0)))
+    ctl_plain = LqrController.from_config(paper_config(reference=(30.0, 3.0, 0.0)))
     np.testing.assert_allclose(ctl_plain.step(0.0, START).integral, [27.0, 0.0, 0.0])  # (17) r - E y
 
 
 def test_set_reference_moves_the_target_at_run_time() -> None:
-    ctl = LqrController.from_config(ControllerConfig())
+    ctl = LqrController.from_config(paper_config())
     ctl.set_reference(np.array([3.0, 3.0, 0.0]))
     out = ctl.step(0.0, START)
     np.testing.assert_array_equal(out.u, np.zeros(3))  # already there
@@ -195,7 +200,7 @@ def test_set_reference_moves_the_target_at_run_time() -> None:
 
 
 def test_reset_zeroes_the_integrator() -> None:
-    ctl = LqrController.from_config(ControllerConfig())
+    ctl = LqrController.from_config(paper_config())
     first = ctl.step(0.0, START)
     for k in range(1, 5):
         ctl.step(k * H, START)
@@ -208,13 +213,13 @@ def test_reset_zeroes_the_integrator() -> None:
 
 @pytest.mark.parametrize("r", [[math.nan, 4.0, 0.0], [2.0, math.inf, 0.0], [2.0, 4.0]])
 def test_bad_reference_raises_config_error_naming_it(r: list[float]) -> None:
-    ctl = LqrController.from_config(ControllerConfig())
+    ctl = LqrController.from_config(paper_config())
     with pytest.raises(ConfigError, match="reference"):
         ctl.set_reference(np.array(r))
 
 
 def test_bad_step_inputs_raise_value_error_naming_them() -> None:
-    ctl = LqrController.from_config(ControllerConfig())
+    ctl = LqrController.from_config(paper_config())
     bad = START.copy()
     bad[3] = math.nan
     with pytest.raises(ValueError, match="x_hat must be finite"):
@@ -227,19 +232,19 @@ def test_bad_step_inputs_raise_value_error_naming_them() -> None:
 
 
 @pytest.mark.parametrize(("build", "field"), [
-    (lambda: LqrController.from_config(ControllerConfig(), form="bogus"), "controller.form"),  # type: ignore[arg-type]
-    (lambda: LqrController.from_config(ControllerConfig(q_integral=(1e-4, 0.0, 1e-4))),
+    (lambda: LqrController.from_config(paper_config(), form="bogus"), "controller.form"),  # type: ignore[arg-type]
+    (lambda: LqrController.from_config(paper_config(q_integral=(1e-4, 0.0, 1e-4))),
      r"controller.q_integral\[1\]"),
-    (lambda: LqrController.from_config(ControllerConfig(q_integral=(1e-4, 1e-4))),  # type: ignore[arg-type]
+    (lambda: LqrController.from_config(paper_config(q_integral=(1e-4, 1e-4))),  # type: ignore[arg-type]
      "controller.q_integral must have 3"),
-    (lambda: LqrController(ControllerConfig(), discrete_model(H)[0], np.zeros((10, 3))),
+    (lambda: LqrController(paper_config(), discrete_model(H)[0], np.zeros((10, 3))),
      "controller: the (Riccati equation|LQR closed loop)"),  # no input reaches the marginal modes
-    (lambda: LqrController(ControllerConfig(), np.eye(9), np.zeros((9, 3))), "Phi must be 10x10"),
-    (lambda: LqrController(ControllerConfig(), np.eye(10), np.zeros((10, 2))), "Gamma must be 10x3"),
+    (lambda: LqrController(paper_config(), np.eye(9), np.zeros((9, 3))), "Phi must be 10x10"),
+    (lambda: LqrController(paper_config(), np.eye(10), np.zeros((10, 2))), "Gamma must be 10x3"),
     (lambda: LqrController({"rate_hz": 20.0}, *discrete_model(H)), "ControllerConfig"),  # type: ignore[arg-type]
-    (lambda: replace(ControllerConfig(), r_input=(0.0, 10.0, 1.0)), r"controller.r_input\[0\]"),
-    (lambda: replace(ControllerConfig(), u_max=(0.1, -0.1, 2.0)), r"controller.u_max\[1\]"),
-    (lambda: replace(ControllerConfig(), rate_hz=math.nan), "controller.rate_hz"),
+    (lambda: replace(paper_config(), r_input=(0.0, 10.0, 1.0)), r"controller.r_input\[0\]"),
+    (lambda: replace(paper_config(), u_max=(0.1, -0.1, 2.0)), r"controller.u_max\[1\]"),
+    (lambda: replace(paper_config(), rate_hz=math.nan), "controller.rate_hz"),
 ])
 def test_bad_configs_raise_config_error_naming_the_field(build: Callable[[], object], field: str) -> None:
     with pytest.raises(ConfigError, match=field):
