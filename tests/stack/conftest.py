@@ -2,18 +2,21 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from typing import Any
 
 import pytest
 
 from common.bus.base import Bus
+from common.bus.zenoh_bus import ZenohBus
+from common.bus.zenoh_config import make_config
 from common.config import StackConfig
-from common.keys import Topic
+from common.keys import Keys, Topic
 from common.messages import Estimate, ServiceHealth, TruthState
 
 
@@ -47,6 +50,23 @@ class Probe:
     def _on_health(self, m: ServiceHealth) -> None:
         with self.lock:
             self.health[m.service] = m
+
+
+@contextlib.contextmanager
+def probe_on(endpoint: str, cfg: StackConfig, time_scale: float, epoch: float) -> Iterator[Probe]:
+    """A Probe on its own client session to the router at `endpoint`, spinning in a thread."""
+    conf = make_config(mode="client", connect=[endpoint], wait_for_router=True)
+    with ZenohBus("probe", Keys(cfg.root, cfg.vehicle), conf=conf, time_scale=time_scale, epoch=epoch) as bus:
+        probe = Probe(bus)
+        stop = threading.Event()
+        spinner = threading.Thread(target=bus.spin, args=(stop,), daemon=True)
+        spinner.start()
+        try:
+            yield probe
+        finally:
+            stop.set()
+            bus.stop()
+            spinner.join(5)
 
 
 def wait_for(condition: Callable[[], bool], timeout: float, what: str, poll: float = 0.05) -> None:

@@ -9,7 +9,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -17,10 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from common.bus.zenoh_bus import ZenohBus
-from common.bus.zenoh_config import make_config
-from common.keys import Keys
-from tests.stack.conftest import Probe, horizontal_error, unique_config, wait_for
+from tests.stack.conftest import horizontal_error, probe_on, unique_config, wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.netns]
 TIME_SCALE = 4.0
@@ -108,29 +104,19 @@ def test_flight_across_three_namespaces_recovers_after_a_service_is_killed_and_r
     start("uwb", "anchors", "10.77.2.1")
     ref = cfg.controller.reference[:2]
     try:
-        conf = make_config(mode="client", connect=[f"tcp/10.77.3.2:{PORT}"], wait_for_router=True)
-        with ZenohBus("probe", Keys(cfg.root, cfg.vehicle), conf=conf, time_scale=TIME_SCALE, epoch=epoch) as bus:
-            probe = Probe(bus)
-            stop = threading.Event()
-            spinner = threading.Thread(target=bus.spin, args=(stop,), daemon=True)
-            spinner.start()
-            try:
-                wait_for(lambda: horizontal_error(probe, ref) < 0.15, 120, "the hover across namespaces")
-                procs["estimator"].send_signal(signal.SIGKILL)
-                procs["estimator"].wait(10)
-                # Without estimates the controller is silent and the plant holds the last command.
-                t_killed = probe.truth.stamp if probe.truth else 0.0
-                wait_for(lambda: probe.truth is not None and probe.truth.stamp > t_killed + 2.0, 30,
-                         "two seconds of flight without an estimator")
-                start("estimator", "onboard", "10.77.1.1")
-                stamp_restart = probe.truth.stamp if probe.truth else 0.0
-                wait_for(lambda: probe.estimate is not None and probe.estimate.stamp > stamp_restart, 30,
-                         "estimates from the restarted estimator")
-                wait_for(lambda: horizontal_error(probe, ref) < 0.15, 120, "recovery to the setpoint")
-            finally:
-                stop.set()
-                bus.stop()
-                spinner.join(5)
+        with probe_on(f"tcp/10.77.3.2:{PORT}", cfg, TIME_SCALE, epoch) as probe:
+            wait_for(lambda: horizontal_error(probe, ref) < 0.15, 120, "the hover across namespaces")
+            procs["estimator"].send_signal(signal.SIGKILL)
+            procs["estimator"].wait(10)
+            # Without estimates the controller is silent; the plant holds, then levels off (failsafe).
+            t_killed = probe.truth.stamp if probe.truth else 0.0
+            wait_for(lambda: probe.truth is not None and probe.truth.stamp > t_killed + 2.0, 30,
+                     "two seconds of flight without an estimator")
+            start("estimator", "onboard", "10.77.1.1")
+            stamp_restart = probe.truth.stamp if probe.truth else 0.0
+            wait_for(lambda: probe.estimate is not None and probe.estimate.stamp > stamp_restart, 30,
+                     "estimates from the restarted estimator")
+            wait_for(lambda: horizontal_error(probe, ref) < 0.15, 120, "recovery to the setpoint")
         for name, proc in procs.items():
             assert proc.poll() is None, f"{name} died"
     finally:

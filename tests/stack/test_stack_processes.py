@@ -12,12 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from common.bus.zenoh_bus import ZenohBus
-from common.bus.zenoh_config import make_config
-from common.keys import Keys
 from services.graph import SERVICE_NAMES
 from services.inprocess import free_tcp_port
-from tests.stack.conftest import Probe, horizontal_error, unique_config, wait_for
+from tests.stack.conftest import horizontal_error, probe_on, unique_config, wait_for
 
 pytestmark = pytest.mark.slow
 TIME_SCALE = 4.0
@@ -29,7 +26,9 @@ def _start(args: list[str]) -> subprocess.Popen[bytes]:
 
 
 def _port_is_free(port: int) -> bool:
+    """Nobody listens on it any more (connections left in TIME_WAIT do not count, as for any server)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind(("127.0.0.1", port))
         except OSError:
@@ -49,22 +48,10 @@ def test_processes_through_a_router_fly_the_hover_and_stop_cleanly_on_sigterm(tm
                               "--time-scale", str(TIME_SCALE), "--epoch", repr(epoch)])
                 for name in SERVICE_NAMES}
     try:
-        conf = make_config(mode="client", connect=[endpoint], wait_for_router=True)
-        with ZenohBus("probe", Keys(cfg.root, cfg.vehicle), conf=conf, time_scale=TIME_SCALE, epoch=epoch) as bus:
-            probe = Probe(bus)
-            import threading
-
-            stop = threading.Event()
-            spinner = threading.Thread(target=bus.spin, args=(stop,), daemon=True)
-            spinner.start()
-            try:
-                wait_for(lambda: horizontal_error(probe, cfg.controller.reference[:2]) < 0.15, 90,
-                         "the vehicle to reach (2, 4) within 0.15 m")
-                wait_for(lambda: set(SERVICE_NAMES) <= set(probe.health), 15, "health from every service")
-            finally:
-                stop.set()
-                bus.stop()
-                spinner.join(5)
+        with probe_on(endpoint, cfg, TIME_SCALE, epoch) as probe:
+            wait_for(lambda: horizontal_error(probe, cfg.controller.reference[:2]) < 0.15, 90,
+                     "the vehicle to reach (2, 4) within 0.15 m")
+            wait_for(lambda: set(SERVICE_NAMES) <= set(probe.health), 15, "health from every service")
         for name, proc in services.items():
             assert proc.poll() is None, f"{name} exited early: {proc.stdout.read().decode() if proc.stdout else ''}"
             t0 = time.monotonic()
