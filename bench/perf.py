@@ -50,11 +50,37 @@ def _estimator_data(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.nd
 
 
 def bench_estimators(number: int, repeat: int) -> dict[str, float]:
+    import contextlib
+    import os
+    from collections.abc import Iterator
+
     from filterpy.kalman import KalmanFilter as FilterpyKF
 
     from common.model import measurement_matrix
     from services.estimator.core import EstimatorCore
-    from services.estimator.filters import GatedKalmanFilter, KalmanFilter, LinearModel, MccKalmanFilter
+    from services.estimator.filters import (
+        NO_C_KERNEL_ENV,
+        GatedKalmanFilter,
+        KalmanFilter,
+        LinearModel,
+        MccKalmanFilter,
+    )
+
+    @contextlib.contextmanager
+    def kernel_env(value: str | None) -> Iterator[None]:
+        """NO_C_KERNEL_ENV set to `value` (None: unset) while filters are built; they read it then."""
+        before = os.environ.get(NO_C_KERNEL_ENV)
+        if value is None:
+            os.environ.pop(NO_C_KERNEL_ENV, None)
+        else:
+            os.environ[NO_C_KERNEL_ENV] = value
+        try:
+            yield
+        finally:
+            if before is None:
+                os.environ.pop(NO_C_KERNEL_ENV, None)
+            else:
+                os.environ[NO_C_KERNEL_ENV] = before
 
     cfg = EstimatorConfig()
     core = EstimatorCore(cfg)
@@ -74,9 +100,18 @@ def bench_estimators(number: int, repeat: int) -> dict[str, float]:
             counter[0] = k + 1
         return step
 
-    out["mcc_kf_step_us"] = _per_call_us(ours(MccKalmanFilter(model, cfg.sigma)), number, repeat)
-    out["kf_step_us"] = _per_call_us(ours(KalmanFilter(model)), number, repeat)
-    out["gated_kf_step_us"] = _per_call_us(ours(GatedKalmanFilter(model, cfg.gate_probability)), number, repeat)
+    # Our filters as the stack runs them: the compiled kernel whenever it is built, whatever the caller's
+    # environment says; the numpy path of the MCC-KF beside them for comparison.
+    with kernel_env(None):
+        mcc, kf = MccKalmanFilter(model, cfg.sigma), KalmanFilter(model)
+        gated = GatedKalmanFilter(model, cfg.gate_probability)
+    with kernel_env("1"):
+        mcc_numpy = MccKalmanFilter(model, cfg.sigma)
+    out["compiled_kernel"] = float(mcc.backend == "compiled")  # 1.0: the figures below are the C kernel's
+    out["mcc_kf_step_us"] = _per_call_us(ours(mcc), number, repeat)
+    out["kf_step_us"] = _per_call_us(ours(kf), number, repeat)
+    out["gated_kf_step_us"] = _per_call_us(ours(gated), number, repeat)
+    out["mcc_kf_numpy_step_us"] = _per_call_us(ours(mcc_numpy), number, repeat)
 
     fp = FilterpyKF(dim_x=10, dim_z=5, dim_u=3)
     fp.F, fp.B, fp.H = np.array(model.Phi), np.array(model.Gamma), measurement_matrix()
@@ -93,6 +128,7 @@ def bench_estimators(number: int, repeat: int) -> dict[str, float]:
     out["filterpy_kf_step_us"] = _per_call_us(filterpy_step, number, repeat)
     out["mcc_kf_vs_filterpy"] = out["mcc_kf_step_us"] / out["filterpy_kf_step_us"]
     out["kf_vs_filterpy"] = out["kf_step_us"] / out["filterpy_kf_step_us"]
+    out["mcc_kf_numpy_vs_filterpy"] = out["mcc_kf_numpy_step_us"] / out["filterpy_kf_step_us"]
     return out
 
 
@@ -219,7 +255,10 @@ def main(ns: argparse.Namespace) -> int:
     print(f"  MCC-KF {est['mcc_kf_step_us']:.1f} us   KF {est['kf_step_us']:.1f} us   "
           f"gated KF {est['gated_kf_step_us']:.1f} us   filterpy KF {est['filterpy_kf_step_us']:.1f} us")
     print(f"  MCC-KF / filterpy = {est['mcc_kf_vs_filterpy']:.2f} (goal <= {GOAL_MCC_VS_FILTERPY})   "
-          f"KF / filterpy = {est['kf_vs_filterpy']:.2f}", flush=True)
+          f"KF / filterpy = {est['kf_vs_filterpy']:.2f}   "
+          f"({'compiled kernel' if est['compiled_kernel'] else 'numpy path: kernel not built'})")
+    print(f"  MCC-KF numpy path {est['mcc_kf_numpy_step_us']:.1f} us = {est['mcc_kf_numpy_vs_filterpy']:.2f} x filterpy",
+          flush=True)
     ml = bench_multilateration(number, repeat)
     results["multilateration"] = ml
     print(f"multilateration, {int(ml['anchors'])} anchors, 3D: {ml['multilateration_us']:.1f} us "

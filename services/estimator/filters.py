@@ -7,14 +7,24 @@ rad/s, m, m/s, world ENU). A filter reuses private scratch buffers: use one filt
 
 The hot path trusts its inputs (float64 arrays of the model's shapes); validate once at the edge with
 `as_vector` / `as_covariance` (EstimatorCore does).
+
+A step runs in the compiled kernel services/estimator/_kalman.c when it was built (KERNEL_AVAILABLE) and
+the model fits it, else in numpy; the numpy code is the reference and the two agree to rounding.
+UWBQUAD_NO_C_KERNEL=1 in the environment when a filter is built makes that filter use numpy;
+`KalmanFilter.backend` tells which path a filter takes.
 """
 
 from __future__ import annotations
 
+import functools
+import importlib
 import itertools
+import logging
 import math
+import os
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import scipy.linalg
@@ -22,6 +32,21 @@ import scipy.special
 from scipy.linalg.lapack import dposv
 
 from common.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+
+def _load_kernel() -> Any:
+    try:
+        return importlib.import_module("services.estimator._kalman")
+    except ImportError as exc:  # not built (no compiler at install time): the numpy path
+        log.debug("compiled estimator kernel not available (%s): filters use numpy", exc)
+        return None
+
+
+_kalman: Any = _load_kernel()
+KERNEL_AVAILABLE: bool = _kalman is not None
+NO_C_KERNEL_ENV = "UWBQUAD_NO_C_KERNEL"  # set (to anything but "" or "0") to force the numpy path
 
 MCC_DENOMINATORS = ("izanloo", "literal")
 DEFAULT_WRAP_INDICES = (2,)  # psi in the measurement [phi, theta, psi, x, y]
@@ -193,6 +218,13 @@ class StepDiagnostics:
     accepted: bool
 
 
+def _compiled_kernel_wanted() -> bool:
+    return KERNEL_AVAILABLE and os.environ.get(NO_C_KERNEL_ENV, "") in ("", "0")
+
+
+_KernelStep = Callable[..., tuple[float, float, float, bool]]
+
+
 class KalmanFilter:
     """Kalman filter: predict (11)-(12), update with the optimal gain and the Joseph form (16)."""
 
@@ -202,6 +234,7 @@ class KalmanFilter:
         self.model = model
         n, m = model.n_state, model.n_meas
         self._n = n
+        self._m = m
         # ndarray.dot has a fraction of the call overhead of `@` on arrays this small.
         self._Phi = np.ascontiguousarray(model.Phi)
         self._PhiT = np.ascontiguousarray(model.Phi.T)
@@ -231,9 +264,71 @@ class KalmanFilter:
         # Right-hand side [C P_pred | nu] of the gain solve, Fortran order so LAPACK works in place.
         self._B = np.zeros((m, n + 1), order="F")
         self._Bp = self._B[:, :n]
+        self._cstep = self._compiled_kernel()
+        self._cpredict: Callable[..., None] | None = None
+        if self._cstep is not None:
+            self._cpredict = functools.partial(_kalman.predict, self._Phi, self._Gamma, self._Q)
+
+    @property
+    def backend(self) -> str:
+        """Which code runs `step`: "compiled" (services/estimator/_kalman.c) or "numpy" (the reference)."""
+        return "numpy" if self._cstep is None else "compiled"
+
+    def _compiled_kernel(
+        self,
+        sigma: float = 1.0,
+        denominator: str = "izanloo",
+        max_log_weight: float = 0.0,
+        gate_threshold: float = math.inf,
+    ) -> _KernelStep | None:
+        """The C step with this filter's constants bound, or None for the numpy path (kernel not built,
+        UWBQUAD_NO_C_KERNEL set, a model larger than the kernel's MAX_DIM, or a kind it does not know)."""
+        model = self.model
+        if (
+            not _compiled_kernel_wanted()
+            or max(model.n_state, model.n_input, model.n_meas) > _kalman.MAX_DIM
+            or self.kind not in FILTER_KINDS
+        ):
+            return None
+        return functools.partial(
+            _kalman.step,
+            self._Phi,
+            self._Gamma,
+            self._Q,
+            self._R,
+            np.array(model.measured, dtype=np.int64),
+            np.array(self._wrap, dtype=np.int64),
+            self.kind,
+            float(sigma),
+            denominator,
+            float(max_log_weight),
+            float(gate_threshold),
+        )
+
+    def _compiled_step(
+        self, cstep: _KernelStep, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, StepDiagnostics]:
+        """`step` in the C kernel: the same equations as the numpy path, into new arrays."""
+        x_new, P_new, nu = np.empty(self._n), np.empty((self._n, self._n)), np.empty(self._m)
+        try:
+            try:
+                nis, weight, trace_p, accepted = cstep(x, P, u, y, x_new, P_new, nu)
+            except TypeError:  # not C-contiguous float64 (a view, a list, integers): convert, as numpy would
+                nis, weight, trace_p, accepted = cstep(*_float_arrays(x, P, u, y), x_new, P_new, nu)
+        except _kalman.NotPositiveDefiniteError as exc:
+            raise np.linalg.LinAlgError(str(exc)) from None
+        return x_new, P_new, StepDiagnostics(nu, nis, weight, trace_p, accepted)
 
     def predict(self, x: np.ndarray, P: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One time update without a measurement: (x_pred, P_pred), new arrays."""
+        cpredict = self._cpredict
+        if cpredict is not None:  # the arithmetic of the compiled step, so a rejected gated step equals it
+            x_pred, P_pred = np.empty(self._n), np.empty((self._n, self._n))
+            try:
+                cpredict(x, P, u, x_pred, P_pred)
+            except TypeError:  # not C-contiguous float64: convert, as numpy would
+                cpredict(*_float_arrays(x, P, u), x_pred, P_pred)
+            return x_pred, P_pred
         x_pred = self._Phi.dot(x) + self._Gamma.dot(u)  # (11)
         P_pred = self._Phi.dot(P).dot(self._PhiT) + self._Q  # (12)
         return x_pred, P_pred
@@ -242,6 +337,9 @@ class KalmanFilter:
         self, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, StepDiagnostics]:
         """Predict with the applied input u, then update with measurement y: (x, P, diagnostics)."""
+        cstep = self._cstep
+        if cstep is not None:
+            return self._compiled_step(cstep, x, P, u, y)
         _, x_pred, nu = self._prior(x, P, u, y)
         K, s_inv_nu = self._gain_and_whitened(nu)
         x_new, P_new = self._apply(K, x_pred, nu)
@@ -281,6 +379,10 @@ class KalmanFilter:
         return x_new, P_new
 
 
+def _float_arrays(*values: object) -> list[np.ndarray]:
+    return [np.ascontiguousarray(v, dtype=float) for v in values]
+
+
 def _trace(P: np.ndarray) -> float:
     return sum(P.ravel()[:: P.shape[0] + 1].tolist())
 
@@ -317,6 +419,7 @@ class MccKalmanFilter(KalmanFilter):
         self._literal = denominator == "literal"
         # R^-1 once, by Cholesky (R is validated positive definite).
         self._Rinv = scipy.linalg.cho_solve(scipy.linalg.cho_factor(self._R), np.eye(model.n_meas))
+        self._cstep = self._compiled_kernel(self.sigma, denominator, self.max_log_weight)
 
     def log_weight(self, innovation_norm: float, drift_norm: float = 0.0) -> float:
         """log L of (13) from ||y - C x_pred||_{R^-1} and ||x_pred - Phi x_prev||_{P_pred^-1}.
@@ -341,6 +444,9 @@ class MccKalmanFilter(KalmanFilter):
     def step(
         self, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, StepDiagnostics]:
+        cstep = self._cstep
+        if cstep is not None:
+            return self._compiled_step(cstep, x, P, u, y)
         gu, x_pred, nu = self._prior(x, P, u, y)
         e2 = float(nu.dot(self._Rinv.dot(nu)))  # ||y - C x_pred||^2_{R^-1}
         d = 0.0
@@ -380,10 +486,14 @@ class GatedKalmanFilter(KalmanFilter):
         self.gate_probability = float(gate_probability)
         # chi2.ppf(p, m) as the inverse of the complemented chi-square distribution.
         self.threshold = float(scipy.special.chdtri(model.n_meas, 1.0 - self.gate_probability))
+        self._cstep = self._compiled_kernel(gate_threshold=self.threshold)
 
     def step(
         self, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, StepDiagnostics]:
+        cstep = self._cstep
+        if cstep is not None:
+            return self._compiled_step(cstep, x, P, u, y)
         _, x_pred, nu = self._prior(x, P, u, y)
         K, s_inv_nu = self._gain_and_whitened(nu)
         nis = float(nu.dot(s_inv_nu))  # nu^T S^-1 nu
