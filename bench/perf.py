@@ -257,8 +257,8 @@ def main(ns: argparse.Namespace) -> int:
     print(f"  MCC-KF / filterpy = {est['mcc_kf_vs_filterpy']:.2f} (goal <= {GOAL_MCC_VS_FILTERPY})   "
           f"KF / filterpy = {est['kf_vs_filterpy']:.2f}   "
           f"({'compiled kernel' if est['compiled_kernel'] else 'numpy path: kernel not built'})")
-    print(f"  MCC-KF numpy path {est['mcc_kf_numpy_step_us']:.1f} us = {est['mcc_kf_numpy_vs_filterpy']:.2f} x filterpy",
-          flush=True)
+    print(f"  MCC-KF numpy path {est['mcc_kf_numpy_step_us']:.1f} us = "
+          f"{est['mcc_kf_numpy_vs_filterpy']:.2f} x filterpy", flush=True)
     ml = bench_multilateration(number, repeat)
     results["multilateration"] = ml
     print(f"multilateration, {int(ml['anchors'])} anchors, 3D: {ml['multilateration_us']:.1f} us "
