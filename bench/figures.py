@@ -70,10 +70,11 @@ def flight_figure(runs: Mapping[str, Sequence[np.ndarray]], representative: int,
         lo, hi = ax.get_ylim()
         ax.set_ylim(max(lo, ref - 3.0), min(hi, ref + 3.0))
     axes[-1].set_xlabel("t (s)")
-    axes[0].legend(fontsize=7, ncol=2, loc="upper right")
-    seed_note = f" (line: seed {rep_seed})" if rep_seed is not None else ""
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=7, frameon=False)
+    seed_note = f" (lines: seed {rep_seed})" if rep_seed is not None else ""
     fig.suptitle(title + seed_note, fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, 0.05, 1.0, 1.0))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
 

@@ -85,6 +85,7 @@ class Outcome:
     wall: float
     sim_seconds: float
     series: np.ndarray | None = None
+    cpu: float = math.nan  # s of this process's CPU time (robust to other load on the machine)
     error: str | None = None
 
     @property
@@ -103,32 +104,60 @@ class Outcome:
 def fly(flight: Flight) -> Outcome:
     """Fly one flight in this process. Top-level so worker processes can unpickle it."""
     t0 = time.perf_counter()
+    c0 = time.process_time()
     data: np.ndarray | None = None
     dropped: dict[str, dict[str, int]] = {}
+    services: dict[str, Any] = {}
     error: str | None = None
     try:
         if flight.transport == "deterministic":
             from services.sim import simulate
 
             result = simulate(flight.cfg, flight.seconds)
-            data, dropped = result.data, result.dropped
+            data, dropped, services = result.data, result.dropped, result.services
         else:
-            data, dropped = fly_zenoh(flight.cfg, flight.seconds, flight.time_scale)
+            data, dropped, services = fly_zenoh(flight.cfg, flight.seconds, flight.time_scale)
     except _NUMERIC_FAILURES as exc:
         error = f"{type(exc).__name__}: {exc}"
         log.warning("flight %s seed %d failed numerically: %s", flight.key, flight.cfg.seed, error)
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     if data is None:
         summary: dict[str, Any] = {"samples": 0, "diverged": True, "reason": error}
         after: dict[str, Any] = dict(summary)
         series = None
     else:
         summary = summarize(data)
+        summary.update(pacing(data[:, COLUMNS.index("t")]))
+        summary["relocks"] = relocks(services)
         t_occ = occlusion_time(flight.cfg)
         after = summarize(data, t_from=t_occ) if t_occ is not None and 0 < t_occ < flight.seconds else {}
         idx = [COLUMNS.index(c) for c in SERIES]
         series = data[:, idx].astype(np.float32) if flight.keep_series else None
-    return Outcome(flight.key, flight.cfg.seed, summary, after, dropped, wall, flight.seconds, series, error)
+    return Outcome(flight.key, flight.cfg.seed, summary, after, dropped, wall, flight.seconds, series=series,
+                   error=error, cpu=cpu)
+
+
+def relocks(services: dict[str, Any]) -> float:
+    """How often the estimator re-initialised at the fix after the MCC-KF locked out (NaN when the
+    estimator does not count them)."""
+    core = getattr(services.get("estimator"), "core", None)
+    n = getattr(core, "relocks", None)
+    return float(n) if isinstance(n, int) else math.nan
+
+
+LATE_FACTOR = 1.5  # an estimate more than this many nominal periods after the previous one came late
+
+
+def pacing(t: np.ndarray) -> dict[str, float]:
+    """How regularly the estimates came (s of bus time): the largest interval between two, and the
+    fraction of intervals longer than LATE_FACTOR times the median one. On the deterministic
+    transport these are the UWB period and 0; on zenoh they show when the machine could not keep up."""
+    if len(t) < 2:
+        return {"estimate_interval_max": math.nan, "late_estimate_fraction": math.nan}
+    dt = np.diff(t)
+    return {"estimate_interval_max": float(np.max(dt)),
+            "late_estimate_fraction": float(np.mean(dt > LATE_FACTOR * np.median(dt)))}
 
 
 def _free_port() -> int:
@@ -141,10 +170,12 @@ ZENOH_WARM_UP = 0.5  # s of simulated time flown on the deterministic transport 
 ZENOH_START_MARGIN = 1.0  # s of wall time to build and start the services before bus time 0
 
 
-def fly_zenoh(cfg: StackConfig, seconds: float, time_scale: float) -> tuple[np.ndarray, dict[str, dict[str, int]]]:
+def fly_zenoh(cfg: StackConfig, seconds: float,
+              time_scale: float) -> tuple[np.ndarray, dict[str, dict[str, int]], dict[str, Any]]:
     """Fly cfg on real zenoh in this process: a router session on a free 127.0.0.1 port (multicast
     off), one client session per service and one for a FlightRecorder, each bus spinning in its own
-    thread, bus time scaled by `time_scale`. Returns the recorder's rows and the drop counts."""
+    thread, bus time scaled by `time_scale`. Returns the recorder's rows, the drop counts and the
+    service objects (as services.sim.simulate does)."""
     import zenoh
 
     from common.bus.sim_bus import SimLoop
@@ -168,6 +199,7 @@ def fly_zenoh(cfg: StackConfig, seconds: float, time_scale: float) -> tuple[np.n
         names = ("recorder", *(n for n in SERVICE_NAMES if n != "plant"), "plant")  # plant last: it starts the clock
         sessions = {n: zenoh.open(make_config(mode="client", connect=[endpoint], multicast=False)) for n in names}
         buses: dict[str, ZenohBus] = {}
+        services: dict[str, Any] = {}
         threads: list[threading.Thread] = []
         stop = threading.Event()
         try:
@@ -179,7 +211,7 @@ def fly_zenoh(cfg: StackConfig, seconds: float, time_scale: float) -> tuple[np.n
                                     bus_cfg=cfg.bus, time_scale=time_scale, epoch=epoch, seed=cfg.seed)
             recorder = FlightRecorder(buses["recorder"], cfg.controller.reference)
             for n in names[1:-1]:
-                build_service(n, buses[n], cfg)
+                services[n] = build_service(n, buses[n], cfg)
             buses["recorder"].publish(Topic.SETPOINT, Setpoint(stamp=buses["recorder"].now(),
                                                                reference=list(cfg.controller.reference)))
             for n, bus in buses.items():
@@ -194,7 +226,7 @@ def fly_zenoh(cfg: StackConfig, seconds: float, time_scale: float) -> tuple[np.n
             else:
                 log.warning("zenoh flight: services took longer than %.1f s to start; the plant starts %.2f s "
                             "of bus time late", ZENOH_START_MARGIN, plant_bus.now())
-            build_service("plant", plant_bus, cfg)
+            services["plant"] = build_service("plant", plant_bus, cfg)
             th = threading.Thread(target=plant_bus.spin, args=(stop,), name="zenoh-plant", daemon=True)
             th.start()
             threads.append(th)
@@ -215,7 +247,7 @@ def fly_zenoh(cfg: StackConfig, seconds: float, time_scale: float) -> tuple[np.n
         data = recorder.array()
         dropped = {n: bus.drop_counts() for n, bus in buses.items() if n != "recorder"}
     t = data[:, COLUMNS.index("t")] if len(data) else data
-    return (data[t <= seconds] if len(data) else data), dropped
+    return (data[t <= seconds] if len(data) else data), dropped, services
 
 
 class Progress:
@@ -305,6 +337,7 @@ class Timing:
     flights: int
     sim_seconds: float
     flight_walls: list[float] = field(default_factory=list)
+    flight_cpus: list[float] = field(default_factory=list)
 
     @property
     def sim_per_wall(self) -> float:
@@ -317,9 +350,11 @@ class Timing:
             "simulated_s_per_wall_s": self.sim_per_wall,
             "flight_wall_s_mean": float(np.mean(w)), "flight_wall_s_median": float(np.median(w)),
             "flight_wall_s_max": float(np.max(w)),
+            "flight_cpu_s_mean": float(np.mean(self.flight_cpus)) if self.flight_cpus else math.nan,
             "flight_simulated_s_per_wall_s": float(np.sum(self.sim_seconds) / np.sum(w)) if self.flight_walls
             else math.nan,
-            "jobs_note": "flight_* figures are measured inside one worker; wall_s includes start-up and all workers",
+            "jobs_note": "flight_* figures are measured inside one worker (cpu: that process's CPU time, unaffected "
+                         "by other load); wall_s includes start-up and all workers",
         }
 
     def line(self) -> str:
@@ -334,7 +369,8 @@ def timed_run(flights: Sequence[Flight], jobs: int | None, label: str,
     t0 = time.perf_counter()
     outcomes = run_flights(flights, jobs, label=label, progress=progress)
     wall = time.perf_counter() - t0
-    timing = Timing(wall, len(outcomes), float(sum(o.sim_seconds for o in outcomes)), [o.wall for o in outcomes])
+    timing = Timing(wall, len(outcomes), float(sum(o.sim_seconds for o in outcomes)), [o.wall for o in outcomes],
+                    [o.cpu for o in outcomes])
     return outcomes, timing
 
 

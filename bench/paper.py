@@ -23,7 +23,17 @@ from typing import Any
 import numpy as np
 
 from bench import stats
-from bench.montecarlo import Flight, Outcome, default_jobs, group, occlusion_time, timed_run, values, versions
+from bench.montecarlo import (
+    LATE_FACTOR,
+    Flight,
+    Outcome,
+    default_jobs,
+    group,
+    occlusion_time,
+    timed_run,
+    values,
+    versions,
+)
 from common.config import LinkConfig, StackConfig, load_config
 from common.errors import ConfigError
 from common.keys import Topic
@@ -162,7 +172,11 @@ def estimator_stats(outs: Sequence[Outcome]) -> dict[str, Any]:
             for m in METRICS} if all(o.after_occlusion for o in outs) else {},
         "mean_mcc_weight": stats.t_interval(values(outs, "mean_mcc_weight")).as_dict(),
         "zero_fixes": stats.t_interval(values(outs, "zero_fixes")).as_dict(),
+        "relocks": float(np.sum(values(outs, "relocks"))),
+        "relocked_seeds": [o.seed for o in outs if o.metric("relocks") > 0],
         "dropped_messages_mean": float(np.mean([o.dropped_total for o in outs])) if outs else math.nan,
+        "estimate_interval_max": float(np.max(values(outs, "estimate_interval_max"))) if outs else math.nan,
+        "late_estimate_fraction": float(np.mean(values(outs, "late_estimate_fraction"))) if outs else math.nan,
     }
     if len(conv) < len(outs):
         res["metrics_converged"] = {m: stats.t_interval(values(conv, m)).as_dict() for m in METRICS}
@@ -247,19 +261,21 @@ def table_md(results: dict[str, Any]) -> str:
              f"{results['seconds']:g} s flights, the KF and MCC-KF of a seed on the same noise. "
              "Means over seeds with 95 % t-intervals; decreases 1 - mean(MCC-KF)/mean(KF) with 95 % "
              f"paired bootstrap intervals ({N_BOOT} resamples of seeds). Diverged flights are included in "
-             "the means and counted.", ""]
+             "the means and counted. Re-inits: the estimator restarted at the fix after the MCC-KF had locked "
+             "out (estimator.relock_after, not in the paper).", ""]
     paper = rows["paper"]
     lines += [f"## {paper['label']}", "",
               "| pre-filter | estimator | MSE est. vs ref. (m²) | paper | MSE true vs ref. (m²) "
-              "| RMSE est. vs true (m) | mean L_k | zero fixes | diverged |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              "| RMSE est. vs true (m) | mean L_k | zero fixes | re-inits (flights) | diverged |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for scen, entry in paper["scenarios"].items():
         for est, e in entry["estimators"].items():
             m = e["metrics"]
             lines.append(f"| {SCENARIO_LABEL[scen]} | {ESTIMATOR_LABEL[est]} | {_fmt(m['mse_est_vs_ref'])} "
                          f"| {PAPER_TABLE_II[scen][est]:.3f} | {_fmt(m['mse_true_vs_ref'])} "
                          f"| {_fmt(m['rmse_est_vs_true'])} | {e['mean_mcc_weight']['value']:.3f} "
-                         f"| {e['zero_fixes']['value']:.1f} | {_div(e)} |")
+                         f"| {e['zero_fixes']['value']:.1f} | {e['relocks']:g} ({len(e['relocked_seeds'])}) "
+                         f"| {_div(e)} |")
     lines += ["", "| pre-filter | decrease, MSE est. vs ref. | paper | decrease, MSE true vs ref. "
               "| decrease, RMSE est. vs true | MCC-KF better (seeds, paper metric) |",
               "|---|---|---|---|---|---|"]
@@ -283,7 +299,8 @@ def table_md(results: dict[str, Any]) -> str:
     others = [name for name in rows if name != "paper"]
     if others:
         lines += ["", "## Extra rows (each a change to the paper row; MSE est. vs ref., m²)", "",
-                  "| row | pre-filter | KF | MCC-KF | decrease | diverged KF / MCC-KF |", "|---|---|---|---|---|---|"]
+                  "| row | pre-filter | KF | MCC-KF | decrease | MCC-KF re-inits (flights) | diverged KF / MCC-KF |",
+                  "|---|---|---|---|---|---|---|"]
         for name in others:
             r = rows[name]
             for scen, entry in r["scenarios"].items():
@@ -295,7 +312,9 @@ def table_md(results: dict[str, Any]) -> str:
                         txt += " (paper row)"
                     cells.append(txt)
                 dec = _fmt(entry["paired"]["decrease"]["mse_est_vs_ref"], pct=True) if "paired" in entry else "-"
+                m = es["mcc_kf"]
                 lines.append(f"| {r['label']} | {SCENARIO_LABEL[scen]} | {cells[0]} | {cells[1]} | {dec} "
+                             f"| {m['relocks']:g} ({len(m['relocked_seeds'])}) "
                              f"| {_div(es['kf'])} / {_div(es['mcc_kf'])} |")
     if "transport_agreement" in results:
         ag = results["transport_agreement"]
@@ -306,12 +325,21 @@ def table_md(results: dict[str, Any]) -> str:
             lines.append(f"| {SCENARIO_LABEL[item['scenario']]} | {ESTIMATOR_LABEL[item['estimator']]} "
                          f"| {item['metric']} | {_fmt(item['zenoh'])} | {_fmt(item['deterministic'])} "
                          f"| {'yes' if item['overlap'] else 'NO'} |")
-        lines += ["", f"All intervals overlap: {'yes' if ag['all_overlap'] else 'no'}."]
+        lines += ["", f"All intervals overlap: {'yes' if ag['all_overlap'] else 'no'}.", "",
+                  "Pacing on zenoh (the deterministic transport has every estimate one UWB period after the "
+                  "last): largest interval between two estimates, fraction of intervals over "
+                  f"{LATE_FACTOR:g} periods.", "",
+                  "| pre-filter | estimator | largest interval (s) | late fraction |", "|---|---|---|---|"]
+        for scen, entry in rows["paper"]["scenarios"].items():
+            for est, e in entry["estimators"].items():
+                lines.append(f"| {SCENARIO_LABEL[scen]} | {ESTIMATOR_LABEL[est]} | {e['estimate_interval_max']:.3f} "
+                             f"| {100 * e['late_estimate_fraction']:.1f} % |")
     t = results["timing"]
     lines += ["", "## Run", "",
               f"{t['flights']} flights, {t['simulated_s']:.0f} simulated s in {t['wall_s']:.1f} s of wall time on "
               f"{results['jobs']} worker(s): {t['simulated_s_per_wall_s']:.0f} simulated s per wall s; one flight "
-              f"{t['flight_wall_s_mean']:.2f} s of wall time on average (max {t['flight_wall_s_max']:.2f} s).", ""]
+              f"{t['flight_wall_s_mean']:.2f} s of wall time on average (max {t['flight_wall_s_max']:.2f} s), "
+              f"{t['flight_cpu_s_mean']:.2f} s of CPU time.", ""]
     return "\n".join(lines) + "\n"
 
 
@@ -330,11 +358,12 @@ def transport_agreement(zenoh_res: dict[str, Any], det_res: dict[str, Any], n_se
 
 
 def _flight_records(outcomes: Sequence[Outcome]) -> list[dict[str, Any]]:
-    keep = (*METRICS, "final_position_error", "mean_mcc_weight", "zero_fixes", "samples", "diverged")
+    keep = (*METRICS, "final_position_error", "mean_mcc_weight", "zero_fixes", "samples", "diverged",
+            "estimate_interval_max", "late_estimate_fraction", "relocks")
     return [{"row": o.key[0], "scenario": o.key[1], "estimator": o.key[2], "seed": o.seed,
              **{k: o.summary.get(k) for k in keep},
              "after_occlusion": {k: o.after_occlusion.get(k) for k in METRICS} if o.after_occlusion else None,
-             "dropped": o.dropped, "error": o.error, "wall_s": o.wall} for o in outcomes]
+             "dropped": o.dropped, "error": o.error, "wall_s": o.wall, "cpu_s": o.cpu} for o in outcomes]
 
 
 def _json_safe(x: Any) -> Any:
@@ -417,7 +446,8 @@ def main(ns: argparse.Namespace) -> int:
     t = results["timing"]
     print(f"wall time {t['wall_s']:.1f} s for {t['flights']} flights of {ns.seconds:g} s "
           f"({t['simulated_s_per_wall_s']:.0f} simulated s per wall s on {jobs} worker(s); "
-          f"one flight {t['flight_wall_s_mean']:.2f} s mean, {t['flight_wall_s_max']:.2f} s max)")
+          f"one flight {t['flight_wall_s_mean']:.2f} s mean, {t['flight_wall_s_max']:.2f} s max, "
+          f"{t['flight_cpu_s_mean']:.2f} s CPU)")
     figs = ", ".join(f["figure"] for f in results["figures"].values())
     print(f"wrote {out / 'results.json'}, {out / 'table.md'} and figures {figs}")
     diverged = sum(bool(f["diverged"]) or f["error"] is not None for f in results["flights"])

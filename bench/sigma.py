@@ -10,7 +10,8 @@ serves both, so both count).
 Rule, applied to both sweeps: the score of a seed is its paper metric (MSE of the estimated (x, y)
 against the reference) averaged over the scenarios (and, for q_integral, the estimators). The best
 grid point has the lowest mean score among the points where no flight diverged (and, for sigma,
-where the MCC-KF did not lock out: mean L_k >= LOCKOUT_WEIGHT); the plateau is
+where the MCC-KF did not lock out: mean L_k >= LOCKOUT_WEIGHT and no re-initialisation after a
+lock-out, estimator.relock_after); the plateau is
 every such point whose paired difference to the best (same seeds) has a 95 % t-interval reaching
 0; the choice is the smallest value on the plateau (for sigma: the strongest outlier rejection that
 costs nothing measurable; for q_integral: the gentlest integral action, least prone to windup).
@@ -39,10 +40,11 @@ log = logging.getLogger(__name__)
 
 SWEEP_SEED0 = 10_000
 SIGMAS = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0)
-Q_INTEGRALS = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
+Q_INTEGRALS = (1e-6, 1e-5, 3e-5, 1e-4, 3e-4, 1e-3, 1e-2)
 LOCKOUT_WEIGHT = 0.01  # mean L_k below this: the MCC-KF has stopped accepting measurements
 KF_WEIGHT = 0.99       # mean L_k above this: the MCC-KF is the KF
 METRIC = "mse_est_vs_ref"
+TRUE_METRIC = "mse_true_vs_ref"  # shown beside the score: a locked-out filter looks good on METRIC alone
 
 
 def _g(x: float) -> str:
@@ -102,21 +104,28 @@ def analyse_sigma(outcomes: Sequence[Outcome], sigmas: Sequence[float]) -> dict[
             outs = by[("sigma", scen, k)]
             per[scen] = {"metric": stats.t_interval(values(outs, METRIC)).as_dict(),
                          "mean_mcc_weight": stats.t_interval(values(outs, "mean_mcc_weight")).as_dict(),
-                         "diverged": sum(o.diverged for o in outs)}
+                         "diverged": sum(o.diverged for o in outs),
+                         "relocks": float(np.nansum(values(outs, "relocks")))}
         scores[k] = np.mean([values(by[("sigma", scen, k)], METRIC) for scen in SCENARIOS], axis=0)
+        true_score = np.mean([values(by[("sigma", scen, k)], TRUE_METRIC) for scen in SCENARIOS], axis=0)
         div[k] = sum(per[scen]["diverged"] for scen in SCENARIOS)
         w = [per[scen]["mean_mcc_weight"]["value"] for scen in SCENARIOS]
+        relocked = sum(per[scen]["relocks"] for scen in SCENARIOS)
         points[k] = {"sigma": float(s), "scenarios": per, "score": stats.t_interval(scores[k]).as_dict(),
-                     "diverged": div[k], "locks_out": div[k] > 0 or min(w) < LOCKOUT_WEIGHT,
+                     "true_score": stats.t_interval(true_score).as_dict(),
+                     "diverged": div[k], "relocks": relocked,
+                     "locks_out": div[k] > 0 or relocked > 0 or min(w) < LOCKOUT_WEIGHT,
                      "is_kf": min(w) > KF_WEIGHT}
     kf = {scen: {"metric": stats.t_interval(values(by[("sigma", scen, "kf")], METRIC)).as_dict(),
                  "diverged": sum(o.diverged for o in by[("sigma", scen, "kf")])} for scen in SCENARIOS}
     kf_score = np.mean([values(by[("sigma", scen, "kf")], METRIC) for scen in SCENARIOS], axis=0)
+    kf_true = np.mean([values(by[("sigma", scen, "kf")], TRUE_METRIC) for scen in SCENARIOS], axis=0)
     pick = choose(sigmas, scores, {k: not p["locks_out"] for k, p in points.items()})
     lock = [p["sigma"] for p in points.values() if p["locks_out"] and p["sigma"] < pick["chosen"]]
     kfl = [p["sigma"] for p in points.values() if p["is_kf"] and p["sigma"] > pick["chosen"]]
     return {"grid": [float(s) for s in sigmas], "points": points, "kf": kf,
-            "kf_score": stats.t_interval(kf_score).as_dict(), **pick,
+            "kf_score": stats.t_interval(kf_score).as_dict(), "kf_true_score": stats.t_interval(kf_true).as_dict(),
+            **pick,
             "chosen_vs_kf_decrease": stats.paired_decrease(kf_score, scores[_g(pick["chosen"])],
                                                            rng=np.random.default_rng(SWEEP_SEED0)).as_dict(),
             "locks_out_at_or_below": max(lock) if lock else None,
@@ -132,15 +141,20 @@ def analyse_q(outcomes: Sequence[Outcome], qs: Sequence[float]) -> dict[str, Any
         k = _g(q)
         per: dict[str, Any] = {}
         cols = []
+        true_cols = []
         for scen in SCENARIOS:
             for est in ("kf", "mcc_kf"):
                 outs = by[("q", scen, est, k)]
                 per[f"{scen}/{est}"] = {"metric": stats.t_interval(values(outs, METRIC)).as_dict(),
-                                        "diverged": sum(o.diverged for o in outs)}
+                                        "diverged": sum(o.diverged for o in outs),
+                                        "relocks": float(np.nansum(values(outs, "relocks")))}
                 cols.append(values(outs, METRIC))
+                true_cols.append(values(outs, TRUE_METRIC))
         scores[k] = np.mean(cols, axis=0)
         div[k] = sum(v["diverged"] for v in per.values())
         points[k] = {"q_integral": float(q), "cells": per, "score": stats.t_interval(scores[k]).as_dict(),
+                     "relocks": sum(v["relocks"] for v in per.values()),
+                     "true_score": stats.t_interval(np.mean(true_cols, axis=0)).as_dict(),
                      "diverged": div[k]}
     return {"grid": [float(q) for q in qs], "points": points, **choose(qs, scores, {k: v == 0 for k, v in div.items()})}
 
@@ -161,8 +175,9 @@ def sweep_md(res: dict[str, Any]) -> str:
              "choice is the smallest value on it.",
              "", f"## sigma (q_integral {res['base_q_integral']})", "",
              "| sigma | " + " | ".join(f"MSE {SCENARIO_LABEL[sc]}" for sc in SCENARIOS) + " | score | "
-             + " | ".join(f"mean L_k {SCENARIO_LABEL[sc]}" for sc in SCENARIOS) + " | diverged | note |",
-             "|---|" + "---|" * (2 * len(SCENARIOS) + 3)]
+             + " | ".join(f"mean L_k {SCENARIO_LABEL[sc]}" for sc in SCENARIOS)
+             + " | MSE true vs ref. (m²), both scenarios | re-inits | diverged | note |",
+             "|---|" + "---|" * (2 * len(SCENARIOS) + 5)]
     for k, p in s["points"].items():
         note = []
         if p["sigma"] == s["chosen"]:
@@ -178,20 +193,23 @@ def sweep_md(res: dict[str, Any]) -> str:
         lines.append(f"| {k} | " + " | ".join(iv(p["scenarios"][sc]["metric"]) for sc in SCENARIOS)
                      + f" | {iv(p['score'])} | "
                      + " | ".join(f"{p['scenarios'][sc]['mean_mcc_weight']['value']:.3f}" for sc in SCENARIOS)
-                     + f" | {p['diverged']} | {', '.join(note)} |")
+                     + f" | {iv(p['true_score'])} | {p['relocks']:g} | {p['diverged']} | {', '.join(note)} |")
     lines.append("| KF | " + " | ".join(iv(s["kf"][sc]["metric"]) for sc in SCENARIOS)
                  + f" | {iv(s['kf_score'])} | " + " | ".join("1" for _ in SCENARIOS)
-                 + f" | {sum(s['kf'][sc]['diverged'] for sc in SCENARIOS)} | reference |")
+                 + f" | {iv(s['kf_true_score'])} | 0 | {sum(s['kf'][sc]['diverged'] for sc in SCENARIOS)} "
+                 + "| reference |")
     d = s["chosen_vs_kf_decrease"]
     lines += ["", f"Chosen sigma = {s['chosen']:g} (best {s['best']:g}; plateau {s['plateau']}). "
               f"Its score is {100 * d['value']:.1f} % [{100 * d['lo']:.1f}, {100 * d['hi']:.1f}] below the KF's. "
-              f"The MCC-KF locks out (mean L_k < {LOCKOUT_WEIGHT:g} or a diverged flight) at sigma <= "
+              f"The MCC-KF locks out (mean L_k < {LOCKOUT_WEIGHT:g}, an estimator re-init after a lock-out, or a "
+              f"diverged flight) at sigma <= "
               f"{s['locks_out_at_or_below']} and is the KF (mean L_k > {KF_WEIGHT:g}) at sigma >= "
               f"{s['is_kf_at_or_above']} (None: not on this grid).", "",
               f"## q_integral (the same weight on the x, y, psi integrators; sigma = {s['chosen']:g})", "",
               "| q_integral | " + " | ".join(f"{SCENARIO_LABEL[sc]} {ESTIMATOR_LABEL[e]}" for sc in SCENARIOS
-                                             for e in ("kf", "mcc_kf")) + " | score | diverged | note |",
-              "|---|" + "---|" * (2 * len(SCENARIOS) + 3)]
+                                             for e in ("kf", "mcc_kf"))
+              + " | score | MSE true vs ref. (m²), all four | re-inits | diverged | note |",
+              "|---|" + "---|" * (2 * len(SCENARIOS) + 5)]
     for k, p in q["points"].items():
         note = []
         if p["q_integral"] == q["chosen"]:
@@ -201,7 +219,8 @@ def sweep_md(res: dict[str, Any]) -> str:
         if p["q_integral"] in q["plateau"]:
             note.append("plateau")
         lines.append(f"| {k} | " + " | ".join(iv(c["metric"]) for c in p["cells"].values())
-                     + f" | {iv(p['score'])} | {p['diverged']} | {', '.join(note)} |")
+                     + f" | {iv(p['score'])} | {iv(p['true_score'])} | {p['relocks']:g} | {p['diverged']} "
+                     + f"| {', '.join(note)} |")
     lines += ["", f"Chosen q_integral = {q['chosen']:g} on each of x, y, psi (best {q['best']:g}; "
               f"plateau {q['plateau']}).", "",
               "Defaults to set in common/config.py: "

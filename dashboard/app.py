@@ -4,8 +4,10 @@ commands a person gives from the page. It holds no estimation, UWB or control lo
 Threads: bus callbacks (in the bus thread) only store the latest messages. Bus timers, also in the bus
 thread, push the scene at SCENE_HZ inside `server.atomic()`, the plots at PLOT_HZ and the tables at
 PANEL_HZ, always from the newest state, so the page never falls behind a fast stack: it skips, it does
-not queue. viser runs GUI callbacks on its own threads; they only put a command on a queue, which a
-bus timer drains, so every publish happens in the bus thread.
+not queue. viser runs GUI callbacks on its own threads; they only read the widgets and put a command
+on a queue, drained in the bus thread (woken by ZenohBus.call_soon, else by a timer), so every publish
+and every check of a command happens in the bus thread. Impossible values are refused there, shown
+under "Messages" and as a notification on the page that sent them; nothing is published for them.
 
 Quaternions are (w, x, y, z) (viser's order); see dashboard/scene.py for frames.
 """
@@ -30,6 +32,7 @@ from common.config import StackConfig
 from common.errors import ConfigError
 from common.keys import Topic
 from common.messages import (
+    AnchorCommand,
     AnchorLayout,
     Estimate,
     Message,
@@ -80,6 +83,7 @@ class _Command:
     what: str
     topic: Topic
     build: Callable[[], Message]        # raises ConfigError for an impossible value
+    client: viser.ClientHandle | None   # the page it came from (told if it is refused)
     on_refused: Callable[[], None] | None = None
 
 
@@ -115,6 +119,7 @@ class Dashboard:
         self._health_wall: dict[str, float] = {}
         self._rows: deque[tuple[float, ...]] = deque(maxlen=PLOT_ROWS)
         self._rows_changed = False
+        self._plot_t0: float | None = None
         self._truth_trail: deque[np.ndarray] = deque(maxlen=TRAIL_POINTS)
         self._estimate_trail: deque[np.ndarray] = deque(maxlen=TRAIL_POINTS)
         self._layout_changed = False
@@ -126,6 +131,7 @@ class Dashboard:
         self._status_changed = True
         self.frames = 0
         self.frame_seconds = 0.0  # wall time spent building frames, total
+        self._rate_mark = (0, time.monotonic())  # (frames, wall) at the last status update
         self._last_push: dict[str, float] = {}
 
         self.anchor_positions = {a.id: np.asarray(a.position, dtype=float) for a in cfg.uwb.anchors}
@@ -185,84 +191,88 @@ class Dashboard:
         gui = server.gui
         gui.configure_theme(control_width="large", show_share_button=False, show_logo=False)
         cx, cy = self.bounds.centre
-        server.initial_camera.position = (cx - 4.5, cy - 7.5, 6.0)
-        server.initial_camera.look_at = (cx, cy, 0.8)
+        server.initial_camera.position = (cx - 0.5, cy - 7.0, 7.0)
+        server.initial_camera.look_at = (cx, cy + 0.3, 0.6)
         self.scene = SceneView(server)
         self.scene.set_room(self.anchor_positions, self.bounds)
 
-        self.status_md = gui.add_markdown("waiting for the stack...")
-        self.messages_md = gui.add_markdown("")
-        with gui.add_folder("Services"):
-            self.services_md = gui.add_markdown("no service seen yet")
+        # Left: the controls, which never move while a person uses them (nothing above them changes
+        # size), then the log of sent and refused commands. Right: everything that updates live.
         link = next(((lk.delay, lk.jitter, lk.loss) for lk in self.cfg.links
                      if lk.service == commands.LINK_SERVICE and lk.topic == commands.LINK_TOPIC), (0.0, 0.0, 0.0))
         self.controls = build_controls(gui, self.cfg, link)
         self._wire(self.controls)
-
-        plots = gui.add_panel()
-        with plots.add_tab("Plots"):
-            self.plots = Plots(gui)
-        plots.dock_right()
-        plots.set_width(460)
+        with gui.add_folder("Messages"):
+            self.messages_md = gui.add_markdown("no command sent yet")
+        live = gui.add_panel()
+        with live.add_tab("Live"):
+            self.status_md = gui.add_markdown("waiting for the stack...")
+            with gui.add_folder("Services"):
+                self.services_md = gui.add_markdown("no service seen yet")
+            with gui.add_folder("Plots"):
+                self.plots = Plots(gui)
+        gui.main_panel.dock_left()
+        live.dock_right()
+        live.set_width(440)
 
     def _wire(self, c: Controls) -> None:
         c.move_setpoint.on_click(self._gui(self._on_move_setpoint))
         c.estimator.on_update(self._gui(self._on_estimator_choice))
-        c.apply_sigma.on_click(self._gui(lambda: self._send_estimator(reset=False, what="sigma")))
-        c.reset_estimator.on_click(self._gui(lambda: self._send_estimator(reset=True, what="reset")))
+        c.apply_sigma.on_click(self._gui(lambda client: self._send_estimator(client, reset=False, what="sigma")))
+        c.reset_estimator.on_click(self._gui(lambda client: self._send_estimator(client, reset=True, what="reset")))
         for aid, box in c.occlude.items():
             box.on_update(self._gui(self._occlusion_handler(aid)))
         c.apply_nlos.on_click(self._gui(self._on_apply_nlos))
         c.apply_link.on_click(self._gui(self._on_apply_link))
 
     @staticmethod
-    def _gui(handler: Callable[[], None]) -> Callable[[viser.GuiEvent[Any]], None]:
-        """A viser callback that runs `handler` only for a person's change (client set), not for the
-        dashboard's own updates of a widget (client None)."""
+    def _gui(handler: Callable[[viser.ClientHandle], None]) -> Callable[[viser.GuiEvent[Any]], None]:
+        """A viser callback that runs handler(client) only for a person's change (client set), not for
+        the dashboard's own updates of a widget (client None)."""
         def callback(event: viser.GuiEvent[Any]) -> None:
             if event.client is not None:
-                handler()
+                handler(event.client)
         return callback
 
     # GUI callbacks (viser threads): read the widgets, queue the command.
 
-    def _on_move_setpoint(self) -> None:
+    def _on_move_setpoint(self, client: viser.ClientHandle) -> None:
         c = self.controls
         x, y, psi = c.setpoint_x.value, c.setpoint_y.value, c.setpoint_psi.value
         bounds = self.bounds
         self._queue(_Command(f"setpoint x={x:g} m y={y:g} m psi={psi:g} rad", Topic.SETPOINT,
-                             lambda: commands.setpoint_command(x, y, psi, bounds)))
+                             lambda: commands.setpoint_command(x, y, psi, bounds), client))
 
-    def _on_estimator_choice(self) -> None:
+    def _on_estimator_choice(self, client: viser.ClientHandle) -> None:
         self._held["estimator"] = time.monotonic() + WIDGET_HOLD
-        self._send_estimator(reset=False, what="switch")
+        self._send_estimator(client, reset=False, what="switch")
 
-    def _send_estimator(self, *, reset: bool, what: str) -> None:
+    def _send_estimator(self, client: viser.ClientHandle, *, reset: bool, what: str) -> None:
         c = self.controls
         kind = LABEL_KINDS.get(c.estimator.value, c.estimator.value)
         sigma = c.sigma.value
         label = {"switch": f"estimator {KIND_LABELS.get(kind, kind)} (sigma {sigma:g})",
                  "sigma": f"estimator sigma {sigma:g}", "reset": "estimator reset"}[what]
         self._queue(_Command(label, Topic.ESTIMATOR_CMD,
-                             lambda: commands.estimator_command(kind, sigma, reset=reset),
+                             lambda: commands.estimator_command(kind, sigma, reset=reset), client,
                              on_refused=self._show_reported_estimator))
 
-    def _occlusion_handler(self, anchor_id: int) -> Callable[[], None]:
-        def handler() -> None:
+    def _occlusion_handler(self, anchor_id: int) -> Callable[[viser.ClientHandle], None]:
+        def handler(client: viser.ClientHandle) -> None:
             box = self.controls.occlude[anchor_id]
             occluded = bool(box.value)
             self._held[f"anchor{anchor_id}"] = time.monotonic() + WIDGET_HOLD
             self._queue(_Command(f"{'occlude' if occluded else 'clear'} anchor {anchor_id}", Topic.ANCHOR_CMD,
-                                 lambda: self._anchor_cmd(anchor_id, occluded),
+                                 lambda: self._anchor_cmd(anchor_id, occluded), client,
                                  on_refused=lambda: self._show_reported_occlusion(anchor_id)))
         return handler
 
-    def _on_apply_nlos(self) -> None:
+    def _on_apply_nlos(self, client: viser.ClientHandle) -> None:
         c = self.controls
         bias, spread, dropout, heavy = c.nlos_bias.value, c.nlos_spread.value, c.nlos_dropout.value, c.heavy_tail.value
-        for aid in sorted(self.controls.occlude):
+        for aid in sorted(self.anchor_occluded):  # a dict the bus thread replaces, never mutates
             self._queue(_Command(f"anchor {aid} NLOS bias {bias:g} m, spread {spread:g} m, dropout {dropout:g}",
-                                 Topic.ANCHOR_CMD, self._nlos_builder(aid, bias, spread, dropout, heavy)))
+                                 Topic.ANCHOR_CMD, self._nlos_builder(aid, bias, spread, dropout, heavy), client))
 
     def _nlos_builder(self, anchor_id: int, bias: float, spread: float, dropout: float,
                       heavy: bool) -> Callable[[], Message]:
@@ -271,11 +281,11 @@ class Dashboard:
             anchor_id, occluded=self.anchor_occluded.get(anchor_id, False), nlos_bias=bias, nlos_spread=spread,
             nlos_dropout=dropout, heavy_tail=heavy)
 
-    def _on_apply_link(self) -> None:
+    def _on_apply_link(self, client: viser.ClientHandle) -> None:
         c = self.controls
         delay, jitter, loss = c.link_delay.value, c.link_jitter.value, c.link_loss.value
         self._queue(_Command(f"link delay {delay:g} s jitter {jitter:g} s loss {loss:g}", Topic.LINK_CMD,
-                             lambda: commands.link_command(delay, jitter, loss)))
+                             lambda: commands.link_command(delay, jitter, loss), client))
 
     def _queue(self, cmd: _Command) -> None:
         if self._closed:
@@ -308,13 +318,15 @@ class Dashboard:
             except ConfigError as exc:
                 self._say(f"**Refused:** {exc}")
                 log.info("dashboard refused %s: %s", cmd.what, exc)
+                if cmd.client is not None:
+                    cmd.client.add_notification("Refused", str(exc), color="red", auto_close_seconds=8.0)
                 if cmd.on_refused is not None:
                     cmd.on_refused()
                 continue
             msg.stamp = self.bus.now()
             self.bus.publish(cmd.topic, msg)
-            if cmd.topic is Topic.ANCHOR_CMD and hasattr(msg, "heavy_tail"):
-                self._heavy_tail[msg.anchor_id] = msg.heavy_tail  # type: ignore[attr-defined]
+            if isinstance(msg, AnchorCommand):
+                self._heavy_tail[msg.anchor_id] = msg.heavy_tail  # not in AnchorLayout: remember it
             self._say(f"Sent: {cmd.what}")
             log.info("dashboard sent %s", cmd.what)
 
@@ -325,13 +337,15 @@ class Dashboard:
     def _show_reported_estimator(self) -> None:
         self._held.pop("estimator", None)
         if self.estimate is not None:
-            self.controls.estimator.value = KIND_LABELS.get(self.estimate.estimator, self.estimate.estimator)  # type: ignore[misc]  # viser's value setter
+            kind = self.estimate.estimator
+            if kind in KIND_LABELS:
+                _show(self.controls.estimator, KIND_LABELS[kind])
 
     def _show_reported_occlusion(self, anchor_id: int) -> None:
         self._held.pop(f"anchor{anchor_id}", None)
         box = self.controls.occlude.get(anchor_id)
         if box is not None:
-            box.value = self.anchor_occluded.get(anchor_id, False)  # type: ignore[misc]  # viser's value setter
+            _show(box, self.anchor_occluded.get(anchor_id, False))
 
     # Bus callbacks: store, nothing more.
 
@@ -346,8 +360,10 @@ class Dashboard:
         s = m.state
         ex, ey = s[X] - t.position[0], s[Y] - t.position[1]
         r = self.reference
-        self._rows.append((m.stamp, r[0], t.position[0], s[X], r[1], t.position[1], s[Y], math.hypot(ex, ey),
-                           m.mcc_weight, m.nis))
+        if self._plot_t0 is None:
+            self._plot_t0 = m.stamp  # plots count from the first estimate (bus time may be Unix time)
+        self._rows.append((m.stamp - self._plot_t0, r[0], t.position[0], s[X], r[1], t.position[1], s[Y],
+                           math.hypot(ex, ey), m.mcc_weight, m.nis))
         self._rows_changed = True
 
     def _on_fix(self, m: UwbFix) -> None:
@@ -421,7 +437,7 @@ class Dashboard:
                 add_occlude_checkbox(self.server.gui, self.controls, aid, occ)
                 self.controls.occlude[aid].on_update(self._gui(self._occlusion_handler(aid)))
             elif self._held.get(f"anchor{aid}", 0.0) < wall:
-                box.value = occ  # type: ignore[misc]  # viser's value setter
+                _show(box, occ)
 
     def _frame(self) -> SceneFrame:
         truth = self.truth
@@ -470,19 +486,31 @@ class Dashboard:
             "no service seen yet"
         est = self.estimate
         held = self._held.get("estimator", 0.0) >= wall
-        if est is not None and not held:
-            self.controls.estimator.value = KIND_LABELS.get(est.estimator, est.estimator)  # type: ignore[misc]  # viser's value setter
+        if est is not None and not held and est.estimator in KIND_LABELS:
+            _show(self.controls.estimator, KIND_LABELS[est.estimator])
         states = classify_anchors(list(self.anchor_positions),
                                   [self.anchor_occluded.get(a, False) for a in self.anchor_positions], self.ranges)
-        occluded = [str(a) for a, s in states.items() if s is AnchorState.OCCLUDED]
+        self.scene.update_labels(states)
+        # Occlusion as the UWB service holds it (steady); dropouts of the latest round (flickering).
+        occluded = [str(a) for a, occ in self.anchor_occluded.items() if occ]
         dropped = [str(a) for a, s in states.items() if s is AnchorState.DROPPED]
         r = self.reference
         lines = [f"**t** {now:.1f} s (bus) · **estimator** {est.estimator if est else '-'}"
                  f" · **setpoint** ({r[0]:.2f}, {r[1]:.2f}) m, {r[2]:.2f} rad",
-                 f"**anchors** occluded: {', '.join(occluded) or 'none'} · dropped out: {', '.join(dropped) or 'none'}"]
+                 f"**anchors occluded** {', '.join(occluded) or 'none'}"
+                 f" · **dropped out now** {', '.join(dropped) or 'none'}"]
         if est is not None:
             lines.append(f"**L_k** {est.mcc_weight:.3f} · **nis** {est.nis:.2f} · "
                          f"{'accepted' if est.accepted else 'gated out'}")
-        if self.frames:
-            lines.append(f"scene {self.frames} frames, {1e3 * self.frame_seconds / self.frames:.1f} ms each")
+        frames0, wall0 = self._rate_mark
+        if self.frames > frames0 and wall > wall0:
+            lines.append(f"scene updates {(self.frames - frames0) / (wall - wall0):.1f} Hz, "
+                         f"{1e3 * self.frame_seconds / self.frames:.1f} ms each")
+        self._rate_mark = (self.frames, wall)
         self.status_md.content = "\n\n".join(lines)
+
+
+def _show(handle: Any, value: Any) -> None:
+    """Set a widget to what a service reports. viser calls the widget's callbacks with client None,
+    which the dashboard ignores, so this sends no command."""
+    handle.value = value

@@ -7,7 +7,6 @@ every command to the bus thread. Labels are stable: tests and people find contro
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -23,6 +22,7 @@ KIND_LABELS = {"kf": "KF", "mcc_kf": "MCC-KF", "gated_kf": "gated KF"}
 LABEL_KINDS = {v: k for k, v in KIND_LABELS.items()}
 
 NOT_COUNTED_AS_REJECTED = ("link_loss",)  # emulated link loss is not a rejected message
+MAX_REASONS = 4  # "topic/reason" counters listed per service
 
 
 def occlude_label(anchor_id: int) -> str:
@@ -104,13 +104,13 @@ _PLOTS: dict[str, tuple[str, tuple[tuple[str, str], ...]]] = {
 
 
 class Plots:
-    """uPlot charts of x, y, estimation error, L_k and nis against bus time."""
+    """uPlot charts of x, y, estimation error, L_k and nis against bus time (s since the first estimate)."""
 
     def __init__(self, gui: viser.GuiApi) -> None:
         self.handles: dict[str, viser.GuiUplotHandle] = {}
         empty = np.zeros(2)
         for key, (title, series) in _PLOTS.items():
-            specs = (uplot.Series(label="t (s)"),
+            specs = (uplot.Series(label="t (s) since the first estimate"),
                      *(uplot.Series(label=label, stroke=colour, width=1.5) for label, colour in series))
             self.handles[key] = gui.add_uplot(
                 tuple(empty for _ in specs), specs, title=title, scales={"x": uplot.Scale(time=False)},
@@ -137,8 +137,8 @@ def services_table(names: Sequence[str], alive: dict[str, bool], health: dict[st
     """Markdown table of every service: liveliness (zenoh token, else recent health), state,
     counters, and the rejected messages by "topic/reason"."""
     fresh_set = set(fresh)
-    lines = ["| service | alive | state | received | published | rejected | by reason |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| service | alive | state | received | published | rejected |", "|---|---|---|---|---|---|"]
+    notes = []
     for name in names:
         if name in alive:
             status = "alive" if alive[name] else "gone"
@@ -146,14 +146,13 @@ def services_table(names: Sequence[str], alive: dict[str, bool], health: dict[st
             status = "alive (health)" if name in fresh_set else "silent"
         h = health.get(name)
         if h is None:
-            lines.append(f"| {name} | {status} | | | | | |")
+            lines.append(f"| {name} | {status} | | | | |")
             continue
-        reasons = ", ".join(f"{k} {n}" for k, n in sorted(h.dropped.items(), key=lambda kv: -kv[1])[:4])
         state = h.state.replace("|", "/")
-        lines.append(f"| {name} | {status} | {state} | {h.received} | {h.published} | {rejected(h.dropped)} "
-                     f"| {reasons} |")
+        lines.append(f"| {name} | {status} | {state} | {h.received} | {h.published} | {rejected(h.dropped)} |")
+        if h.dropped:
+            top = sorted(h.dropped.items(), key=lambda kv: -kv[1])[:MAX_REASONS]
+            notes.append(f"- {name}: " + ", ".join(f"{k} {n}" for k, n in top))
+    if notes:
+        lines += ["", "dropped by topic/reason:", "", *notes]
     return "\n".join(lines)
-
-
-def fmt(value: float) -> str:
-    return "-" if not math.isfinite(value) else f"{value:.3f}"

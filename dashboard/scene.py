@@ -154,9 +154,9 @@ def layout_positions(layout: AnchorLayout) -> dict[int, np.ndarray]:
     return {aid: p[i] for i, aid in enumerate(layout.anchor_ids)}
 
 
-# The quadrotor: an X frame with 0.25 m arms, hub and four rotors, in body FLU.
-ARM = 0.25
-ROTOR_RADIUS = 0.09
+# The quadrotor: an X frame with 0.3 m arms, hub and four rotors, in body FLU.
+ARM = 0.3
+ROTOR_RADIUS = 0.11
 _ROTORS = tuple((ARM * math.cos(a), ARM * math.sin(a)) for a in (math.pi / 4, -math.pi / 4,
                                                                 3 * math.pi / 4, -3 * math.pi / 4))
 
@@ -217,6 +217,8 @@ class SceneView:
         scene = server.scene
         self.scene = scene
         scene.set_up_direction("+z")
+        # Shadows cost a second render pass per frame; a scene updated at 25 Hz does without them.
+        scene.configure_default_lights(True, cast_shadow=False)
         scene.add_frame("/world", show_axes=True, axes_length=0.6, axes_radius=0.015)
         self.grid: viser.GridHandle | None = None
         self.bounds_outline: viser.LineSegmentsHandle | None = None
@@ -224,13 +226,17 @@ class SceneView:
                                            viser.LineSegmentsHandle]] = {}
         self.anchor_positions: dict[int, np.ndarray] = {}
         self._anchor_shown: dict[int, AnchorState] = {}
+        self._anchor_labelled: dict[int, AnchorState] = {}
         self.truth = Quadrotor(scene, "/truth", TRUTH_COLOUR, None)
         self.ghost = Quadrotor(scene, "/estimate", GHOST_COLOUR, 0.35)
         self.truth.visible = False
         self.ghost.visible = False
+        # The setpoint on the floor, with a line up to the hover height, so it does not hide the vehicle.
         self.setpoint = scene.add_frame("/setpoint", show_axes=True, axes_length=0.3, axes_radius=0.01,
                                         origin_radius=0.03, origin_color=(240, 200, 0))
-        self.setpoint_label = scene.add_label("/setpoint/label", "setpoint", position=(0.0, 0.0, 0.08))
+        self.setpoint_label = scene.add_label("/setpoint/label", "setpoint", position=(0.05, 0.05, 0.0))
+        self.setpoint_post = scene.add_line_segments("/setpoint/post", np.array([[[0, 0, 0], [0, 0, 1.0]]]),
+                                                     (240, 200, 0), thickness=0.006)
         empty = np.zeros((1, 2, 3), dtype=np.float32)
         self.rays = scene.add_line_segments("/rays", empty, RAY_LOS, thickness=0.012, visible=False)
         self.truth_trail = scene.add_line_segments("/trail/truth", empty, TRUTH_TRAIL, thickness=0.01,
@@ -261,6 +267,7 @@ class SceneView:
                 for node in self.anchor_nodes.pop(aid):
                     node.remove()
                 self._anchor_shown.pop(aid, None)
+                self._anchor_labelled.pop(aid, None)
         for aid, p in self.anchor_positions.items():
             nodes = self.anchor_nodes.get(aid)
             post = np.array([[[p[0], p[1], 0.0], p]], dtype=np.float32)
@@ -289,13 +296,13 @@ class SceneView:
             self.ghost.set_pose(frame.estimate_position, frame.estimate_attitude)
             self.ghost.visible = True
         r = frame.reference
-        self.setpoint.position = np.array([r[0], r[1], frame.reference_z])
+        self.setpoint.position = np.array([r[0], r[1], 0.0])
         self.setpoint.wxyz = euler_to_wxyz(0.0, 0.0, r[2])
+        self.setpoint_post.points = np.array([[[0.0, 0.0, 0.0], [0.0, 0.0, frame.reference_z]]], dtype=np.float32)
         for aid, state in frame.anchor_states.items():
             nodes = self.anchor_nodes.get(aid)
             if nodes is not None and self._anchor_shown.get(aid) != state:
                 nodes[0].color = ANCHOR_COLOURS[state]
-                nodes[1].text = f"anchor {aid}: {state.value}"
                 self._anchor_shown[aid] = state
         _set_segments(self.truth_trail, polyline_segments(frame.truth_trail), None)
         _set_segments(self.estimate_trail, polyline_segments(frame.estimate_trail), None)
@@ -308,6 +315,15 @@ class SceneView:
             self.fixes.points = frame.fixes.astype(np.float32)
             self.fixes.colors = colours.astype(np.uint8)
             self.fixes.visible = True
+
+
+    def update_labels(self, states: dict[int, AnchorState]) -> None:
+        """Name each anchor's state in its label (a DOM update, so the caller does it at a low rate)."""
+        for aid, state in states.items():
+            nodes = self.anchor_nodes.get(aid)
+            if nodes is not None and self._anchor_labelled.get(aid) != state:
+                nodes[1].text = f"anchor {aid}: {state.value}"
+                self._anchor_labelled[aid] = state
 
 
 def _set_segments(handle: viser.LineSegmentsHandle, points: np.ndarray, colours: np.ndarray | None) -> None:
