@@ -51,11 +51,11 @@ def run_service(name: str, cfg: StackConfig, conf: zenoh.Config, *, time_scale: 
         epoch = 0.0  # bus time = Unix time: processes on NTP-synchronised machines agree
     keys = Keys(cfg.root, cfg.vehicle)
     with ZenohBus(name, keys, conf=conf, links=cfg.links, bus_cfg=cfg.bus, time_scale=time_scale,
-                  epoch=epoch) as bus:
+                  epoch=epoch) as bus, contextlib.ExitStack() as running:
         if name == "dashboard":
             from dashboard.app import Dashboard
 
-            Dashboard(bus, cfg, host=dashboard_bind[0], port=dashboard_bind[1])
+            running.enter_context(Dashboard(bus, cfg, host=dashboard_bind[0], port=dashboard_bind[1]))
         else:
             build_service(name, bus, cfg)
         log.info("%s running for vehicle %s under %s", name, cfg.vehicle, keys.prefix)
@@ -82,8 +82,9 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest) -> 
     whole_stack = set(machine.services) == set(SERVICE_NAMES)
     if not whole_stack and machine.time_scale != 1.0:
         raise ConfigError("a time scale other than 1 needs the whole stack on one machine (one shared epoch)")
-    # Bus time starts at 0 for a whole stack on one machine; across machines it is Unix time.
-    epoch = time.time() if whole_stack else 0.0
+    # At time scale 1 bus time is Unix time, so a dashboard or service started later on any machine
+    # agrees with it; a scaled stack counts from its own start (joining processes need its --epoch).
+    epoch = 0.0 if machine.time_scale == 1.0 else time.time()
     children: dict[str, subprocess.Popen[bytes]] = {}
     with contextlib.ExitStack() as stack:
         if machine.router_listen:
@@ -104,6 +105,8 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest) -> 
         if machine.dashboard:
             host = "127.0.0.1" if machine.dashboard_host == "0.0.0.0" else machine.dashboard_host
             print(f"dashboard: http://{host}:{machine.dashboard_port}/")
+        if epoch:
+            print(f"bus time counts from {epoch!r}: processes that join this stack need --epoch {epoch!r}")
         print("Ctrl-C stops everything", flush=True)
         code = 0
         while not stop.wait(0.2):

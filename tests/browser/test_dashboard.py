@@ -123,8 +123,8 @@ def test_impossible_commands_are_refused_on_the_page_and_never_published(live: L
     expect(page.get_by_text(re.compile(r"Refused: estimator sigma must be > 0"))).to_be_visible(timeout=UI_TIMEOUT)
     page.screenshot(path=str(artifacts / "dashboard-refused.png"))
 
-    # A valid link command afterwards: once it arrives, everything sent before it has arrived too
-    # (one publisher, one key, in order), so the refused ones were never published.
+    # A valid link command afterwards: the dashboard publishes in order from one thread on one zenoh
+    # session, so once this one has arrived, anything sent before it would have arrived too.
     _number(page, "link delay (s)", 0.02)
     page.get_by_role("button", name="Apply link").click(timeout=UI_TIMEOUT)
     wait_for(lambda: len(rec.link_cmds) > 0, 20, "the valid link command on the bus")
