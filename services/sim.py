@@ -9,8 +9,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from common.bus.sim_bus import SimLoop
 
+from common.bus.sim_bus import SimLoop
 from common.config import StackConfig
 from common.errors import ConfigError
 from common.keys import Keys, Topic
