@@ -66,6 +66,12 @@ ZENOH_DEFAULT_SEEDS = 4
 DEFAULT_SEEDS = 30
 
 
+def paper_config(cfg: StackConfig) -> StackConfig:
+    """cfg as the paper flew it where our defaults differ: the paper's controller (eq. 17) has no
+    anti-windup, so the "paper" row runs without it and an extra row shows it on."""
+    return replace(cfg, controller=replace(cfg.controller, anti_windup=False))
+
+
 def scenario_config(cfg: StackConfig, scenario: str) -> StackConfig:
     """cfg with the pre-filter of `scenario` ("median" or "none"); failed fixes are published as
     zeros in both, as the Pozyx firmware does; the median then sees them among its 5 fixes."""
@@ -276,6 +282,11 @@ def table_md(results: dict[str, Any]) -> str:
                          f"| {_fmt(m['rmse_est_vs_true'])} | {e['mean_mcc_weight']['value']:.3f} "
                          f"| {e['zero_fixes']['value']:.1f} | {e['relocks']:g} ({len(e['relocked_seeds'])}) "
                          f"| {_div(e)} |")
+            if "metrics_converged" in e:
+                c = e["metrics_converged"]
+                lines.append(f"| {SCENARIO_LABEL[scen]} | {ESTIMATOR_LABEL[est]}, the {e['n'] - e['diverged']} "
+                             f"converged flights | {_fmt(c['mse_est_vs_ref'])} | | {_fmt(c['mse_true_vs_ref'])} "
+                             f"| {_fmt(c['rmse_est_vs_true'])} | | | | |")
     lines += ["", "| pre-filter | decrease, MSE est. vs ref. | paper | decrease, MSE true vs ref. "
               "| decrease, RMSE est. vs true | MCC-KF better (seeds, paper metric) |",
               "|---|---|---|---|---|---|"]
@@ -288,6 +299,11 @@ def table_md(results: dict[str, Any]) -> str:
                      f"| {100 * PAPER_TABLE_II[scen]['decrease']:.1f} % | {_fmt(d['mse_true_vs_ref'], pct=True)} "
                      f"| {_fmt(d['rmse_est_vs_true'], pct=True)} "
                      f"| {p['mcc_better_seeds']['mse_est_vs_ref']}/{p['n']} |")
+        if "decrease_converged" in p:
+            dc = p["decrease_converged"]
+            lines.append(f"| {SCENARIO_LABEL[scen]}, the {p['pairs_both_converged']} seeds where both converged "
+                         f"| {_fmt(dc['mse_est_vs_ref'], pct=True)} | | {_fmt(dc['mse_true_vs_ref'], pct=True)} "
+                         f"| {_fmt(dc['rmse_est_vs_true'], pct=True)} | |")
     if any(e.get("after_occlusion") for entry in paper["scenarios"].values()
            for e in entry["estimators"].values()):
         lines += ["", f"After the occlusion (t >= {results['occlusion_t']:g} s), MSE est. vs ref. (m²):", "",
@@ -299,8 +315,9 @@ def table_md(results: dict[str, Any]) -> str:
     others = [name for name in rows if name != "paper"]
     if others:
         lines += ["", "## Extra rows (each a change to the paper row; MSE est. vs ref., m²)", "",
-                  "| row | pre-filter | KF | MCC-KF | decrease | MCC-KF re-inits (flights) | diverged KF / MCC-KF |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| row | pre-filter | KF | MCC-KF | decrease | decrease, seeds where both converged "
+                  "| MCC-KF re-inits (flights) | diverged KF / MCC-KF |",
+                  "|---|---|---|---|---|---|---|---|"]
         for name in others:
             r = rows[name]
             for scen, entry in r["scenarios"].items():
@@ -311,9 +328,12 @@ def table_md(results: dict[str, Any]) -> str:
                     if entry["borrowed_from"].get(est):
                         txt += " (paper row)"
                     cells.append(txt)
-                dec = _fmt(entry["paired"]["decrease"]["mse_est_vs_ref"], pct=True) if "paired" in entry else "-"
+                pr = entry.get("paired", {})
+                dec = _fmt(pr["decrease"]["mse_est_vs_ref"], pct=True) if pr else "-"
+                dec_c = (f"{_fmt(pr['decrease_converged']['mse_est_vs_ref'], pct=True)} "
+                         f"({pr['pairs_both_converged']})") if "decrease_converged" in pr else "(all)"
                 m = es["mcc_kf"]
-                lines.append(f"| {r['label']} | {SCENARIO_LABEL[scen]} | {cells[0]} | {cells[1]} | {dec} "
+                lines.append(f"| {r['label']} | {SCENARIO_LABEL[scen]} | {cells[0]} | {cells[1]} | {dec} | {dec_c} "
                              f"| {m['relocks']:g} ({len(m['relocked_seeds'])}) "
                              f"| {_div(es['kf'])} / {_div(es['mcc_kf'])} |")
     if "transport_agreement" in results:
@@ -366,15 +386,15 @@ def _flight_records(outcomes: Sequence[Outcome]) -> list[dict[str, Any]]:
              "dropped": o.dropped, "error": o.error, "wall_s": o.wall, "cpu_s": o.cpu} for o in outcomes]
 
 
-def _json_safe(x: Any) -> Any:
+def json_safe(x: Any) -> Any:
     if isinstance(x, float) and not math.isfinite(x):
         return str(x)
     if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
+        return {str(k): json_safe(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
-        return [_json_safe(v) for v in x]
+        return [json_safe(v) for v in x]
     if isinstance(x, np.floating | np.integer | np.bool_):
-        return _json_safe(x.item())
+        return json_safe(x.item())
     return x
 
 
@@ -426,13 +446,13 @@ def run(base: StackConfig, seeds: Sequence[int], seconds: float, *, transport: s
     out.mkdir(parents=True, exist_ok=True)
     results["figures"] = write_figures(outcomes, base, out, transport)
     results["flights"] = _flight_records(outcomes)
-    (out / "results.json").write_text(json.dumps(_json_safe(results), indent=1, sort_keys=False) + "\n")
+    (out / "results.json").write_text(json.dumps(json_safe(results), indent=1, sort_keys=False) + "\n")
     (out / "table.md").write_text(table_md(results))
     return results
 
 
 def main(ns: argparse.Namespace) -> int:
-    base = load_config(ns.config) if getattr(ns, "config", None) else StackConfig()
+    base = paper_config(load_config(ns.config) if getattr(ns, "config", None) else StackConfig())
     n = ns.seeds if ns.seeds is not None else (ZENOH_DEFAULT_SEEDS if ns.transport == "zenoh" else DEFAULT_SEEDS)
     if n < 2:
         raise ConfigError(f"--seeds must be >= 2 for an interval over seeds, got {n}")

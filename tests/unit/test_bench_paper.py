@@ -50,6 +50,11 @@ def test_scenarios_set_the_pre_filter_and_zero_fixes() -> None:
     assert med.uwb.zero_on_failure and none.uwb.zero_on_failure
 
 
+def test_the_paper_row_flies_without_anti_windup_as_the_paper_does() -> None:
+    base = replace(StackConfig(), controller=replace(StackConfig().controller, anti_windup=True))
+    assert not paper.paper_config(base).controller.anti_windup
+
+
 def test_extra_rows_cover_both_readings_denominators_delays_and_anti_windup() -> None:
     base = StackConfig()
     rows = {r.name: r for r in paper.extra_rows(base)}
