@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import re
 import threading
-import time
 import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
@@ -88,16 +87,6 @@ class Recorder:
 def service_row(page: Page, name: str) -> Locator:
     """The row of service `name` in the page's services table, if it reads alive."""
     return page.get_by_role("row", name=re.compile(rf"^{name} alive\b"))
-
-
-def wait_for(condition: Callable[[], bool], timeout: float, what: str, poll: float = 0.05) -> None:
-    """Return once condition() holds; fail naming `what` after `timeout` s of wall time."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return
-        time.sleep(poll)
-    pytest.fail(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
 @dataclass

@@ -12,7 +12,8 @@ from playwright.sync_api import Page, expect
 
 from common.keys import Topic
 from services.graph import SERVICE_NAMES
-from tests.browser.conftest import UI_TIMEOUT, LiveDashboard, service_row, wait_for
+from tests.browser.conftest import UI_TIMEOUT, LiveDashboard, service_row
+from tests.waiting import wait_for
 
 pytestmark = pytest.mark.browser
 

@@ -4,13 +4,10 @@ from __future__ import annotations
 
 import contextlib
 import threading
-import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import replace
 from typing import Any
-
-import pytest
 
 from common.bus.base import Bus
 from common.bus.zenoh_bus import ZenohBus
@@ -67,16 +64,6 @@ def probe_on(endpoint: str, cfg: StackConfig, time_scale: float, epoch: float) -
             stop.set()
             bus.stop()
             spinner.join(5)
-
-
-def wait_for(condition: Callable[[], bool], timeout: float, what: str, poll: float = 0.05) -> None:
-    """Return once condition() holds; fail naming `what` after `timeout` s of wall time."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return
-        time.sleep(poll)
-    pytest.fail(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
 def horizontal_error(probe: Probe, reference: tuple[float, float]) -> float:

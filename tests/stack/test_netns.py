@@ -16,7 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.stack.conftest import horizontal_error, probe_on, unique_config, wait_for
+from tests.stack.conftest import horizontal_error, probe_on, unique_config
+from tests.waiting import wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.netns]
 TIME_SCALE = 4.0

@@ -10,7 +10,8 @@ import zenoh
 from common.keys import Topic
 from common.messages import Command, ImuSample, UwbFix, encode
 from services.inprocess import start_stack
-from tests.stack.conftest import Probe, horizontal_error, unique_config, wait_for
+from tests.stack.conftest import Probe, horizontal_error, unique_config
+from tests.waiting import wait_for
 
 TIME_SCALE = 4.0  # bus time runs 4x the wall clock: a 40 s flight takes 10 s
 

@@ -14,7 +14,8 @@ import pytest
 
 from services.graph import SERVICE_NAMES
 from services.inprocess import free_tcp_port
-from tests.stack.conftest import horizontal_error, probe_on, unique_config, wait_for
+from tests.stack.conftest import horizontal_error, probe_on, unique_config
+from tests.waiting import wait_for
 
 pytestmark = pytest.mark.slow
 TIME_SCALE = 4.0
