@@ -166,6 +166,7 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+AT_ZERO = ("uwb", "plant")  # services whose own clocks start at construction: built at bus time 0
 ZENOH_WARM_UP = 0.5  # s of simulated time flown on the deterministic transport first
 ZENOH_START_MARGIN = 1.0  # s of wall time to build and start the services before bus time 0
 
@@ -196,40 +197,44 @@ def fly_zenoh(cfg: StackConfig, seconds: float,
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     keys = Keys(cfg.root, cfg.vehicle)
     with zenoh.open(make_config(mode="router", listen=[endpoint], multicast=False)):
-        names = ("recorder", *(n for n in SERVICE_NAMES if n != "plant"), "plant")  # plant last: it starts the clock
+        early = tuple(n for n in SERVICE_NAMES if n not in AT_ZERO)
+        names = ("recorder", *early, *AT_ZERO)
         sessions = {n: zenoh.open(make_config(mode="client", connect=[endpoint], multicast=False)) for n in names}
         buses: dict[str, ZenohBus] = {}
         services: dict[str, Any] = {}
         threads: list[threading.Thread] = []
         stop = threading.Event()
+
+        def start(n: str) -> None:
+            th = threading.Thread(target=buses[n].spin, args=(stop,), name=f"zenoh-{n}", daemon=True)
+            th.start()
+            threads.append(th)
+
         try:
-            # Bus time 0 lies START_MARGIN ahead: the other services are built and spinning (and
-            # their routes settled) before it; the plant, whose clock starts the flight, is built at 0.
+            # Bus time 0 lies START_MARGIN ahead: the event-driven services are built and spinning
+            # (and their routes settled) before it; the services whose clocks start when they are
+            # built (plant: its state's time; uwb: the occlusion schedule) are built at 0.
             epoch = time.time() + ZENOH_START_MARGIN
             for n in names:
                 buses[n] = ZenohBus(n, keys, session=sessions[n], links=cfg.links if n != "recorder" else (),
                                     bus_cfg=cfg.bus, time_scale=time_scale, epoch=epoch, seed=cfg.seed)
             recorder = FlightRecorder(buses["recorder"], cfg.controller.reference)
-            for n in names[1:-1]:
+            for n in early:
                 services[n] = build_service(n, buses[n], cfg)
             buses["recorder"].publish(Topic.SETPOINT, Setpoint(stamp=buses["recorder"].now(),
                                                                reference=list(cfg.controller.reference)))
-            for n, bus in buses.items():
-                if n == "plant":
-                    continue
-                th = threading.Thread(target=bus.spin, args=(stop,), name=f"zenoh-{n}", daemon=True)
-                th.start()
-                threads.append(th)
-            plant_bus = buses["plant"]
-            if plant_bus.now() < 0:
-                time.sleep(-plant_bus.now() / time_scale)
+            for n in ("recorder", *early):
+                start(n)
+            clock = buses["recorder"]
+            if clock.now() < 0:
+                time.sleep(-clock.now() / time_scale)
             else:
-                log.warning("zenoh flight: services took longer than %.1f s to start; the plant starts %.2f s "
-                            "of bus time late", ZENOH_START_MARGIN, plant_bus.now())
-            services["plant"] = build_service("plant", plant_bus, cfg)
-            th = threading.Thread(target=plant_bus.spin, args=(stop,), name="zenoh-plant", daemon=True)
-            th.start()
-            threads.append(th)
+                log.warning("zenoh flight: services took longer than %.1f s to start; the flight starts %.2f s "
+                            "of bus time late", ZENOH_START_MARGIN, clock.now())
+            for n in AT_ZERO:
+                services[n] = build_service(n, buses[n], cfg)
+            for n in AT_ZERO:
+                start(n)
             clock = buses["recorder"]
             while not stop.is_set():
                 left = (seconds - clock.now()) / time_scale
