@@ -170,7 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--sigmas", default=None, help="comma-separated sigma grid (default 0.5..1000, 12 points)")
     bp.add_argument("--q-integrals", default=None, help="comma-separated q_integral grid (default 1e-6..1e-1)")
     bp.add_argument("--rounds", type=int, default=2,
-                    help="at most this many rounds of sigma then q_integral sweeps (stops when sigma is stable)")
+                    help="at most this many rounds of sigma then q_integral sweeps (stop when neither changes)")
     bp.add_argument("--seconds", type=float, default=60.0)
     bp.add_argument("--jobs", type=int, default=None)
     bp.add_argument("--out", default="results/sigma")
