@@ -14,7 +14,6 @@ import math
 import multiprocessing
 import os
 import platform
-import socket
 import subprocess
 import sys
 import threading
@@ -160,12 +159,6 @@ def pacing(t: np.ndarray) -> dict[str, float]:
             "late_estimate_fraction": float(np.mean(dt > LATE_FACTOR * np.median(dt)))}
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 AT_ZERO = ("uwb", "plant")  # services whose own clocks start at construction: built at bus time 0
 ZENOH_WARM_UP = 0.5  # s of simulated time flown on the deterministic transport first
 ZENOH_START_MARGIN = 1.0  # s of wall time to build and start the services before bus time 0
@@ -185,6 +178,7 @@ def fly_zenoh(cfg: StackConfig, seconds: float,
     from common.keys import Keys, Topic
     from common.messages import Setpoint
     from services.graph import SERVICE_NAMES, build_service
+    from services.inprocess import free_tcp_port
     from services.recorder import FlightRecorder
 
     # Build and fly the graph briefly on a throwaway deterministic loop, so every first-use cost
@@ -194,7 +188,7 @@ def fly_zenoh(cfg: StackConfig, seconds: float,
         build_service(name, warm.bus(name, Keys(cfg.root, cfg.vehicle), bus_cfg=cfg.bus), cfg)
     warm.run_until(ZENOH_WARM_UP)
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     keys = Keys(cfg.root, cfg.vehicle)
     with zenoh.open(make_config(mode="router", listen=[endpoint], multicast=False)):
         early = tuple(n for n in SERVICE_NAMES if n not in AT_ZERO)

@@ -4,7 +4,6 @@ configs that reach it, and a key root unique to each test (so tests never hear o
 from __future__ import annotations
 
 import re
-import socket
 import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -14,18 +13,12 @@ import zenoh
 
 from common.bus.zenoh_config import make_config
 from common.keys import Keys
-
-
-def find_free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from services.inprocess import free_tcp_port
 
 
 @pytest.fixture
 def free_port() -> int:
-    return find_free_port()
+    return free_tcp_port()
 
 
 @pytest.fixture

@@ -10,22 +10,14 @@ from filterpy.kalman import KalmanFilter as FilterpyKF
 
 from common.config import EstimatorConfig, with_overrides
 from common.errors import ConfigError
-from common.model import MEASURED, VehicleParams, discrete_model, measurement_matrix
+from common.model import MEASURED, VehicleParams, discrete_model
 from common.model import X as XI
 from common.model import Y as YI
 from services.estimator.core import MAX_COAST_STEPS, EstimatorCore
+from tests.unit.paper_estimator import GAMMA, HOVER_Y, P0, PHI, X0, C, H, Q, R
 
 # Filtering from x0 on the first step, as the paper does, so the filter can be compared step by step.
 CFG = EstimatorConfig(init_from_first_fix=False)
-CFG_PERIOD = 1.0 / CFG.rate_hz
-H = 1.0 / CFG.rate_hz
-PHI, GAMMA = discrete_model(H)
-C = measurement_matrix()
-Q = np.diag(CFG.process_noise)
-R = np.diag(CFG.measurement_noise)
-X0 = np.array(CFG.initial_state)
-P0 = CFG.p0 * np.eye(10)
-HOVER_Y = np.array([0.0, 0.0, 0.0, 3.0, 3.0])
 
 
 def filterpy_kf(x: np.ndarray = X0, P: np.ndarray = P0, R_used: np.ndarray = R) -> FilterpyKF:
@@ -230,7 +222,7 @@ def test_first_fix_initialises_the_measured_channels_instead_of_filtering() -> N
     np.testing.assert_array_equal(out.state[list(MEASURED)], y)
     np.testing.assert_array_equal(out.covariance, CFG.p0 * np.eye(10))
     # The next step filters as usual.
-    assert not core.step(CFG_PERIOD, np.zeros(3), y).initialised
+    assert not core.step(H, np.zeros(3), y).initialised
 
 
 def test_reset_waits_for_the_next_fix_to_reinitialise() -> None:
@@ -250,7 +242,7 @@ def test_a_locked_out_mcc_kf_reinitialises_at_the_fix_after_relock_after_steps()
     y = np.array([0.0, 0.0, 0.0, 2.0, 4.0])
     weights = []
     for k in range(5):
-        out = core.step(k * CFG_PERIOD, np.zeros(3), y)
+        out = core.step(k * H, np.zeros(3), y)
         weights.append(out.diagnostics.mcc_weight)
     assert max(weights[:4]) < 1e-3
     assert out.initialised and core.relocks == 1
@@ -262,5 +254,5 @@ def test_relock_is_off_with_zero() -> None:
                           process_noise=(1e-6,) * 10)
     core = EstimatorCore(cfg)
     for k in range(50):
-        out = core.step(k * CFG_PERIOD, np.zeros(3), np.array([0.0, 0.0, 0.0, 2.0, 4.0]))
+        out = core.step(k * H, np.zeros(3), np.array([0.0, 0.0, 0.0, 2.0, 4.0]))
     assert core.relocks == 0 and abs(out.state[XI] - 3.0) < 0.05

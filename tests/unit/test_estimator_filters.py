@@ -11,9 +11,8 @@ from filterpy.kalman import KalmanFilter as FilterpyKF
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.config import EstimatorConfig
 from common.errors import ConfigError
-from common.model import PSI, X, Y, discrete_model, measurement_matrix
+from common.model import PSI, X, Y
 from services.estimator.filters import (
     DEFAULT_MAX_LOG_WEIGHT,
     GatedKalmanFilter,
@@ -25,15 +24,7 @@ from services.estimator.filters import (
     make_filter,
     wrap_angle,
 )
-
-CFG = EstimatorConfig()
-PHI, GAMMA = discrete_model(1.0 / CFG.rate_hz)
-C = measurement_matrix()
-Q = np.diag(CFG.process_noise)
-R = np.diag(CFG.measurement_noise)
-X0 = np.array(CFG.initial_state)
-P0 = CFG.p0 * np.eye(10)
-HOVER_Y = np.array([0.0, 0.0, 0.0, 3.0, 3.0])  # vehicle level, heading 0, at (3, 3) m
+from tests.unit.paper_estimator import CFG, GAMMA, HOVER_Y, P0, PHI, X0, C, Q, R
 
 
 def model(**changes: object) -> LinearModel:

@@ -16,8 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from common.config import EstimatorConfig
-from common.model import PSI, discrete_model, measurement_matrix
+from common.model import PSI
 from services.estimator import filters
 from services.estimator.filters import (
     KERNEL_AVAILABLE,
@@ -29,6 +28,7 @@ from services.estimator.filters import (
     StepDiagnostics,
     make_filter,
 )
+from tests.unit.paper_estimator import GAMMA, HOVER_Y, P0, PHI, X0, C, Q, R
 
 needs_kernel = pytest.mark.skipif(
     not KERNEL_AVAILABLE,
@@ -37,14 +37,6 @@ needs_kernel = pytest.mark.skipif(
 )
 _kalman: Any = filters._kalman
 
-CFG = EstimatorConfig()
-PHI, GAMMA = discrete_model(1.0 / CFG.rate_hz)
-C = measurement_matrix()
-Q = np.diag(CFG.process_noise)
-R = np.diag(CFG.measurement_noise)
-X0 = np.array(CFG.initial_state)
-P0 = CFG.p0 * np.eye(10)
-HOVER_Y = np.array([0.0, 0.0, 0.0, 3.0, 3.0])
 TOL = 1e-12
 MCC_CASES = [(d, s) for d in ("izanloo", "literal") for s in (1e-3, 0.1, 1.0, 3.0, 30.0, 1e3, 1e8)]
 
