@@ -212,12 +212,6 @@ class ServiceHealth(Message, tag="health"):
     state: str = ""
 
 
-MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.TYPE: cls
-    for cls in (TruthState, ImuSample, RangeSet, UwbFix, Estimate, Command, Setpoint, AnchorCommand,
-                EstimatorCommand, LinkCommand, AnchorLayout, ServiceHealth)
-}
-
 M = TypeVar("M", bound=Message)
 
 _encoder = msgspec.msgpack.Encoder()
