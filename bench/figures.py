@@ -14,7 +14,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from bench.montecarlo import SERIES
+from uwbquad.bench.montecarlo import SERIES
 
 COLORS = {"kf": "tab:blue", "mcc_kf": "tab:red"}
 LABELS = {"kf": "KF", "mcc_kf": "MCC-KF"}

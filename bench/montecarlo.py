@@ -1,5 +1,5 @@
 """Monte Carlo machinery shared by the benchmarks: a flight is a (StackConfig, seconds) pair flown on
-the deterministic transport (`services.sim.simulate`) or on the in-process zenoh stack; many flights
+the deterministic transport (`flight.sim.simulate`) or on the in-process zenoh stack; many flights
 run in parallel worker processes (spawn-safe: jobs and results are plain picklable data).
 
 Paired common random numbers: flights that differ only in estimator (or in any setting) but share
@@ -26,9 +26,9 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from common.config import StackConfig
-from common.errors import ConfigError
-from services.recorder import COLUMNS, summarize
+from uwbquad.common.config import StackConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.flight.recorder import COLUMNS, summarize
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +110,7 @@ def fly(flight: Flight) -> Outcome:
     error: str | None = None
     try:
         if flight.transport == "deterministic":
-            from services.sim import simulate
+            from uwbquad.flight.sim import simulate
 
             result = simulate(flight.cfg, flight.seconds)
             data, dropped, services = result.data, result.dropped, result.services
@@ -169,17 +169,17 @@ def fly_zenoh(cfg: StackConfig, seconds: float,
     """Fly cfg on real zenoh in this process: a router session on a free 127.0.0.1 port (multicast
     off), one client session per service and one for a FlightRecorder, each bus spinning in its own
     thread, bus time scaled by `time_scale`. Returns the recorder's rows, the drop counts and the
-    service objects (as services.sim.simulate does)."""
+    service objects (as flight.sim.simulate does)."""
     import zenoh
 
-    from common.bus.sim_bus import SimLoop
-    from common.bus.zenoh_bus import ZenohBus
-    from common.bus.zenoh_config import make_config
-    from common.keys import Keys, Topic
-    from common.messages import Setpoint
-    from services.graph import SERVICE_NAMES, build_service
-    from services.inprocess import free_tcp_port
-    from services.recorder import FlightRecorder
+    from uwbquad.common.bus.sim_bus import SimLoop
+    from uwbquad.common.bus.zenoh_bus import ZenohBus
+    from uwbquad.common.bus.zenoh_config import make_config
+    from uwbquad.common.keys import Keys, Topic
+    from uwbquad.common.messages import Setpoint
+    from uwbquad.flight.inprocess import free_tcp_port
+    from uwbquad.flight.recorder import FlightRecorder
+    from uwbquad.services.graph import SERVICE_NAMES, build_service
 
     # Build and fly the graph briefly on a throwaway deterministic loop, so every first-use cost
     # (imports, caches) is paid before the real flight's clock runs.

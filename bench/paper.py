@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from bench import stats
-from bench.montecarlo import (
+from uwbquad.bench import stats
+from uwbquad.bench.montecarlo import (
     LATE_FACTOR,
     Flight,
     Outcome,
@@ -34,9 +34,9 @@ from bench.montecarlo import (
     values,
     versions,
 )
-from common.config import LinkConfig, StackConfig, load_config
-from common.errors import ConfigError
-from common.keys import Topic
+from uwbquad.common.config import LinkConfig, StackConfig, load_config
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.keys import Topic
 
 log = logging.getLogger(__name__)
 
@@ -399,7 +399,7 @@ def json_safe(x: Any) -> Any:
 
 
 def write_figures(outcomes: Sequence[Outcome], base: StackConfig, out: Path, transport: str) -> dict[str, Any]:
-    from bench.figures import flight_figure
+    from uwbquad.bench.figures import flight_figure
 
     by = group(outcomes)
     reps: dict[str, Any] = {}

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from common.config import EstimatorConfig, StackConfig, UwbConfig
+from uwbquad.common.config import EstimatorConfig, StackConfig, UwbConfig
 
 GOAL_MCC_VS_FILTERPY = 0.3
 GOAL_MULTILATERATION_US = 50.0
@@ -56,9 +56,9 @@ def bench_estimators(number: int, repeat: int) -> dict[str, float]:
 
     from filterpy.kalman import KalmanFilter as FilterpyKF
 
-    from common.model import measurement_matrix
-    from services.estimator.core import EstimatorCore
-    from services.estimator.filters import (
+    from uwbquad.common.model import measurement_matrix
+    from uwbquad.services.estimator.core import EstimatorCore
+    from uwbquad.services.estimator.filters import (
         NO_C_KERNEL_ENV,
         GatedKalmanFilter,
         KalmanFilter,
@@ -133,7 +133,7 @@ def bench_estimators(number: int, repeat: int) -> dict[str, float]:
 
 
 def bench_multilateration(number: int, repeat: int) -> dict[str, float]:
-    from services.uwb.multilateration import Multilaterator
+    from uwbquad.services.uwb.multilateration import Multilaterator
 
     anchors = np.array([a.position for a in UwbConfig().anchors])
     rng = np.random.default_rng(1)
@@ -152,7 +152,7 @@ def bench_multilateration(number: int, repeat: int) -> dict[str, float]:
 
 
 def bench_sim_speed(seconds: float = 60.0) -> dict[str, float]:
-    from services.sim import simulate
+    from uwbquad.flight.sim import simulate
 
     simulate(StackConfig(), 1.0)  # imports and first-call costs out of the measurement
     t0 = time.perf_counter()
@@ -168,7 +168,7 @@ def _percentiles(samples: list[float]) -> dict[str, float]:
 
 _HOP_PUBLISHER = """
 import sys, time, struct, zenoh
-from common.bus.zenoh_config import make_config
+from uwbquad.common.bus.zenoh_config import make_config
 conf = make_config(mode="client", connect=[sys.argv[1]], wait_for_router=True)
 with zenoh.open(conf) as s:
     pub = s.declare_publisher(sys.argv[2], congestion_control=zenoh.CongestionControl.BLOCK)
@@ -185,7 +185,7 @@ def bench_raw_hop(endpoint: str, key: str, count: int) -> dict[str, float]:
 
     import zenoh
 
-    from common.bus.zenoh_config import make_config
+    from uwbquad.common.bus.zenoh_config import make_config
 
     latencies: list[float] = []
     done = threading.Event()
@@ -206,19 +206,19 @@ def bench_raw_hop(endpoint: str, key: str, count: int) -> dict[str, float]:
 
 def bench_chain(seconds: float) -> dict[str, Any]:
     """Services as processes through a router; fix stamp -> command arrival, at time scale 1."""
-    from common.bus.zenoh_bus import ZenohBus
-    from common.bus.zenoh_config import make_config
-    from common.keys import Keys, Topic
-    from common.messages import Command
-    from services.graph import SERVICE_NAMES
-    from services.inprocess import free_tcp_port
+    from uwbquad.common.bus.zenoh_bus import ZenohBus
+    from uwbquad.common.bus.zenoh_config import make_config
+    from uwbquad.common.keys import Keys, Topic
+    from uwbquad.common.messages import Command
+    from uwbquad.flight.inprocess import free_tcp_port
+    from uwbquad.services.graph import SERVICE_NAMES
 
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     root = f"bench/{int(time.time())}"
     cfg_path = Path(f"/tmp/uwbquad-bench-{int(time.time())}.json")
     cfg_path.write_text(json.dumps({"root": root}))
     epoch = time.time()
-    base = [sys.executable, "-m", "services.cli", "--log-level", "WARNING"]
+    base = [sys.executable, "-m", "uwbquad.app.cli", "--log-level", "WARNING"]
     router = subprocess.Popen([*base, "router", "--listen", endpoint])
     procs = [subprocess.Popen([*base, "run", name, "--connect", endpoint, "--config", str(cfg_path),
                                "--epoch", repr(epoch)]) for name in SERVICE_NAMES]

@@ -32,9 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from bench import stats
-from bench.montecarlo import Flight, Outcome, default_jobs, group, timed_run, values, versions
-from bench.paper import (
+from uwbquad.bench import stats
+from uwbquad.bench.montecarlo import Flight, Outcome, default_jobs, group, timed_run, values, versions
+from uwbquad.bench.paper import (
     ESTIMATOR_LABEL,
     SCENARIO_LABEL,
     SCENARIOS,
@@ -43,8 +43,8 @@ from bench.paper import (
     paper_config,
     scenario_config,
 )
-from common.config import StackConfig, load_config
-from common.errors import ConfigError
+from uwbquad.common.config import StackConfig, load_config
+from uwbquad.common.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -265,7 +265,7 @@ def _triple(ivs: Sequence[dict[str, Any]]) -> tuple[list[float], list[float], li
 
 
 def write_plots(res: dict[str, Any], out: Path) -> list[str]:
-    from bench.figures import sweep_figure
+    from uwbquad.bench.figures import sweep_figure
 
     names = []
     for i, rnd in enumerate(res["rounds"], start=1):

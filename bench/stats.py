@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import scipy.stats
 
-from common.errors import ConfigError
+from uwbquad.common.errors import ConfigError
 
 LEVEL = 0.95
 

@@ -16,8 +16,8 @@ from dataclasses import MISSING, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any, TypeVar
 
-from common.errors import ConfigError
-from common.model import VehicleParams
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.model import VehicleParams
 
 T = TypeVar("T")
 

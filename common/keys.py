@@ -11,7 +11,7 @@ import re
 from dataclasses import dataclass
 from enum import StrEnum
 
-from common.errors import ConfigError
+from uwbquad.common.errors import ConfigError
 
 
 class Topic(StrEnum):

@@ -17,7 +17,7 @@ from typing import Annotated, Any, ClassVar, TypeVar
 
 import msgspec
 
-from common.errors import MessageError
+from uwbquad.common.errors import MessageError
 
 SCHEMA_VERSION = 1
 

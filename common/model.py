@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
-from common.errors import ConfigError
+from uwbquad.common.errors import ConfigError
 
 GRAVITY = 9.81  # m/s^2
 

@@ -27,11 +27,11 @@ from typing import Any
 import numpy as np
 import viser
 
-from common.bus.base import Bus
-from common.config import StackConfig
-from common.errors import ConfigError
-from common.keys import Topic
-from common.messages import (
+from uwbquad.common.bus.base import Bus
+from uwbquad.common.config import StackConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.keys import Topic
+from uwbquad.common.messages import (
     AnchorCommand,
     AnchorLayout,
     Estimate,
@@ -42,9 +42,9 @@ from common.messages import (
     TruthState,
     UwbFix,
 )
-from common.model import PHI, PSI, THETA, X, Y
-from dashboard import commands
-from dashboard.panels import (
+from uwbquad.common.model import PHI, PSI, THETA, X, Y
+from uwbquad.dashboard import commands
+from uwbquad.dashboard.panels import (
     KIND_LABELS,
     LABEL_KINDS,
     Controls,
@@ -53,7 +53,7 @@ from dashboard.panels import (
     build_controls,
     services_table,
 )
-from dashboard.scene import (
+from uwbquad.dashboard.scene import (
     AnchorState,
     RoomBounds,
     SceneFrame,

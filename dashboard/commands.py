@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import math
 
-from common.config import ESTIMATOR_KINDS
-from common.errors import ConfigError
-from common.keys import Topic
-from common.messages import AnchorCommand, EstimatorCommand, LinkCommand, Setpoint
-from dashboard.scene import RoomBounds
+from uwbquad.common.config import ESTIMATOR_KINDS
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.keys import Topic
+from uwbquad.common.messages import AnchorCommand, EstimatorCommand, LinkCommand, Setpoint
+from uwbquad.dashboard.scene import RoomBounds
 
 # The link the page controls: the estimator's subscription to the UWB fix.
 LINK_SERVICE = "estimator"

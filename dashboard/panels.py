@@ -14,8 +14,8 @@ import numpy as np
 import viser
 from viser import uplot
 
-from common.config import StackConfig
-from common.messages import ServiceHealth
+from uwbquad.common.config import StackConfig
+from uwbquad.common.messages import ServiceHealth
 
 # Dropdown labels of the estimator kinds (common.config.ESTIMATOR_KINDS).
 KIND_LABELS = {"kf": "KF", "mcc_kf": "MCC-KF", "gated_kf": "gated KF"}

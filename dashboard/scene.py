@@ -19,7 +19,7 @@ from enum import StrEnum
 import numpy as np
 import viser
 
-from common.messages import AnchorLayout, RangeSet
+from uwbquad.common.messages import AnchorLayout, RangeSet
 
 ROOM_MARGIN = 0.5  # m: setpoints and the floor grid extend this far beyond the anchors' bounding box
 

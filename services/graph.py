@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from common.bus.base import Bus
-from common.config import StackConfig
-from common.errors import ConfigError
+from uwbquad.common.bus.base import Bus
+from uwbquad.common.config import StackConfig
+from uwbquad.common.errors import ConfigError
 
 SERVICE_NAMES = ("plant", "uwb", "estimator", "controller")
 
@@ -30,19 +30,19 @@ def build_service(name: str, bus: Bus, cfg: StackConfig) -> Any:
     """Construct service `name` on `bus`; it subscribes and schedules its timers at once."""
     # Imported here: each process imports only the service it runs.
     if name == "plant":
-        from services.plant.service import PlantService
+        from uwbquad.services.plant.service import PlantService
 
         return PlantService(bus, cfg.plant, stream(cfg.seed, "plant"), stream(cfg.seed, "imu"))
     if name == "uwb":
-        from services.uwb.service import UwbService
+        from uwbquad.services.uwb.service import UwbService
 
         return UwbService(bus, cfg.uwb, stream(cfg.seed, "uwb"))
     if name == "estimator":
-        from services.estimator.service import EstimatorService
+        from uwbquad.services.estimator.service import EstimatorService
 
         return EstimatorService(bus, cfg.estimator, cfg.plant.vehicle)
     if name == "controller":
-        from services.controller.service import ControllerService
+        from uwbquad.services.controller.service import ControllerService
 
         return ControllerService(bus, cfg.controller, cfg.plant.vehicle)
     raise ConfigError(f"unknown service {name!r}; services are {SERVICE_NAMES}")

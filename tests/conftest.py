@@ -11,9 +11,9 @@ from dataclasses import dataclass
 import pytest
 import zenoh
 
-from common.bus.zenoh_config import make_config
-from common.keys import Keys
-from services.inprocess import free_tcp_port
+from uwbquad.common.bus.zenoh_config import make_config
+from uwbquad.common.keys import Keys
+from uwbquad.flight.inprocess import free_tcp_port
 
 
 @pytest.fixture

@@ -1,11 +1,11 @@
 """The bus: one interface (Bus), a deterministic transport (SimLoop/SimBus) and a zenoh transport
 (ZenohBus), sharing one receive path (BusCore) and one link emulation (links)."""
 
-from common.bus.base import Bus, BusCore, Subscription
-from common.bus.links import Link, LinkSettings, LinkTable, link_rng
-from common.bus.sim_bus import SimBus, SimLoop, key_matches
-from common.bus.zenoh_bus import ZenohBus
-from common.bus.zenoh_config import add_zenoh_args, config_from_args, make_config
+from uwbquad.common.bus.base import Bus, BusCore, Subscription
+from uwbquad.common.bus.links import Link, LinkSettings, LinkTable, link_rng
+from uwbquad.common.bus.sim_bus import SimBus, SimLoop, key_matches
+from uwbquad.common.bus.zenoh_bus import ZenohBus
+from uwbquad.common.bus.zenoh_config import add_zenoh_args, config_from_args, make_config
 
 __all__ = [
     "Bus",

@@ -24,11 +24,11 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable
 from typing import Any, TypeVar
 
-from common.bus.links import LinkTable
-from common.config import BusConfig, LinkConfig
-from common.errors import ConfigError, MessageError
-from common.keys import Keys, Topic
-from common.messages import LinkCommand, Message, ServiceHealth, decode, encode
+from uwbquad.common.bus.links import LinkTable
+from uwbquad.common.config import BusConfig, LinkConfig
+from uwbquad.common.errors import ConfigError, MessageError
+from uwbquad.common.keys import Keys, Topic
+from uwbquad.common.messages import LinkCommand, Message, ServiceHealth, decode, encode
 
 M = TypeVar("M", bound=Message)
 Callback = Callable[[Any], None]

@@ -15,10 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import LinkConfig
-from common.errors import ConfigError
-from common.keys import Topic
-from common.messages import LinkCommand
+from uwbquad.common.config import LinkConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.keys import Topic
+from uwbquad.common.messages import LinkCommand
 
 # Topic values a link may name (LinkConfig.topic and LinkCommand.topic are plain strings).
 TOPIC_VALUES = frozenset(t.value for t in Topic)

@@ -19,12 +19,12 @@ from typing import Any
 
 import numpy as np
 
-from common.bus.base import BusCore, Subscription, TimerCallback
-from common.bus.links import stable_hash
-from common.config import BusConfig, LinkConfig
-from common.errors import ConfigError
-from common.keys import Keys, Topic
-from common.messages import Message
+from uwbquad.common.bus.base import BusCore, Subscription, TimerCallback
+from uwbquad.common.bus.links import stable_hash
+from uwbquad.common.config import BusConfig, LinkConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.keys import Keys, Topic
+from uwbquad.common.messages import Message
 
 # A heap entry: (time s, FIFO counter, function, arguments).
 _Event = tuple[float, int, Callable[..., None], tuple[Any, ...]]

@@ -27,12 +27,12 @@ from typing import Any
 
 import zenoh
 
-from common.bus.base import BusCore, Subscription, TimerCallback
-from common.bus.zenoh_config import make_config
-from common.config import BusConfig, LinkConfig
-from common.errors import ConfigError
-from common.keys import Keys, Topic
-from common.messages import Message
+from uwbquad.common.bus.base import BusCore, Subscription, TimerCallback
+from uwbquad.common.bus.zenoh_config import make_config
+from uwbquad.common.config import BusConfig, LinkConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.keys import Keys, Topic
+from uwbquad.common.messages import Message
 
 log = logging.getLogger(__name__)
 

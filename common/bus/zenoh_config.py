@@ -15,7 +15,7 @@ from collections.abc import Iterable
 
 import zenoh
 
-from common.errors import ConfigError
+from uwbquad.common.errors import ConfigError
 
 MODES = ("peer", "client", "router")
 

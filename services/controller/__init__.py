@@ -1,5 +1,5 @@
 """Controller: LQR with integral action (eqs. 17-18)."""
 
-from services.controller.core import ControlOutput, LqrController
+from uwbquad.services.controller.core import ControlOutput, LqrController
 
 __all__ = ["ControlOutput", "LqrController"]

@@ -24,9 +24,9 @@ from typing import Literal, cast
 import numpy as np
 import scipy.linalg
 
-from common.config import ControllerConfig
-from common.errors import ConfigError
-from common.model import N_INPUT, N_STATE, PSI, TRACKED, VehicleParams, X, Y, discrete_model, tracked_matrix
+from uwbquad.common.config import ControllerConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.model import N_INPUT, N_STATE, PSI, TRACKED, VehicleParams, X, Y, discrete_model, tracked_matrix
 
 log = logging.getLogger(__name__)
 

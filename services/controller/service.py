@@ -6,13 +6,13 @@ import logging
 
 import numpy as np
 
-from common.bus.base import Bus
-from common.config import ControllerConfig
-from common.errors import ConfigError
-from common.keys import Topic
-from common.messages import Command, Estimate, Setpoint
-from common.model import VehicleParams
-from services.controller.core import LqrController
+from uwbquad.common.bus.base import Bus
+from uwbquad.common.config import ControllerConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.keys import Topic
+from uwbquad.common.messages import Command, Estimate, Setpoint
+from uwbquad.common.model import VehicleParams
+from uwbquad.services.controller.core import LqrController
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """Estimator: KF, MCC-KF and gated KF on the hover model (pure filters, a core, a service shell)."""
 
-from services.estimator.core import EstimateOutput, EstimatorCore
-from services.estimator.filters import (
+from uwbquad.services.estimator.core import EstimateOutput, EstimatorCore
+from uwbquad.services.estimator.filters import (
     GatedKalmanFilter,
     KalmanFilter,
     LinearModel,

@@ -13,10 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import ESTIMATOR_KINDS, EstimatorConfig
-from common.errors import ConfigError
-from common.model import N_INPUT, N_MEAS, N_STATE, VehicleParams, discrete_model, measurement_matrix
-from services.estimator.filters import (
+from uwbquad.common.config import ESTIMATOR_KINDS, EstimatorConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.model import N_INPUT, N_MEAS, N_STATE, VehicleParams, discrete_model, measurement_matrix
+from uwbquad.services.estimator.filters import (
     KalmanFilter,
     LinearModel,
     StepDiagnostics,

@@ -31,7 +31,7 @@ import scipy.linalg
 import scipy.special
 from scipy.linalg.lapack import dposv
 
-from common.errors import ConfigError
+from uwbquad.common.errors import ConfigError
 
 log = logging.getLogger(__name__)
 

@@ -7,12 +7,12 @@ import math
 
 import numpy as np
 
-from common.bus.base import Bus
-from common.config import EstimatorConfig
-from common.keys import Topic
-from common.messages import Command, Estimate, EstimatorCommand, ImuSample, UwbFix
-from common.model import VehicleParams
-from services.estimator.core import EstimatorCore
+from uwbquad.common.bus.base import Bus
+from uwbquad.common.config import EstimatorConfig
+from uwbquad.common.keys import Topic
+from uwbquad.common.messages import Command, Estimate, EstimatorCommand, ImuSample, UwbFix
+from uwbquad.common.model import VehicleParams
+from uwbquad.services.estimator.core import EstimatorCore
 
 log = logging.getLogger(__name__)
 

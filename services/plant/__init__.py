@@ -1,5 +1,5 @@
 """Plant: truth dynamics (eqs. 4, 6) and the IMU emulator."""
 
-from services.plant.core import ImuOut, PlantCore, TruthOut
+from uwbquad.services.plant.core import ImuOut, PlantCore, TruthOut
 
 __all__ = ["ImuOut", "PlantCore", "TruthOut"]

@@ -23,9 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import PlantConfig
-from common.errors import ConfigError
-from common.model import N_STATE, X_DOT, Y_DOT, VehicleParams, X, Y, discretize
+from uwbquad.common.config import PlantConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.model import N_STATE, X_DOT, Y_DOT, VehicleParams, X, Y, discretize
 
 log = logging.getLogger(__name__)
 

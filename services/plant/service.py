@@ -6,11 +6,11 @@ import logging
 
 import numpy as np
 
-from common.bus.base import Bus
-from common.config import PlantConfig
-from common.keys import Topic
-from common.messages import Command, ImuSample, TruthState
-from services.plant.core import PlantCore
+from uwbquad.common.bus.base import Bus
+from uwbquad.common.config import PlantConfig
+from uwbquad.common.keys import Topic
+from uwbquad.common.messages import Command, ImuSample, TruthState
+from uwbquad.services.plant.core import PlantCore
 
 log = logging.getLogger(__name__)
 

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import UwbConfig
-from common.errors import ConfigError
-from services.uwb.multilateration import Fix, Multilaterator
+from uwbquad.common.config import UwbConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.services.uwb.multilateration import Fix, Multilaterator
 
 log = logging.getLogger(__name__)
 

@@ -19,7 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from common.errors import ConfigError, GeometryError
+from uwbquad.common.errors import ConfigError, GeometryError
 
 MODES = ("3d", "2.5d")
 MIN_ANCHORS = {"3d": 4, "2.5d": 3}

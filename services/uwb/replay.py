@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.errors import ConfigError
+from uwbquad.common.errors import ConfigError
 
 log = logging.getLogger(__name__)
 

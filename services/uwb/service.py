@@ -6,12 +6,12 @@ import logging
 
 import numpy as np
 
-from common.bus.base import Bus
-from common.config import UwbConfig
-from common.errors import ConfigError
-from common.keys import Topic
-from common.messages import AnchorCommand, AnchorLayout, RangeSet, TruthState, UwbFix
-from services.uwb.core import UwbCore
+from uwbquad.common.bus.base import Bus
+from uwbquad.common.config import UwbConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.keys import Topic
+from uwbquad.common.messages import AnchorCommand, AnchorLayout, RangeSet, TruthState, UwbFix
+from uwbquad.services.uwb.core import UwbCore
 
 log = logging.getLogger(__name__)
 

@@ -15,10 +15,10 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import Browser, Locator, Page, expect, sync_playwright
 
-from common.bus.base import Bus
-from common.config import StackConfig
-from common.keys import Topic
-from common.messages import (
+from uwbquad.common.bus.base import Bus
+from uwbquad.common.config import StackConfig
+from uwbquad.common.keys import Topic
+from uwbquad.common.messages import (
     AnchorCommand,
     AnchorLayout,
     Estimate,
@@ -29,9 +29,9 @@ from common.messages import (
     Setpoint,
     TruthState,
 )
-from dashboard.app import Dashboard
-from services.graph import SERVICE_NAMES
-from services.inprocess import InProcessStack, start_stack
+from uwbquad.dashboard.app import Dashboard
+from uwbquad.flight.inprocess import InProcessStack, start_stack
+from uwbquad.services.graph import SERVICE_NAMES
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import Page, expect
 
-from common.keys import Topic
-from services.graph import SERVICE_NAMES
 from tests.browser.conftest import UI_TIMEOUT, LiveDashboard, service_row
 from tests.waiting import wait_for
+from uwbquad.common.keys import Topic
+from uwbquad.services.graph import SERVICE_NAMES
 
 pytestmark = pytest.mark.browser
 

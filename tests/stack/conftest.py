@@ -9,12 +9,12 @@ from collections.abc import Iterator
 from dataclasses import replace
 from typing import Any
 
-from common.bus.base import Bus
-from common.bus.zenoh_bus import ZenohBus
-from common.bus.zenoh_config import make_config
-from common.config import StackConfig
-from common.keys import Keys, Topic
-from common.messages import Estimate, ServiceHealth, TruthState
+from uwbquad.common.bus.base import Bus
+from uwbquad.common.bus.zenoh_bus import ZenohBus
+from uwbquad.common.bus.zenoh_config import make_config
+from uwbquad.common.config import StackConfig
+from uwbquad.common.keys import Keys, Topic
+from uwbquad.common.messages import Estimate, ServiceHealth, TruthState
 
 
 def unique_config(**changes: Any) -> StackConfig:

@@ -83,7 +83,7 @@ def hosts() -> Iterator[dict[str, str]]:
 
 
 def _start_in(ns: str, args: list[str]) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "services.cli", "--log-level",
+    return subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "uwbquad.app.cli", "--log-level",
                              "WARNING", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 

@@ -7,11 +7,11 @@ import math
 import msgpack
 import zenoh
 
-from common.keys import Topic
-from common.messages import Command, ImuSample, UwbFix, encode
-from services.inprocess import start_stack
 from tests.stack.conftest import Probe, horizontal_error, unique_config
 from tests.waiting import wait_for
+from uwbquad.common.keys import Topic
+from uwbquad.common.messages import Command, ImuSample, UwbFix, encode
+from uwbquad.flight.inprocess import start_stack
 
 TIME_SCALE = 4.0  # bus time runs 4x the wall clock: a 40 s flight takes 10 s
 

@@ -12,17 +12,17 @@ from pathlib import Path
 
 import pytest
 
-from services.graph import SERVICE_NAMES
-from services.inprocess import free_tcp_port
 from tests.stack.conftest import horizontal_error, probe_on, unique_config
 from tests.waiting import wait_for
+from uwbquad.flight.inprocess import free_tcp_port
+from uwbquad.services.graph import SERVICE_NAMES
 
 pytestmark = pytest.mark.slow
 TIME_SCALE = 4.0
 
 
 def _start(args: list[str]) -> subprocess.Popen[bytes]:
-    return subprocess.Popen([sys.executable, "-m", "services.cli", "--log-level", "WARNING", *args],
+    return subprocess.Popen([sys.executable, "-m", "uwbquad.app.cli", "--log-level", "WARNING", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 

@@ -18,13 +18,13 @@ import msgpack
 import pytest
 import zenoh
 
-from common.bus.zenoh_bus import ZenohBus
-from common.bus.zenoh_config import add_zenoh_args, config_from_args, make_config
-from common.config import BusConfig, LinkConfig
-from common.errors import ConfigError
-from common.keys import Keys, Topic
-from common.messages import LinkCommand, ServiceHealth, UwbFix
 from tests.conftest import Router
+from uwbquad.common.bus.zenoh_bus import ZenohBus
+from uwbquad.common.bus.zenoh_config import add_zenoh_args, config_from_args, make_config
+from uwbquad.common.config import BusConfig, LinkConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.keys import Keys, Topic
+from uwbquad.common.messages import LinkCommand, ServiceHealth, UwbFix
 
 DEADLINE = 5.0  # s: how long any awaited event may take before the test fails
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import EstimatorConfig
-from common.model import discrete_model, measurement_matrix
+from uwbquad.common.config import EstimatorConfig
+from uwbquad.common.model import discrete_model, measurement_matrix
 
 CFG = EstimatorConfig()
 H = 1.0 / CFG.rate_hz  # s

@@ -6,9 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench import paper
-from bench.montecarlo import Outcome, fly, run_flights
-from common.config import StackConfig
+from uwbquad.bench import paper
+from uwbquad.bench.montecarlo import Outcome, fly, run_flights
+from uwbquad.common.config import StackConfig
 
 
 def _outcome(key: tuple[str, ...], seed: int, mse: float, diverged: bool = False) -> Outcome:

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from bench.stats import Interval, decrease, paired_decrease, paired_difference, t_interval
-from common.errors import ConfigError
+from uwbquad.bench.stats import Interval, decrease, paired_decrease, paired_difference, t_interval
+from uwbquad.common.errors import ConfigError
 
 
 def _sample(seed: int, n: int) -> np.ndarray:
@@ -105,7 +105,7 @@ def test_interval_overlap_and_containment() -> None:
 
 
 def test_sweep_rule_picks_the_smallest_value_not_measurably_worse_than_the_best() -> None:
-    from bench.sigma import choose
+    from uwbquad.bench.sigma import choose
 
     rng = np.random.default_rng(14)
     common = rng.gamma(2.0, 0.02, size=20)  # seed-to-seed spread shared by every grid point (paired)

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from common.bus.links import Link, LinkSettings, LinkTable, link_rng
-from common.config import LinkConfig
-from common.errors import ConfigError
-from common.messages import LinkCommand
+from uwbquad.common.bus.links import Link, LinkSettings, LinkTable, link_rng
+from uwbquad.common.config import LinkConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.messages import LinkCommand
 
 N = 20_000
 

@@ -17,11 +17,11 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from common.bus import SimBus, SimLoop, key_matches
-from common.config import BusConfig, LinkConfig
-from common.errors import ConfigError
-from common.keys import Keys, Topic
-from common.messages import Command, LinkCommand, ServiceHealth, UwbFix
+from uwbquad.common.bus import SimBus, SimLoop, key_matches
+from uwbquad.common.config import BusConfig, LinkConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.keys import Keys, Topic
+from uwbquad.common.messages import Command, LinkCommand, ServiceHealth, UwbFix
 
 KEYS = Keys("test", "uav0")
 FIX_KEY = KEYS.key(Topic.FIX)
@@ -392,7 +392,7 @@ def test_callback_exception_is_counted_logged_and_the_service_keeps_going(
 
     est.subscribe(Topic.FIX, UwbFix, callback)
     publish_fixes(uwb, 0.1)
-    with caplog.at_level(logging.WARNING, logger="common.bus.base"):
+    with caplog.at_level(logging.WARNING, logger="uwbquad.common.bus.base"):
         loop.run_until(0.45)
     assert seen == [0, 1, 2, 3]
     assert fix_drops(est) == {"uwb/fix/callback_error": 1}
@@ -403,11 +403,11 @@ def test_callback_exception_is_counted_logged_and_the_service_keeps_going(
 def test_drop_logging_is_rate_limited_with_the_running_count(
         caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
     wall = [100.0]
-    monkeypatch.setattr("common.bus.base.time.monotonic", lambda: wall[0])
+    monkeypatch.setattr("uwbquad.common.bus.base.time.monotonic", lambda: wall[0])
     loop = SimLoop(0)
     est = loop.bus("estimator", KEYS)
     est.subscribe(Topic.FIX, UwbFix, lambda m: None)
-    with caplog.at_level(logging.WARNING, logger="common.bus.base"):
+    with caplog.at_level(logging.WARNING, logger="uwbquad.common.bus.base"):
         for step in range(300):
             wall[0] = 100.0 + 0.02 * step   # 300 garbage payloads over 6 s of wall time
             loop.inject(Topic.FIX, b"\xc1")

@@ -10,10 +10,10 @@ import control
 import numpy as np
 import pytest
 
-from common.config import ControllerConfig
-from common.errors import ConfigError
-from common.model import N_STATE, PSI, X, Y, discrete_model
-from services.controller.core import LqrController, dlqr_gain
+from uwbquad.common.config import ControllerConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.model import N_STATE, PSI, X, Y, discrete_model
+from uwbquad.services.controller.core import LqrController, dlqr_gain
 
 H = 0.05
 START = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 3.0, 0.0, 3.0, 0.0])  # paper x0

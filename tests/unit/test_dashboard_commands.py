@@ -6,11 +6,11 @@ import math
 
 import pytest
 
-from common.errors import ConfigError
-from common.keys import Topic
-from common.messages import AnchorCommand, EstimatorCommand, LinkCommand, Setpoint, decode, encode
-from dashboard import commands
-from dashboard.scene import RoomBounds
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.keys import Topic
+from uwbquad.common.messages import AnchorCommand, EstimatorCommand, LinkCommand, Setpoint, decode, encode
+from uwbquad.dashboard import commands
+from uwbquad.dashboard.scene import RoomBounds
 
 BOUNDS = RoomBounds(-0.5, 6.5, -1.0, 7.0)
 

@@ -8,8 +8,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from common.messages import RangeSet
-from dashboard.scene import (
+from uwbquad.common.messages import RangeSet
+from uwbquad.dashboard.scene import (
     ANCHOR_COLOURS,
     RAY_INVALID,
     RAY_LOS,

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter as FilterpyKF
 
-from common.config import EstimatorConfig, with_overrides
-from common.errors import ConfigError
-from common.model import MEASURED, VehicleParams, discrete_model
-from common.model import X as XI
-from common.model import Y as YI
-from services.estimator.core import MAX_COAST_STEPS, EstimatorCore
 from tests.unit.paper_estimator import GAMMA, HOVER_Y, P0, PHI, X0, C, H, Q, R
+from uwbquad.common.config import EstimatorConfig, with_overrides
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.model import MEASURED, VehicleParams, discrete_model
+from uwbquad.common.model import X as XI
+from uwbquad.common.model import Y as YI
+from uwbquad.services.estimator.core import MAX_COAST_STEPS, EstimatorCore
 
 # Filtering from x0 on the first step, as the paper does, so the filter can be compared step by step.
 CFG = EstimatorConfig(init_from_first_fix=False)

@@ -11,9 +11,10 @@ from filterpy.kalman import KalmanFilter as FilterpyKF
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.errors import ConfigError
-from common.model import PSI, X, Y
-from services.estimator.filters import (
+from tests.unit.paper_estimator import CFG, GAMMA, HOVER_Y, P0, PHI, X0, C, Q, R
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.model import PSI, X, Y
+from uwbquad.services.estimator.filters import (
     DEFAULT_MAX_LOG_WEIGHT,
     GatedKalmanFilter,
     KalmanFilter,
@@ -24,7 +25,6 @@ from services.estimator.filters import (
     make_filter,
     wrap_angle,
 )
-from tests.unit.paper_estimator import CFG, GAMMA, HOVER_Y, P0, PHI, X0, C, Q, R
 
 
 def model(**changes: object) -> LinearModel:

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from common.bus.sim_bus import SimLoop
-from common.config import EstimatorConfig
-from common.keys import Keys, Topic
-from common.messages import Estimate, EstimatorCommand, UwbFix
-from services.estimator.service import EstimatorService
+from uwbquad.common.bus.sim_bus import SimLoop
+from uwbquad.common.config import EstimatorConfig
+from uwbquad.common.keys import Keys, Topic
+from uwbquad.common.messages import Estimate, EstimatorCommand, UwbFix
+from uwbquad.services.estimator.service import EstimatorService
 
 KEYS = Keys("test", "uav0")
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from common.errors import ConfigError
-from common.model import (
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.model import (
     MEASURED,
     N_INPUT,
     N_STATE,

@@ -10,10 +10,10 @@ import pytest
 import scipy.integrate
 from scipy.spatial.transform import Rotation
 
-from common.config import ImuConfig, PlantConfig
-from common.errors import ConfigError
-from common.model import PSI, X_DOT, Y_DOT, SecondOrderLoop, X, Y, discrete_model
-from services.plant.core import (
+from uwbquad.common.config import ImuConfig, PlantConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.model import PSI, X_DOT, Y_DOT, SecondOrderLoop, X, Y, discrete_model
+from uwbquad.services.plant.core import (
     AUTOPILOT_MAX_TILT,
     AUTOPILOT_MAX_YAW_RATE,
     DRAWS_PER_IMU,

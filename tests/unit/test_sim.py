@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import StackConfig
-from services.cli import main
-from services.recorder import COLUMNS
-from services.sim import simulate
+from uwbquad.app.cli import main
+from uwbquad.common.config import StackConfig
+from uwbquad.flight.recorder import COLUMNS
+from uwbquad.flight.sim import simulate
 
 
 def test_the_same_seed_flies_the_same_flight_bit_for_bit_and_another_seed_does_not() -> None:

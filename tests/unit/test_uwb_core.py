@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from common.config import OcclusionEvent, UwbConfig
-from common.errors import ConfigError
-from services.uwb.core import UwbCore, UwbOutput
+from uwbquad.common.config import OcclusionEvent, UwbConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.services.uwb.core import UwbCore, UwbOutput
 
 TAG = np.array([2.0, 4.0, 1.0])
 

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import scipy.optimize
 
-from common.config import UwbConfig
-from common.errors import ConfigError, GeometryError
-from services.uwb.multilateration import Multilaterator, position_dop
+from uwbquad.common.config import UwbConfig
+from uwbquad.common.errors import ConfigError, GeometryError
+from uwbquad.services.uwb.multilateration import Multilaterator, position_dop
 
 ROOM = np.array([a.position for a in UwbConfig().anchors])  # the default six, at mixed heights
 ALL = np.ones(len(ROOM), dtype=bool)

@@ -26,9 +26,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from common.errors import GeometryError
-from services.uwb.multilateration import Multilaterator
-from services.uwb.replay import (
+from uwbquad.common.errors import GeometryError
+from uwbquad.services.uwb.multilateration import Multilaterator
+from uwbquad.services.uwb.replay import (
     LIAS_ANCHORS,
     LIAS_TAG_OFFSETS,
     estimate_clock_offset,

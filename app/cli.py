@@ -8,8 +8,8 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from common.config import StackConfig, load_config
-from common.errors import UwbquadError
+from uwbquad.common.config import StackConfig, load_config
+from uwbquad.common.errors import UwbquadError
 
 SERVICE_NAMES = ("plant", "uwb", "estimator", "controller")
 SERVICE_CHOICES = (*SERVICE_NAMES, "dashboard")
@@ -29,8 +29,8 @@ def _add_realtime_args(p: argparse.ArgumentParser) -> None:
 
 
 def _cmd_up(ns: argparse.Namespace) -> int:
-    from services.launcher import up
-    from services.manifest import MachineManifest, load_manifest
+    from uwbquad.app.launcher import up
+    from uwbquad.app.manifest import MachineManifest, load_manifest
 
     if ns.machine:
         machine = load_manifest(ns.machine)
@@ -45,8 +45,8 @@ def _cmd_up(ns: argparse.Namespace) -> int:
 
 
 def _cmd_run(ns: argparse.Namespace) -> int:
-    from common.bus.zenoh_config import config_from_args
-    from services.launcher import run_service
+    from uwbquad.app.launcher import run_service
+    from uwbquad.common.bus.zenoh_config import config_from_args
 
     run_service(ns.service, _config(ns.config), config_from_args(ns), time_scale=ns.time_scale, epoch=ns.epoch,
                 dashboard_bind=(ns.host, ns.port))
@@ -54,8 +54,8 @@ def _cmd_run(ns: argparse.Namespace) -> int:
 
 
 def _cmd_router(ns: argparse.Namespace) -> int:
-    from common.bus.zenoh_config import config_from_args
-    from services.launcher import run_router
+    from uwbquad.app.launcher import run_router
+    from uwbquad.common.bus.zenoh_config import config_from_args
 
     if not ns.listen:
         ns.listen = ["tcp/0.0.0.0:7447"]
@@ -67,7 +67,7 @@ def _cmd_router(ns: argparse.Namespace) -> int:
 def _cmd_sim(ns: argparse.Namespace) -> int:
     import json
 
-    from services.sim import simulate, write_outputs
+    from uwbquad.flight.sim import simulate, write_outputs
 
     cfg = _config(ns.config)
     if ns.seed is not None:
@@ -85,20 +85,20 @@ def _cmd_sim(ns: argparse.Namespace) -> int:
 
 def _cmd_bench(ns: argparse.Namespace) -> int:
     if ns.bench == "perf":
-        from bench.perf import main as perf_main
+        from uwbquad.bench.perf import main as perf_main
 
         return perf_main(ns)
     if ns.bench == "paper":
-        from bench.paper import main as paper_main
+        from uwbquad.bench.paper import main as paper_main
 
         return paper_main(ns)
-    from bench.sigma import main as sigma_main
+    from uwbquad.bench.sigma import main as sigma_main
 
     return sigma_main(ns)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from common.bus.zenoh_config import add_zenoh_args
+    from uwbquad.common.bus.zenoh_config import add_zenoh_args
 
     parser = argparse.ArgumentParser(prog="uwbquad", description=__doc__)
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))

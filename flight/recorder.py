@@ -14,10 +14,10 @@ from typing import Any
 
 import numpy as np
 
-from common.bus.base import Bus
-from common.keys import Topic
-from common.messages import Command, Estimate, Setpoint, TruthState, UwbFix
-from common.model import PSI, X, Y
+from uwbquad.common.bus.base import Bus
+from uwbquad.common.keys import Topic
+from uwbquad.common.messages import Command, Estimate, Setpoint, TruthState, UwbFix
+from uwbquad.common.model import PSI, X, Y
 
 COLUMNS = (
     "t", "true_x", "true_y", "true_z", "true_psi", "est_x", "est_y", "est_psi", "fix_x", "fix_y", "fix_n_used",

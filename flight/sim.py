@@ -10,20 +10,20 @@ from typing import Any
 
 import numpy as np
 
-from common.bus.sim_bus import SimLoop
-from common.config import StackConfig
-from common.errors import ConfigError
-from common.keys import Keys, Topic
-from common.messages import Setpoint
-from services.graph import SERVICE_NAMES, build_service
-from services.recorder import FlightRecorder, summarize, write_csv
+from uwbquad.common.bus.sim_bus import SimLoop
+from uwbquad.common.config import StackConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.keys import Keys, Topic
+from uwbquad.common.messages import Setpoint
+from uwbquad.flight.recorder import FlightRecorder, summarize, write_csv
+from uwbquad.services.graph import SERVICE_NAMES, build_service
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
 class SimResult:
-    data: np.ndarray               # FlightRecorder rows (see services.recorder.COLUMNS)
+    data: np.ndarray               # FlightRecorder rows (see flight.recorder.COLUMNS)
     summary: dict[str, Any]
     dropped: dict[str, dict[str, int]]  # per service: "topic/reason" -> count
     services: dict[str, Any]

@@ -15,11 +15,11 @@ from typing import Any
 
 import zenoh
 
-from common.bus.zenoh_bus import ZenohBus
-from common.bus.zenoh_config import make_config
-from common.config import StackConfig
-from common.keys import Keys
-from services.graph import SERVICE_NAMES, build_service
+from uwbquad.common.bus.zenoh_bus import ZenohBus
+from uwbquad.common.bus.zenoh_config import make_config
+from uwbquad.common.config import StackConfig
+from uwbquad.common.keys import Keys
+from uwbquad.services.graph import SERVICE_NAMES, build_service
 
 log = logging.getLogger(__name__)
 

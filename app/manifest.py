@@ -6,8 +6,8 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from common.config import from_dict
-from common.errors import ConfigError
+from uwbquad.common.config import from_dict
+from uwbquad.common.errors import ConfigError
 
 RUNNABLE = ("plant", "uwb", "estimator", "controller")
 

@@ -16,13 +16,13 @@ from types import FrameType
 
 import zenoh
 
-from common.bus.zenoh_bus import ZenohBus
-from common.bus.zenoh_config import make_config
-from common.config import StackConfig
-from common.errors import ConfigError
-from common.keys import Keys
-from services.graph import SERVICE_NAMES, build_service
-from services.manifest import MachineManifest
+from uwbquad.app.manifest import MachineManifest
+from uwbquad.common.bus.zenoh_bus import ZenohBus
+from uwbquad.common.bus.zenoh_config import make_config
+from uwbquad.common.config import StackConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.keys import Keys
+from uwbquad.services.graph import SERVICE_NAMES, build_service
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +53,7 @@ def run_service(name: str, cfg: StackConfig, conf: zenoh.Config, *, time_scale: 
     with ZenohBus(name, keys, conf=conf, links=cfg.links, bus_cfg=cfg.bus, time_scale=time_scale,
                   epoch=epoch) as bus, contextlib.ExitStack() as running:
         if name == "dashboard":
-            from dashboard.app import Dashboard
+            from uwbquad.dashboard.app import Dashboard
 
             running.enter_context(Dashboard(bus, cfg, host=dashboard_bind[0], port=dashboard_bind[1]))
         else:
@@ -97,7 +97,7 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest) -> 
         for name in names:
             extra = (["--host", machine.dashboard_host, "--port", str(machine.dashboard_port)]
                      if name == "dashboard" else [])
-            cmd = [sys.executable, "-m", "services.cli", *log_level, "run", name, *common, *extra]
+            cmd = [sys.executable, "-m", "uwbquad.app.cli", *log_level, "run", name, *common, *extra]
             children[name] = subprocess.Popen(cmd, env=dict(os.environ, PYTHONUNBUFFERED="1"))
         where = f"router on {machine.router_listen}" if machine.router_listen else f"router at {machine.endpoint}"
         print(f"uwbquad up ({machine.name}): {where}; running {', '.join(names) or 'nothing else'}; "

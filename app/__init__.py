@@ -1,0 +1,1 @@
+"""The application: the `uwbquad` command line, the launcher and its machine manifests."""
