@@ -10,9 +10,10 @@ from pathlib import Path
 
 from uwbquad.common.config import StackConfig, load_config
 from uwbquad.common.errors import UwbquadError
+from uwbquad.common.vocabulary import EstimatorKind, NodeName, ServiceName
 
-SERVICE_NAMES = ("plant", "uwb", "estimator", "controller")
-SERVICE_CHOICES = (*SERVICE_NAMES, "dashboard")
+SERVICE_NAMES = tuple(str(s) for s in ServiceName)
+SERVICE_CHOICES = tuple(str(n) for n in NodeName)
 
 
 def _config(path: str | None) -> StackConfig:
@@ -144,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.add_argument("--seconds", type=float, default=60.0)
     p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--estimator", choices=("kf", "mcc_kf", "gated_kf"), default=None)
+    p.add_argument("--estimator", choices=[str(k) for k in EstimatorKind], default=None)
     p.add_argument("--out", default="out/sim")
     p.set_defaults(func=_cmd_sim)
 

@@ -37,6 +37,7 @@ from uwbquad.bench.montecarlo import (
 from uwbquad.common.config import LinkConfig, StackConfig, load_config
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
+from uwbquad.common.vocabulary import Eq13Denominator, EstimatorKind
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +84,7 @@ def scenario_config(cfg: StackConfig, scenario: str) -> StackConfig:
 
 
 def estimator_config(cfg: StackConfig, kind: str) -> StackConfig:
-    return replace(cfg, estimator=replace(cfg.estimator, kind=kind))
+    return replace(cfg, estimator=replace(cfg.estimator, kind=EstimatorKind(kind)))
 
 
 def _with_fix_delay(delay: float) -> Callable[[StackConfig], StackConfig]:
@@ -125,7 +126,7 @@ def extra_rows(base: StackConfig) -> list[Row]:
                     f"r_xy = {other_r:g} m² ({'500 as typed' if other_r == typed else '500 read as mm²'})",
                     lambda cfg: replace(cfg, estimator=replace(cfg.estimator, r_xy=other_r)),
                     {"estimator.r_xy": other_r}))
-    other_d = "literal" if e.mcc_denominator == "izanloo" else "izanloo"
+    other_d = Eq13Denominator.LITERAL if e.mcc_denominator == Eq13Denominator.IZANLOO else Eq13Denominator.IZANLOO
     rows.append(Row(f"denominator_{other_d}", f"eq. 13 denominator {other_d}",
                     lambda cfg: replace(cfg, estimator=replace(cfg.estimator, mcc_denominator=other_d)),
                     {"estimator.mcc_denominator": other_d}, estimators=("mcc_kf",)))

@@ -13,19 +13,21 @@ import tomllib
 import types
 import typing
 from dataclasses import MISSING, dataclass, field, fields, is_dataclass, replace
+from enum import StrEnum
 from pathlib import Path
 from typing import Any, TypeVar
 
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.model import VehicleParams
+from uwbquad.common.vocabulary import ControllerForm, Eq13Denominator, EstimatorKind, FixMode, NodeName, choices
 
 T = TypeVar("T")
 
-ESTIMATOR_KINDS = ("kf", "mcc_kf", "gated_kf")
-MCC_DENOMINATORS = ("izanloo", "literal")
-FIX_MODES = ("3d", "2.5d")
-CONTROLLER_FORMS = ("deviation", "literal")
-SERVICES = ("plant", "uwb", "estimator", "controller", "dashboard")
+
+
+def _member(path: str, enum: type[StrEnum], value: object) -> None:
+    if value not in set(enum):
+        raise ConfigError(f"{path} must be one of {choices(enum)}, got {value!r}")
 
 
 def _positive(path: str, value: float) -> None:
@@ -95,7 +97,7 @@ class UwbConfig:
     nlos_heavy_tail: bool = False          # Student-t (3 dof) excess instead of Gaussian
     occluded: tuple[int, ...] = ()         # anchors occluded from t = 0
     occlusion_schedule: tuple[OcclusionEvent, ...] = (OcclusionEvent(27.0, 2),)
-    fix_mode: str = "3d"                   # "3d", or "2.5d" with the altitude known
+    fix_mode: FixMode = FixMode.THREE_D    # "3d", or "2.5d" with the altitude known
     known_altitude: float = 1.0            # m, used by the 2.5d fix
     fix_fail_prob: float = 0.03            # probability the firmware misses a fix (late computation)
     zero_on_failure: bool = True           # Pozyx publishes a failed fix as (0, 0, 0)
@@ -116,8 +118,7 @@ class UwbConfig:
         _probability("uwb.nlos_dropout", self.nlos_dropout)
         _probability("uwb.fix_fail_prob", self.fix_fail_prob)
         _positive("uwb.max_residual", self.max_residual)
-        if self.fix_mode not in FIX_MODES:
-            raise ConfigError(f"uwb.fix_mode must be one of {FIX_MODES}, got {self.fix_mode!r}")
+        _member("uwb.fix_mode", FixMode, self.fix_mode)
         if self.median_window < 0:
             raise ConfigError(f"uwb.median_window must be >= 0, got {self.median_window}")
         for a in self.occluded:
@@ -168,9 +169,9 @@ PAPER_PROCESS_NOISE = (1.0, 1.0, 1.0, 1.0, 5.0, 2.0, 5.0, 2.0, 5.0, 2.0)
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    kind: str = "mcc_kf"                   # "kf", "mcc_kf" or "gated_kf"
+    kind: EstimatorKind = EstimatorKind.MCC_KF
     sigma: float = 3.0                     # MCC kernel size on the R^-1-weighted innovation norm
-    mcc_denominator: str = "izanloo"       # "izanloo" (denominator 1) or "literal" (eq. 13 as printed)
+    mcc_denominator: Eq13Denominator = Eq13Denominator.IZANLOO
     rate_hz: float = 20.0                  # one predict+update per UWB fix (h = 0.05 s)
     process_noise: tuple[float, ...] = PAPER_PROCESS_NOISE  # diag Q, SI, per step
     r_xy: float = 500e-6                   # m^2: the paper's 500 read as mm^2
@@ -182,11 +183,8 @@ class EstimatorConfig:
     relock_after: int = 40                 # MCC-KF steps with L_k < 1e-3 before re-initialising at the fix; 0 off
 
     def __post_init__(self) -> None:
-        if self.kind not in ESTIMATOR_KINDS:
-            raise ConfigError(f"estimator.kind must be one of {ESTIMATOR_KINDS}, got {self.kind!r}")
-        if self.mcc_denominator not in MCC_DENOMINATORS:
-            raise ConfigError(
-                f"estimator.mcc_denominator must be one of {MCC_DENOMINATORS}, got {self.mcc_denominator!r}")
+        _member("estimator.kind", EstimatorKind, self.kind)
+        _member("estimator.mcc_denominator", Eq13Denominator, self.mcc_denominator)
         _positive("estimator.sigma", self.sigma)
         _positive("estimator.rate_hz", self.rate_hz)
         if len(self.process_noise) != 10:
@@ -221,7 +219,7 @@ class ControllerConfig:
     r_input: tuple[float, float, float] = (10.0, 10.0, 1.0)   # diag R (eq. 18)
     u_max: tuple[float, float, float] = (0.1, 0.1, 2.0)       # rad, rad, rad/s
     anti_windup: bool = True                                  # off reproduces the paper (bench paper sets it)
-    form: str = "deviation"                                   # eq. 17 about the reference, or "literal"
+    form: ControllerForm = ControllerForm.DEVIATION           # how eq. 17 is read
     reference: tuple[float, float, float] = (2.0, 4.0, 0.0)   # x m, y m, psi rad
 
     def __post_init__(self) -> None:
@@ -237,8 +235,7 @@ class ControllerConfig:
         for i, u in enumerate(self.u_max):
             _positive(f"controller.u_max[{i}]", u)
         _finite_all("controller.reference", self.reference)
-        if self.form not in CONTROLLER_FORMS:
-            raise ConfigError(f"controller.form must be one of {CONTROLLER_FORMS}, got {self.form!r}")
+        _member("controller.form", ControllerForm, self.form)
 
 
 @dataclass(frozen=True)
@@ -252,8 +249,7 @@ class LinkConfig:
     loss: float = 0.0      # probability
 
     def __post_init__(self) -> None:
-        if self.service not in SERVICES:
-            raise ConfigError(f"link.service must be one of {SERVICES}, got {self.service!r}")
+        _member("link.service", NodeName, self.service)
         _nonneg(f"link {self.service}<-{self.topic}.delay", self.delay)
         _nonneg(f"link {self.service}<-{self.topic}.jitter", self.jitter)
         _probability(f"link {self.service}<-{self.topic}.loss", self.loss)
@@ -315,6 +311,10 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{path} must be a number, got {value!r}")
         return float(value)
+    if isinstance(tp, type) and issubclass(tp, StrEnum):
+        if not isinstance(value, str) or value not in set(tp):
+            raise ConfigError(f"{path} must be one of {choices(tp)}, got {value!r}")
+        return tp(value)
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{path} must be a string, got {value!r}")

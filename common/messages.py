@@ -18,6 +18,7 @@ from typing import Annotated, Any, ClassVar, TypeVar
 import msgspec
 
 from uwbquad.common.errors import MessageError
+from uwbquad.common.vocabulary import EstimatorKind
 
 SCHEMA_VERSION = 1
 
@@ -155,7 +156,7 @@ class EstimatorCommand(Message, tag="estimator_cmd"):
     reset: bool = False
 
     def check(self) -> None:
-        if self.kind not in ("kf", "mcc_kf", "gated_kf"):
+        if self.kind not in set(EstimatorKind):
             raise MessageError("bad_value", f"estimator_cmd: unknown kind {self.kind!r}")
         if self.sigma <= 0:
             raise MessageError("bad_value", "estimator_cmd: sigma must be > 0")

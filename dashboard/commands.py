@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import math
 
-from uwbquad.common.config import ESTIMATOR_KINDS
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
 from uwbquad.common.messages import AnchorCommand, EstimatorCommand, LinkCommand, Setpoint
+from uwbquad.common.vocabulary import EstimatorKind, choices
 from uwbquad.dashboard.scene import RoomBounds
 
 # The link the page controls: the estimator's subscription to the UWB fix.
@@ -64,8 +64,8 @@ def link_command(delay: float, jitter: float, loss: float) -> LinkCommand:
 
 def estimator_command(kind: str, sigma: float, *, reset: bool = False) -> EstimatorCommand:
     """Switch to `kind` with kernel size sigma (> 0), optionally resetting the filter."""
-    if kind not in ESTIMATOR_KINDS:
-        raise ConfigError(f"estimator kind must be one of {ESTIMATOR_KINDS}, got {kind!r}")
+    if kind not in set(EstimatorKind):
+        raise ConfigError(f"estimator kind must be one of {choices(EstimatorKind)}, got {kind!r}")
     s = _finite("estimator sigma", sigma)
     if s <= 0:
         raise ConfigError(f"estimator sigma must be > 0, got {s:g}")

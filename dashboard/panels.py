@@ -16,9 +16,10 @@ from viser import uplot
 
 from uwbquad.common.config import StackConfig
 from uwbquad.common.messages import ServiceHealth
+from uwbquad.common.vocabulary import EstimatorKind
 
-# Dropdown labels of the estimator kinds (common.config.ESTIMATOR_KINDS).
-KIND_LABELS = {"kf": "KF", "mcc_kf": "MCC-KF", "gated_kf": "gated KF"}
+# Dropdown labels of the estimator kinds.
+KIND_LABELS = {str(k): k.label for k in EstimatorKind}
 LABEL_KINDS = {v: k for k, v in KIND_LABELS.items()}
 
 NOT_COUNTED_AS_REJECTED = ("link_loss",)  # emulated link loss is not a rejected message

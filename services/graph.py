@@ -13,8 +13,9 @@ import numpy as np
 from uwbquad.common.bus.base import Bus
 from uwbquad.common.config import StackConfig
 from uwbquad.common.errors import ConfigError
+from uwbquad.common.vocabulary import ServiceName
 
-SERVICE_NAMES = ("plant", "uwb", "estimator", "controller")
+SERVICE_NAMES: tuple[str, ...] = tuple(ServiceName)
 
 # Independent random streams, one per noise source, derived from (seed, stream index) so a service
 # gets the same stream whether it runs in-process, as a process, or on another machine.

@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import Literal, cast
+from typing import cast
 
 import numpy as np
 import scipy.linalg
@@ -27,12 +27,12 @@ import scipy.linalg
 from uwbquad.common.config import ControllerConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.model import N_INPUT, N_STATE, PSI, TRACKED, VehicleParams, X, Y, discrete_model, tracked_matrix
+from uwbquad.common.vocabulary import ControllerForm, choices
 
 log = logging.getLogger(__name__)
 
-FORMS = ("deviation", "literal")
 N_TRACKED = len(TRACKED)
-Form = Literal["deviation", "literal"]
+Form = ControllerForm
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,11 +98,11 @@ class LqrController:
     """
 
     def __init__(self, cfg: ControllerConfig, Phi: np.ndarray, Gamma: np.ndarray,
-                 form: Form = "deviation") -> None:
+                 form: Form = ControllerForm.DEVIATION) -> None:
         if not isinstance(cfg, ControllerConfig):
             raise ConfigError(f"controller: cfg must be a ControllerConfig, got {type(cfg).__name__}")
-        if form not in FORMS:
-            raise ConfigError(f"controller.form must be one of {FORMS}, got {form!r}")
+        if form not in set(ControllerForm):
+            raise ConfigError(f"controller.form must be one of {choices(ControllerForm)}, got {form!r}")
         Phi = np.asarray(Phi, dtype=float)
         Gamma = np.asarray(Gamma, dtype=float)
         if Phi.shape != (N_STATE, N_STATE):

@@ -13,9 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from uwbquad.common.config import ESTIMATOR_KINDS, EstimatorConfig
+from uwbquad.common.config import EstimatorConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.model import N_INPUT, N_MEAS, N_STATE, VehicleParams, discrete_model, measurement_matrix
+from uwbquad.common.vocabulary import EstimatorKind, choices
 from uwbquad.services.estimator.filters import (
     KalmanFilter,
     LinearModel,
@@ -185,8 +186,8 @@ class EstimatorCore:
         self._locked_steps = 0
 
     def _make(self, kind: str, sigma: float) -> KalmanFilter:
-        if kind not in ESTIMATOR_KINDS:
-            raise ConfigError(f"kind must be one of {ESTIMATOR_KINDS}, got {kind!r}")
+        if kind not in set(EstimatorKind):
+            raise ConfigError(f"kind must be one of {choices(EstimatorKind)}, got {kind!r}")
         return make_filter(
             kind,
             self.model,

@@ -32,6 +32,7 @@ import scipy.special
 from scipy.linalg.lapack import dposv
 
 from uwbquad.common.errors import ConfigError
+from uwbquad.common.vocabulary import Eq13Denominator, EstimatorKind, choices
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +49,6 @@ _kalman: Any = _load_kernel()
 KERNEL_AVAILABLE: bool = _kalman is not None
 NO_C_KERNEL_ENV = "UWBQUAD_NO_C_KERNEL"  # set (to anything but "" or "0") to force the numpy path
 
-MCC_DENOMINATORS = ("izanloo", "literal")
 DEFAULT_WRAP_INDICES = (2,)  # psi in the measurement [phi, theta, psi, x, y]
 # The literal form of (13) can give L > 1; capping log L at ln(1e6) keeps L finite and P well conditioned
 # (measured channels cannot shrink below R / 1e6).
@@ -287,7 +287,7 @@ class KalmanFilter:
         if (
             not _compiled_kernel_wanted()
             or max(model.n_state, model.n_input, model.n_meas) > _kalman.MAX_DIM
-            or self.kind not in FILTER_KINDS
+            or self.kind not in set(EstimatorKind)
         ):
             return None
         return functools.partial(
@@ -409,8 +409,8 @@ class MccKalmanFilter(KalmanFilter):
         super().__init__(model)
         if isinstance(sigma, bool) or not isinstance(sigma, int | float) or not math.isfinite(sigma) or sigma <= 0:
             raise ConfigError(f"sigma must be a positive finite number, got {sigma!r}")
-        if denominator not in MCC_DENOMINATORS:
-            raise ConfigError(f"denominator must be one of {MCC_DENOMINATORS}, got {denominator!r}")
+        if denominator not in set(Eq13Denominator):
+            raise ConfigError(f"denominator must be one of {choices(Eq13Denominator)}, got {denominator!r}")
         if not math.isfinite(max_log_weight) or max_log_weight < 0:
             raise ConfigError(f"max_log_weight must be a finite number >= 0, got {max_log_weight!r}")
         self.sigma = float(sigma)
@@ -504,9 +504,6 @@ class GatedKalmanFilter(KalmanFilter):
         return x_new, P_new, StepDiagnostics(nu, nis, 1.0, _trace(P_new), True)
 
 
-FILTER_KINDS = ("kf", "mcc_kf", "gated_kf")
-
-
 def make_filter(
     kind: str,
     model: LinearModel,
@@ -523,4 +520,4 @@ def make_filter(
         return MccKalmanFilter(model, sigma, denominator, max_log_weight)
     if kind == "gated_kf":
         return GatedKalmanFilter(model, gate_probability)
-    raise ConfigError(f"kind must be one of {FILTER_KINDS}, got {kind!r}")
+    raise ConfigError(f"kind must be one of {choices(EstimatorKind)}, got {kind!r}")
