@@ -1,68 +1,202 @@
-"""The `uwbquad` command line."""
+"""The `uwbquad` command line: the whole stack (up), one node (run, dashboard), a zenoh router,
+a headless flight (sim) and the benchmarks.
+
+Every mistake is one line on stderr and exit code 2. `up` exits 130 after Ctrl-C, 0 after SIGTERM or
+SIGHUP and 1 when a node crashed; `run`, `dashboard` and `router` exit 0 when a signal stops them.
+"""
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
+import os
 import sys
+import tempfile
+from collections.abc import Callable, Sequence
 from dataclasses import replace
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
+from typing import Any, NoReturn
 
+from uwbquad.app.stopping import StopRequest
 from uwbquad.common.config import StackConfig, load_config
-from uwbquad.common.errors import UwbquadError
+from uwbquad.common.errors import ConfigError, UwbquadError
 from uwbquad.common.vocabulary import EstimatorKind, NodeName, ServiceName
 
-SERVICE_NAMES = tuple(str(s) for s in ServiceName)
-SERVICE_CHOICES = tuple(str(n) for n in NodeName)
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"   # what `up` hosts and what `run` reaches without --connect
+DEFAULT_DASHBOARD_PORT = 8080
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows "(default: X)" where there is a default worth reading (not None, False or [])."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text or action.default in (None, False, [], argparse.SUPPRESS):
+            return text
+        return super()._get_help_string(action) or text
+
+
+class _Parser(argparse.ArgumentParser):
+    """A usage mistake is one line on stderr and exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _number(kind: str, accept: Callable[[float], bool], cast: Callable[[str], Any] = float) -> Callable[[str], Any]:
+    def parse(text: str) -> Any:
+        try:
+            value = cast(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {kind}") from None
+        if not accept(value):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {kind}")
+        return value
+
+    return parse
+
+
+positive_seconds = _number("a positive, finite number of seconds", lambda v: math.isfinite(v) and v > 0)
+positive_scale = _number("a positive, finite factor", lambda v: math.isfinite(v) and v > 0)
+finite_float = _number("a finite number", math.isfinite)
+positive_int = _number("a whole number of 1 or more", lambda v: v >= 1, int)
+at_least_two = _number("a whole number of 2 or more", lambda v: v >= 2, int)
+nonneg_int = _number("a whole number of 0 or more", lambda v: v >= 0, int)
+tcp_port = _number("a TCP port (0 to 65535; 0: any free port)", lambda v: 0 <= v <= 65535, int)
+
+
+def _version() -> str:
+    try:
+        return version("uwbquad")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        return "unknown (not installed)"
 
 
 def _config(path: str | None) -> StackConfig:
     return load_config(path) if path else StackConfig()
 
 
-def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", help="stack configuration (.json or .toml); defaults reproduce the paper")
+def writable_dir(path: str | Path, flag: str) -> Path:
+    """Create folder `path` now and prove a file can be written there, before any work that would be
+    lost; ConfigError naming `flag` otherwise."""
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=p):
+            pass
+    except FileExistsError:
+        raise ConfigError(f"{flag} {str(p)!r} is a file, not a folder") from None
+    except OSError as exc:
+        raise ConfigError(f"{flag} {str(p)!r} cannot be written: {exc.strerror}") from None
+    return p
 
 
-def _add_realtime_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--time-scale", type=float, default=1.0,
-                   help="bus time runs this many times faster than the wall clock (default 1)")
+def writable_file(path: str | Path, flag: str) -> Path:
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{flag} {str(p)!r} is a folder, not a file")
+    writable_dir(p.parent, flag)
+    if p.exists() and not os.access(p, os.W_OK):
+        raise ConfigError(f"{flag} {str(p)!r} cannot be written: permission denied")
+    return p
+
+
+def _cfg_sets(ns: argparse.Namespace, key: str) -> bool:
+    return any(item.partition(":")[0].strip() == key for item in ns.cfg)
+
+
+def _check_endpoints(ns: argparse.Namespace, *, listen_port_zero: bool = True) -> None:
+    from uwbquad.app.endpoints import check_endpoint, host_port
+
+    for endpoint in ns.connect:
+        check_endpoint(endpoint, "--connect")
+    for endpoint in ns.listen:
+        check_endpoint(endpoint, "--listen", listen=True)
+        hp = host_port(endpoint)
+        if not listen_port_zero and hp is not None and hp[1] == 0:
+            raise ConfigError(f"--listen {endpoint!r}: up needs a known port for its nodes to connect to")
 
 
 def _cmd_up(ns: argparse.Namespace) -> int:
+    stop = StopRequest().install()
+    from uwbquad.app.endpoints import endpoints_of
     from uwbquad.app.launcher import up
     from uwbquad.app.manifest import MachineManifest, load_manifest
+    from uwbquad.common.bus.zenoh_config import config_from_args
 
+    if ns.mode not in (None, "router"):
+        raise ConfigError(f"--mode {ns.mode}: up hosts a zenoh router; its nodes are clients of it")
+    _check_endpoints(ns, listen_port_zero=False)
     if ns.machine:
         machine = load_manifest(ns.machine)
         config = ns.config or machine.config or None
     else:
         machine = MachineManifest(
-            name="this machine", services=SERVICE_NAMES, router_listen=ns.listen, dashboard=not ns.no_dashboard,
-            dashboard_host=ns.dashboard_host, dashboard_port=ns.dashboard_port, time_scale=ns.time_scale)
+            name="this machine", services=tuple(ServiceName), router_listen="" if ns.connect else DEFAULT_ROUTER,
+            dashboard=not ns.no_dashboard, dashboard_host=ns.host, dashboard_port=ns.port, time_scale=ns.time_scale)
         config = ns.config
+    router_conf = None
+    if ns.listen or machine.router_listen:
+        # The zenoh options configure the router up hosts; a --zenoh-config file's endpoints stand.
+        listens = ns.listen or ([] if ns.zenoh_config else [machine.router_listen])
+        router_conf = config_from_args(argparse.Namespace(**{**vars(ns), "mode": "router", "connect": [],
+                                                              "listen": listens}))
+        served = endpoints_of(router_conf, "listen/endpoints") or listens or [DEFAULT_ROUTER]
+        machine = replace(machine, router_listen=served[0])
+    elif ns.zenoh_config or ns.cfg:
+        raise ConfigError("--zenoh-config and --cfg configure the router that up hosts, and with --connect "
+                          "(or this manifest) it hosts none")
+    if ns.connect:
+        machine = replace(machine, connect=ns.connect[0])
     cfg = _config(config)
-    return up(cfg, Path(config).resolve() if config else None, machine)
+    return up(cfg, Path(config).resolve() if config else None, machine, router_conf,
+              connect=ns.connect, stop=stop)
+
+
+def _zenoh_conf(ns: argparse.Namespace) -> Any:
+    """The zenoh config of a node (`run`, `dashboard`): a client given no endpoint reaches the router
+    on this machine, and says so."""
+    import json
+
+    from uwbquad.app.endpoints import endpoints_of
+    from uwbquad.common.bus.zenoh_config import config_from_args
+
+    _check_endpoints(ns)
+    conf = config_from_args(ns)
+    if json.loads(conf.get_json("mode")) == "client" and not endpoints_of(conf, "connect/endpoints"):
+        conf.insert_json5("connect/endpoints", json.dumps([DEFAULT_ROUTER]))
+        logging.getLogger(__name__).info("no --connect given: connecting to the router on this machine, %s",
+                                         DEFAULT_ROUTER)
+    return conf
 
 
 def _cmd_run(ns: argparse.Namespace) -> int:
+    stop = StopRequest().install()  # first, so a signal while importing or connecting is honoured
     from uwbquad.app.launcher import run_service
-    from uwbquad.common.bus.zenoh_config import config_from_args
 
-    run_service(ns.service, _config(ns.config), config_from_args(ns), time_scale=ns.time_scale, epoch=ns.epoch,
-                dashboard_bind=(ns.host, ns.port))
-    return 0
+    cfg = _config(ns.config)
+    conf = _zenoh_conf(ns)
+    return run_service(ns.service, cfg, conf, time_scale=ns.time_scale, epoch=ns.epoch, stop=stop,
+                       dashboard_bind=(ns.host, ns.port), ready_fd=ns.ready_fd, parent_pid=ns.parent,
+                       retry=not _cfg_sets(ns, "connect/timeout_ms"))
 
 
 def _cmd_router(ns: argparse.Namespace) -> int:
+    stop = StopRequest().install()
     from uwbquad.app.launcher import run_router
     from uwbquad.common.bus.zenoh_config import config_from_args
 
-    if not ns.listen:
+    if ns.mode not in (None, "router"):
+        raise ConfigError(f"--mode {ns.mode}: `uwbquad router` runs a zenoh router only; run a {ns.mode} "
+                          "with `uwbquad run NODE --mode " + ns.mode + "`")
+    _check_endpoints(ns)
+    if not ns.listen and ns.zenoh_config is None:
         ns.listen = ["tcp/0.0.0.0:7447"]
     ns.mode = "router"
-    run_router(config_from_args(ns))
-    return 0
+    return run_router(config_from_args(ns), stop=stop)
 
 
 def _cmd_sim(ns: argparse.Namespace) -> int:
@@ -71,12 +205,12 @@ def _cmd_sim(ns: argparse.Namespace) -> int:
     from uwbquad.flight.sim import simulate, write_outputs
 
     cfg = _config(ns.config)
+    out = writable_dir(ns.out, "--out")
     if ns.seed is not None:
         cfg = replace(cfg, seed=ns.seed)
     if ns.estimator is not None:
         cfg = replace(cfg, estimator=replace(cfg.estimator, kind=ns.estimator))
     result = simulate(cfg, ns.seconds)
-    out = Path(ns.out)
     write_outputs(result, out, cfg, ns.seconds)
     shown = {k: v for k, v in result.summary.items() if k != "dropped"}
     print(json.dumps(shown, indent=2, sort_keys=True))
@@ -86,9 +220,18 @@ def _cmd_sim(ns: argparse.Namespace) -> int:
 
 def _cmd_bench(ns: argparse.Namespace) -> int:
     if ns.bench == "perf":
-        from uwbquad.bench.perf import main as perf_main
+        if ns.json:
+            writable_file(ns.json, "--json")
+        try:
+            from uwbquad.bench.perf import main as perf_main
 
-        return perf_main(ns)
+            return perf_main(ns)
+        except ModuleNotFoundError as exc:
+            if exc.name is None or exc.name.partition(".")[0] == "uwbquad":
+                raise
+            raise ConfigError(f"bench perf compares with the package {exc.name!r}, which is not installed: "
+                              "pip install -e '.[test]'") from None
+    writable_dir(ns.out, "--out")  # before the flights, so that a bad path loses nothing
     if ns.bench == "paper":
         from uwbquad.bench.paper import main as paper_main
 
@@ -98,96 +241,164 @@ def _cmd_bench(ns: argparse.Namespace) -> int:
     return sigma_main(ns)
 
 
+def _add_config_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE",
+                   help="stack configuration (.json or .toml; see README); without it, the paper's experiment")
+
+
+def _add_time_scale_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--time-scale", type=positive_scale, default=1.0, metavar="X",
+                   help="bus time runs X times faster than the wall clock")
+
+
+def _add_epoch_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--epoch", type=finite_float, default=None, metavar="UNIX_S",
+                   help="wall-clock time (s since 1970) at which bus time is 0; every process of a stack must "
+                        "share it (uwbquad up passes its own start); without it bus time is Unix time, which "
+                        "needs --time-scale 1")
+
+
+def _add_dashboard_bind_args(p: argparse.ArgumentParser, *, only: str = "") -> None:
+    p.add_argument("--host", default="127.0.0.1", help=f"{only}interface the dashboard binds (0.0.0.0: all)")
+    p.add_argument("--port", type=tcp_port, default=DEFAULT_DASHBOARD_PORT,
+                   help=f"{only}the dashboard's HTTP port (a port another server holds is refused)")
+
+
+def _add_supervision_args(p: argparse.ArgumentParser) -> None:
+    # How `up` watches its children; not for people.
+    p.add_argument("--ready-fd", type=nonneg_int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--parent", type=positive_int, default=None, help=argparse.SUPPRESS)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from uwbquad.common.bus.zenoh_config import add_zenoh_args
 
-    parser = argparse.ArgumentParser(prog="uwbquad", description=__doc__)
-    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
-    sub = parser.add_subparsers(dest="command", required=True)
+    # --log-level is taken before or after the subcommand.
+    logs = _Parser(add_help=False)
+    logs.add_argument("--log-level", choices=LOG_LEVELS, default=argparse.SUPPRESS,
+                      help="least severe log messages shown (default INFO)")
 
-    p = sub.add_parser("up", help="the whole stack on this machine: router, services, dashboard")
-    _add_config_args(p)
-    _add_realtime_args(p)
-    p.add_argument("--listen", default="tcp/127.0.0.1:7447", help="the embedded router's endpoint")
-    p.add_argument("--no-dashboard", action="store_true")
-    p.add_argument("--dashboard-host", default="127.0.0.1", help="interface the dashboard binds (default loopback)")
-    p.add_argument("--dashboard-port", type=int, default=8080)
-    p.add_argument("--machine", help="a launch manifest (deploy/machines/*.toml): run only what it lists")
+    def command(under: Any, name: str, **kw: Any) -> argparse.ArgumentParser:
+        kw.setdefault("formatter_class", _Formatter)
+        return under.add_parser(name, parents=[logs], **kw)  # type: ignore[no-any-return]
+
+    parser = _Parser(prog="uwbquad", description=__doc__, formatter_class=_Formatter)
+    parser.add_argument("--version", action="version", version=f"uwbquad {_version()}")
+    parser.add_argument("--log-level", choices=LOG_LEVELS, default="INFO", help="least severe log messages shown")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = command(sub, "up", help="the whole stack on this machine: router, services, dashboard",
+                       description="A zenoh router in this process and every node as its own process; prints "
+                                   "the dashboard's address once it serves. Ctrl-C stops everything (exit code "
+                                   "130; 0 after SIGTERM or SIGHUP; 1 if a node crashed). The zenoh options "
+                                   "configure the embedded router; --connect uses a router elsewhere instead.")
+    _add_config_arg(p)
+    _add_time_scale_arg(p)
+    p.add_argument("--no-dashboard", action="store_true", help="run the services only")
+    _add_dashboard_bind_args(p)
+    p.add_argument("--machine", metavar="FILE",
+                   help="a launch manifest (deploy/machines/*.toml): run only what it lists")
+    add_zenoh_args(p, default_mode="router")
     p.set_defaults(func=_cmd_up)
 
-    p = sub.add_parser("run", help="one service on a zenoh network")
-    p.add_argument("service", choices=SERVICE_CHOICES)
-    _add_config_args(p)
-    _add_realtime_args(p)
-    p.add_argument("--epoch", type=float, default=None,
-                   help="wall-clock time (s since 1970) at which bus time is 0; every process of a stack must "
-                        "share it (uwbquad up passes its own start); default 0, i.e. Unix time, which needs "
-                        "--time-scale 1")
-    p.add_argument("--host", default="127.0.0.1", help="dashboard only: interface to bind")
-    p.add_argument("--port", type=int, default=8080, help="dashboard only: HTTP port")
+    p = command(sub, "run", help="one node (a service or the dashboard) on a zenoh network",
+                       description="One node as a zenoh client. Without --connect it reaches the router on "
+                                   f"this machine ({DEFAULT_ROUTER}); it waits, saying so, until the router "
+                                   "answers. SIGINT, SIGTERM or SIGHUP stop it (exit code 0).")
+    p.add_argument("service", choices=[str(n) for n in NodeName], metavar="NODE",
+                   help=f"one of {', '.join(NodeName)}")
+    _add_config_arg(p)
+    _add_time_scale_arg(p)
+    _add_epoch_arg(p)
+    _add_dashboard_bind_args(p, only="dashboard only: ")
+    _add_supervision_args(p)
     add_zenoh_args(p, default_mode="client")
     p.set_defaults(func=_cmd_run)
 
-    p = sub.add_parser("dashboard", help="the web dashboard alone, against a running stack")
-    _add_config_args(p)
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8080)
-    p.add_argument("--epoch", type=float, default=None, help="as for run")
-    _add_realtime_args(p)
+    p = command(sub, "dashboard", help="the web dashboard alone, against a running stack",
+                       description="Same as `uwbquad run dashboard`.")
+    _add_config_arg(p)
+    _add_time_scale_arg(p)
+    _add_epoch_arg(p)
+    _add_dashboard_bind_args(p)
+    _add_supervision_args(p)
     add_zenoh_args(p, default_mode="client")
-    p.set_defaults(func=lambda ns: _cmd_run(argparse.Namespace(**vars(ns), service="dashboard")))
+    p.set_defaults(func=lambda ns: _cmd_run(argparse.Namespace(**vars(ns), service=str(NodeName.DASHBOARD))))
 
-    p = sub.add_parser("router", help="a zenoh router (in Python)")
+    p = command(sub, "router", help="a zenoh router (in Python)",
+                       description="A zenoh router in this process, listening on tcp/0.0.0.0:7447 unless "
+                                   "--listen or --zenoh-config says otherwise. --mode takes router only.")
     add_zenoh_args(p, default_mode="router")
     p.set_defaults(func=_cmd_router)
 
-    p = sub.add_parser("sim", help="a headless closed-loop flight on the deterministic transport")
-    _add_config_args(p)
-    p.add_argument("--seconds", type=float, default=60.0)
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--estimator", choices=[str(k) for k in EstimatorKind], default=None)
-    p.add_argument("--out", default="out/sim")
+    from uwbquad.flight.recorder import COLUMN_DOCS
+
+    columns = "\n".join(f"  {name:<11} {unit:<8} {what}" for name, (unit, what) in COLUMN_DOCS.items())
+    p = command(sub, "sim", help="a headless closed-loop flight on the deterministic transport",
+                       formatter_class=_RawEpilogFormatter,
+                       description="Flies the four services on the deterministic transport and writes "
+                                   "OUT/flight.csv (one row per estimate) and OUT/summary.json (metrics and the "
+                                   "configuration flown).",
+                       epilog=f"flight.csv columns (SI units, world frame ENU):\n{columns}")
+    _add_config_arg(p)
+    p.add_argument("--seconds", type=positive_seconds, default=60.0, help="simulated flight time, s")
+    p.add_argument("--seed", type=nonneg_int, default=None, help="noise seed (default: the configuration's)")
+    p.add_argument("--estimator", choices=[str(k) for k in EstimatorKind], default=None,
+                   help="estimator kind (default: the configuration's)")
+    p.add_argument("--out", default="out/sim", metavar="DIR", help="folder for flight.csv and summary.json")
     p.set_defaults(func=_cmd_sim)
 
-    p = sub.add_parser("bench", help="benchmarks: perf, paper, sigma")
-    bench = p.add_subparsers(dest="bench", required=True)
-    bp = bench.add_parser("perf", help="per-step costs and latencies, with ratios measured in one run")
-    bp.add_argument("--json", help="also write the figures to this file")
+    p = command(sub, "bench", help="benchmarks: perf, paper, sigma")
+    bench = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    bp = command(bench, "perf", help="end-to-end speeds and latencies, with ratios measured in one run")
+    bp.add_argument("--json", metavar="FILE", help="also write the figures to this file")
     bp.add_argument("--quick", action="store_true", help="fewer repetitions")
-    bp = bench.add_parser("paper", help="reproduce Table II and Figures 4-5")
-    _add_config_args(bp)
-    bp.add_argument("--seeds", type=int, default=None,
+    bp = command(bench, "paper", help="reproduce Table II and Figures 4-5")
+    _add_config_arg(bp)
+    bp.add_argument("--seeds", type=at_least_two, default=None,
                     help="seeds 0..N-1 (default 30 on the deterministic transport, 4 on zenoh)")
-    bp.add_argument("--transport", choices=("deterministic", "zenoh"), default="deterministic")
-    bp.add_argument("--seconds", type=float, default=60.0)
-    bp.add_argument("--time-scale", type=float, default=4.0, help="zenoh transport only")
-    bp.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
+    bp.add_argument("--transport", choices=("deterministic", "zenoh"), default="deterministic",
+                    help="how the services meet")
+    bp.add_argument("--seconds", type=positive_seconds, default=60.0, help="simulated time of each flight, s")
+    bp.add_argument("--time-scale", type=positive_scale, default=4.0, metavar="X",
+                    help="zenoh transport only: bus time runs X times faster than the wall clock")
+    bp.add_argument("--jobs", type=positive_int, default=None, help="worker processes (default: all cores)")
     bp.add_argument("--extra", action="store_true", help="also the extra rows (readings, delays, anti-windup)")
-    bp.add_argument("--out", default="results/paper")
-    bp = bench.add_parser("sigma", help="sweep the MCC kernel size and the integral weights on seeds disjoint "
+    bp.add_argument("--out", default="results/paper", metavar="DIR", help="folder for results.json, table.md, figures")
+    bp = command(bench, "sigma", help="sweep the MCC kernel size and the integral weights on seeds disjoint "
                                         "from the evaluation (10000 and up)")
-    _add_config_args(bp)
-    bp.add_argument("--seeds", type=int, default=10)
-    bp.add_argument("--sigmas", default=None, help="comma-separated sigma grid (default 0.5..1000, 12 points)")
-    bp.add_argument("--q-integrals", default=None, help="comma-separated q_integral grid (default 1e-6..1e-1)")
-    bp.add_argument("--rounds", type=int, default=2,
+    _add_config_arg(bp)
+    bp.add_argument("--seeds", type=at_least_two, default=10, help="seeds per grid point")
+    bp.add_argument("--sigmas", default=None, metavar="LIST",
+                    help="comma-separated sigma grid (default 0.5..1000, 12 points)")
+    bp.add_argument("--q-integrals", default=None, metavar="LIST",
+                    help="comma-separated q_integral grid (default 1e-6..1e-1)")
+    bp.add_argument("--rounds", type=positive_int, default=2,
                     help="at most this many rounds of sigma then q_integral sweeps (stop when neither changes)")
-    bp.add_argument("--seconds", type=float, default=60.0)
-    bp.add_argument("--jobs", type=int, default=None)
-    bp.add_argument("--out", default="results/sigma")
+    bp.add_argument("--seconds", type=positive_seconds, default=60.0, help="simulated time of each flight, s")
+    bp.add_argument("--jobs", type=positive_int, default=None, help="worker processes (default: all cores)")
+    bp.add_argument("--out", default="results/sigma", metavar="DIR", help="folder for the sweep's results")
     p.set_defaults(func=_cmd_bench)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+class _RawEpilogFormatter(_Formatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults shown, and the epilog's table kept as written."""
+
+
+def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     ns = parser.parse_args(argv)
     logging.basicConfig(level=ns.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    prog = f"uwbquad {ns.command}"
     try:
         return int(ns.func(ns))
     except UwbquadError as exc:
-        print(f"uwbquad: error: {exc}", file=sys.stderr)
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a file that cannot be read or written, a socket refused
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
 

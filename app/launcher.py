@@ -1,134 +1,319 @@
-"""Running services on real zenoh: one service per process (`run`), a router (`router`), and the whole
-stack on one machine (`up`: a router in this process, every service as its own OS process)."""
+"""Running nodes on real zenoh: one node per process (`run`), a router (`router`), and the whole stack
+on one machine (`up`: a router in this process, every node as its own OS process).
+
+Every blocking step listens to SIGINT, SIGTERM and SIGHUP: a client waiting for its router retries in
+the open with a line saying what it waits for, and stops at once when asked.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import json
 import logging
 import os
+import re
+import select
 import signal
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from types import FrameType
 
 import zenoh
 
+from uwbquad.app.endpoints import endpoints_of, host_port
 from uwbquad.app.manifest import MachineManifest
+from uwbquad.app.stopping import STOP_SIGNALS, StopRequest
 from uwbquad.common.bus.zenoh_bus import ZenohBus
 from uwbquad.common.bus.zenoh_config import make_config
 from uwbquad.common.config import StackConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Keys
-from uwbquad.services.graph import SERVICE_NAMES, build_service
+from uwbquad.common.vocabulary import NodeName, ServiceName
+from uwbquad.flight.nodes import build_node, check_port_free
 
 log = logging.getLogger(__name__)
 
-STOP_GRACE = 3.0  # s a child gets to exit after SIGTERM before it is killed
+STOP_GRACE = 3.0      # s a child gets to exit after SIGTERM before it is killed
+FIRST_RETRY = 0.2     # s before a client's second try to reach its router; doubles up to MAX_RETRY
+MAX_RETRY = 5.0       # s
+REPORT_EVERY = 10.0   # s between two "still waiting" lines
+# How a child that was asked to stop may end: cleanly, or killed by the stop signal before its
+# handlers were installed (still importing), or through KeyboardInterrupt (130).
+_STOPPED_CODES = {0, 130, *(-int(s) for s in STOP_SIGNALS)}
 
 
-def _stop_on_signals(stop: threading.Event) -> None:
-    def handler(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
+def _zenoh_reason(exc: BaseException) -> str:
+    """zenoh's error without the Rust source locations it appends."""
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc)).strip()
 
 
-def run_service(name: str, cfg: StackConfig, conf: zenoh.Config, *, time_scale: float = 1.0,
-                epoch: float | None = None, stop: threading.Event | None = None,
-                dashboard_bind: tuple[str, int] = ("127.0.0.1", 8080)) -> None:
-    """Run service `name` on a zenoh session until `stop` is set (or SIGINT/SIGTERM in the main thread)."""
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        _stop_on_signals(stop)
+def _open_interruptibly(conf: zenoh.Config, stop: threading.Event) -> tuple[zenoh.Session | None, str | None]:
+    """zenoh.open in a worker thread, so that a stop signal is honoured while zenoh blocks.
+    Returns (session, None), (None, zenoh's reason), or (None, None) when stopped first."""
+    box: dict[str, object] = {}
+    done = threading.Event()
+
+    def attempt() -> None:
+        try:
+            box["session"] = zenoh.open(conf)
+        except BaseException as exc:  # reported to the caller's thread
+            box["error"] = _zenoh_reason(exc)
+        finally:
+            done.set()
+
+    threading.Thread(target=attempt, name="zenoh-open", daemon=True).start()
+    while not done.wait(0.1):
+        if stop.is_set():
+            return None, None  # the process is stopping; the attempt is abandoned with it
+    session = box.get("session")
+    return (session if isinstance(session, zenoh.Session) else None), (str(box["error"]) if "error" in box else None)
+
+
+def open_client(conf: zenoh.Config, stop: threading.Event, who: str) -> zenoh.Session | None:
+    """Open a zenoh client session, retrying until its router answers (None if stopped first). Says
+    once what it waits for, then again every REPORT_EVERY s. Each try gives up at once
+    (connect/timeout_ms 0) so retries, not zenoh, do the waiting."""
+    where = ", ".join(endpoints_of(conf, "connect/endpoints")) or "(no endpoint)"
+    delay, waiting_since, last_report = FIRST_RETRY, 0.0, 0.0
+    while True:
+        session, reason = _open_interruptibly(conf, stop)
+        if session is not None:
+            if waiting_since:
+                log.warning("%s: connected to the zenoh router at %s after %.0f s", who, where,
+                            time.monotonic() - waiting_since)
+            return session
+        if stop.is_set():
+            return None
+        now = time.monotonic()
+        if not waiting_since:
+            waiting_since = last_report = now
+            log.warning("%s: waiting for a zenoh router at %s (%s); retrying until one answers, Ctrl-C stops",
+                        who, where, reason)
+        elif now - last_report >= REPORT_EVERY:
+            last_report = now
+            log.warning("%s: still waiting for a zenoh router at %s (%.0f s); retrying", who, where,
+                        now - waiting_since)
+        if stop.wait(delay):
+            return None
+        delay = min(2 * delay, MAX_RETRY)
+
+
+def open_listening(conf: zenoh.Config, stop: threading.Event, what: str = "zenoh router") -> zenoh.Session | None:
+    """Open a router or peer session that listens; a listening port someone else holds is one
+    ConfigError naming the port and --listen (None if stopped first)."""
+    session, reason = _open_interruptibly(conf, stop)
+    if session is not None or reason is None:
+        return session
+    for endpoint in endpoints_of(conf, "listen/endpoints"):
+        hp = host_port(endpoint)
+        if hp is not None and endpoint.startswith("tcp/"):
+            check_port_free(hp[0], hp[1], what=what, flag="--listen")
+    raise ConfigError(f"{what} did not start: {reason}")
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Linux: get SIGTERM when the launching process dies, however it dies (no orphans)."""
+    if not sys.platform.startswith("linux"):
+        return
+    PR_SET_PDEATHSIG = 1
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM))
+    if os.getppid() != parent_pid:  # it died before prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, time_scale: float = 1.0,
+                epoch: float | None = None, stop: StopRequest | None = None,
+                dashboard_bind: tuple[str, int] = ("127.0.0.1", 8080), ready_fd: int | None = None,
+                parent_pid: int | None = None, retry: bool = True) -> int:
+    """Run node `name` on a zenoh session until `stop` (default: SIGINT, SIGTERM or SIGHUP in the main
+    thread). A client retries until its router answers (retry=False: zenoh's own connect timeout
+    stands). ready_fd: write "NAME URL" there once the node runs (how `up` learns it serves)."""
+    node_name = NodeName(name)
+    if parent_pid is not None:
+        _die_with_parent(parent_pid)
+    stop = stop or StopRequest().install()
     if epoch is None:
         if time_scale != 1.0:
             raise ConfigError("--epoch is required with --time-scale other than 1, so that every process "
                               "shares one bus clock")
         epoch = 0.0  # bus time = Unix time: processes on NTP-synchronised machines agree
     keys = Keys(cfg.root, cfg.vehicle)
-    with ZenohBus(name, keys, conf=conf, links=cfg.links, bus_cfg=cfg.bus, time_scale=time_scale,
-                  epoch=epoch) as bus, contextlib.ExitStack() as running:
-        if name == "dashboard":
-            from uwbquad.dashboard.app import Dashboard
+    client = json.loads(conf.get_json("mode")) == "client"
+    if client and retry:
+        conf.insert_json5("connect/timeout_ms", "0")
+    who = str(node_name)
+    session = open_client(conf, stop.event, who) if client else open_listening(conf, stop.event, who)
+    if session is None:
+        log.info("%s stopped before it connected", node_name)
+        return 0
+    with contextlib.ExitStack() as running:
+        running.callback(session.close)
+        bus = running.enter_context(ZenohBus(str(node_name), keys, session=session, links=cfg.links,
+                                             bus_cfg=cfg.bus, time_scale=time_scale, epoch=epoch))
+        node = running.enter_context(build_node(node_name, bus, cfg, host=dashboard_bind[0], port=dashboard_bind[1]))
+        url = ""
+        if node_name is NodeName.DASHBOARD:
+            url = served_url(dashboard_bind[0], int(node.port))
+            log.info("dashboard serving on %s", url)
+        log.info("%s running for vehicle %s under %s", node_name, cfg.vehicle, keys.prefix)
+        if ready_fd is not None:
+            os.write(ready_fd, f"{node_name} {url}\n".encode())
+            os.close(ready_fd)
+        bus.spin(stop.event)
+    log.info("%s stopped", node_name)
+    return 0
 
-            running.enter_context(Dashboard(bus, cfg, host=dashboard_bind[0], port=dashboard_bind[1]))
-        else:
-            build_service(name, bus, cfg)
-        log.info("%s running for vehicle %s under %s", name, cfg.vehicle, keys.prefix)
-        bus.spin(stop)
-    log.info("%s stopped", name)
+
+def served_url(host: str, port: int) -> str:
+    """The address a person opens for a server bound to host:port (all interfaces: this machine's)."""
+    shown = {"0.0.0.0": "127.0.0.1", "::": "[::1]", "": "127.0.0.1"}.get(host, f"[{host}]" if ":" in host else host)
+    return f"http://{shown}:{port}/"
 
 
-def run_router(conf: zenoh.Config, stop: threading.Event | None = None) -> None:
+def run_router(conf: zenoh.Config, stop: StopRequest | None = None) -> int:
     """A zenoh router in this Python process (there is no zenohd here), until stopped."""
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        _stop_on_signals(stop)
-    with zenoh.open(conf):
-        log.info("router up")
-        stop.wait()
+    stop = stop or StopRequest().install()
+    session = open_listening(conf, stop.event)
+    if session is None:
+        return 0
+    with session:
+        log.info("zenoh router listening on %s", ", ".join(endpoints_of(conf, "listen/endpoints")) or "zenoh's default")
+        stop.event.wait()
     log.info("router stopped")
+    return 0
 
 
-def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest) -> int:
-    """Run what `machine` lists on this machine: a router in this process if it hosts one, and each
-    service (and the dashboard) as its own OS process. Blocks until Ctrl-C; returns an exit code."""
-    stop = threading.Event()
-    _stop_on_signals(stop)
-    whole_stack = set(machine.services) == set(SERVICE_NAMES)
+def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, router_conf: zenoh.Config | None = None,
+       *, connect: Sequence[str] = (), stop: StopRequest | None = None, ready_timeout: float = 60.0) -> int:
+    """Run what `machine` lists on this machine: a router in this process if it hosts one (router_conf,
+    default: listening on machine.router_listen), and each node as its own OS process connected to
+    `connect` (default: machine.endpoint). Prints the banner once every node runs; blocks until SIGINT,
+    SIGTERM or SIGHUP. Exit code: 130 after Ctrl-C, 0 after SIGTERM or SIGHUP, 1 when a node exits
+    by itself, fails to start or does not stop cleanly."""
+    stop = stop or StopRequest().install()
+    whole_stack = set(machine.services) == set(ServiceName)
     if not whole_stack and machine.time_scale != 1.0:
         raise ConfigError("a time scale other than 1 needs the whole stack on one machine (one shared epoch)")
     # At time scale 1 bus time is Unix time, so a dashboard or service started later on any machine
     # agrees with it; a scaled stack counts from its own start (joining processes need its --epoch).
     epoch = 0.0 if machine.time_scale == 1.0 else time.time()
     children: dict[str, subprocess.Popen[bytes]] = {}
+    names = [NodeName(s) for s in machine.services] + ([NodeName.DASHBOARD] if machine.dashboard else [])
     with contextlib.ExitStack() as stack:
         if machine.router_listen:
-            stack.enter_context(zenoh.open(make_config(mode="router", listen=[machine.router_listen])))
-        common = ["--connect", machine.endpoint, "--time-scale", str(machine.time_scale), "--epoch", repr(epoch)]
-        log_level = ["--log-level", logging.getLevelName(logging.getLogger().level)]
+            conf = router_conf or make_config(mode="router", listen=[machine.router_listen])
+            router = open_listening(conf, stop.event)
+            if router is None:
+                return _stopped_code(stop)
+            stack.callback(router.close)
+        if machine.dashboard:
+            check_port_free(machine.dashboard_host, machine.dashboard_port, what="dashboard", flag="--port")
+        read_end, write_end = os.pipe()
+        stack.callback(os.close, read_end)
+        common = ["--time-scale", repr(machine.time_scale), "--epoch", repr(epoch), "--ready-fd", str(write_end),
+                  "--parent", str(os.getpid()), "--log-level", logging.getLevelName(logging.getLogger().level)]
+        for endpoint in connect or [machine.endpoint]:
+            common += ["--connect", endpoint]
         if config_path is not None:
             common += ["--config", str(config_path)]
-        names = list(machine.services) + (["dashboard"] if machine.dashboard else [])
-        for name in names:
-            extra = (["--host", machine.dashboard_host, "--port", str(machine.dashboard_port)]
-                     if name == "dashboard" else [])
-            cmd = [sys.executable, "-m", "uwbquad.app.cli", *log_level, "run", name, *common, *extra]
-            children[name] = subprocess.Popen(cmd, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-        where = f"router on {machine.router_listen}" if machine.router_listen else f"router at {machine.endpoint}"
-        print(f"uwbquad up ({machine.name}): {where}; running {', '.join(names) or 'nothing else'}; "
-              f"vehicle {cfg.vehicle} under {cfg.root}/")
-        if machine.dashboard:
-            host = "127.0.0.1" if machine.dashboard_host == "0.0.0.0" else machine.dashboard_host
-            print(f"dashboard: http://{host}:{machine.dashboard_port}/")
-        if epoch:
-            print(f"bus time counts from {epoch!r}: processes that join this stack need --epoch {epoch!r}")
-        print("Ctrl-C stops everything", flush=True)
-        code = 0
-        while not stop.wait(0.2):
-            dead = {n: p.returncode for n, p in children.items() if p.poll() is not None}
-            if dead:
-                log.error("service(s) exited: %s; stopping the stack", dead)
-                code = 1
-                break
-        _terminate(children)
-    print("uwbquad up: stopped", flush=True)
+        try:
+            for name in names:
+                extra = (["--host", machine.dashboard_host, "--port", str(machine.dashboard_port)]
+                         if name is NodeName.DASHBOARD else [])
+                cmd = [sys.executable, "-m", "uwbquad.app.cli", "run", str(name), *common, *extra]
+                children[name] = subprocess.Popen(cmd, env=dict(os.environ, PYTHONUNBUFFERED="1"),
+                                                  pass_fds=(write_end,))
+        finally:
+            os.close(write_end)
+        code = _await_ready(children, read_end, stop, ready_timeout)
+        if code is None:
+            where = (f"router on {machine.router_listen}" if machine.router_listen
+                     else f"router at {machine.endpoint}")
+            print(f"uwbquad up ({machine.name}): {where}; running {', '.join(names) or 'nothing else'}; "
+                  f"vehicle {cfg.vehicle} under {cfg.root}/")
+            if machine.dashboard:
+                print(f"dashboard: {served_url(machine.dashboard_host, machine.dashboard_port)}")
+            if epoch:
+                print(f"bus time counts from {epoch!r}: processes that join this stack need --epoch {epoch!r}")
+            print("Ctrl-C stops everything", flush=True)
+            code = _watch(children, stop)
+        if not _terminate(children):
+            code = 1
+    print(f"uwbquad up: stopped (exit code {code})", flush=True)
     return code
 
 
-def _terminate(children: dict[str, subprocess.Popen[bytes]]) -> None:
-    for p in children.values():
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
+def _stopped_code(stop: StopRequest) -> int:
+    return 130 if stop.signum == signal.SIGINT else 0
+
+
+def _exited(children: dict[str, subprocess.Popen[bytes]]) -> dict[str, int]:
+    return {n: p.returncode for n, p in children.items() if p.poll() is not None}
+
+
+def _await_ready(children: dict[str, subprocess.Popen[bytes]], read_end: int, stop: StopRequest,
+                 timeout: float) -> int | None:
+    """Wait for every child's "NAME URL" line on read_end. None once all run, else the exit code."""
+    pending, buffer, eof = set(children), b"", False
+    t0 = last_note = time.monotonic()
+    while pending:
+        if stop.event.is_set():
+            return _stopped_code(stop)
+        if eof:
+            stop.event.wait(0.2)
+        elif select.select([read_end], [], [], 0.2)[0]:
+            chunk = os.read(read_end, 4096)
+            eof = not chunk
+            buffer += chunk
+            *lines, rest = buffer.split(b"\n")
+            buffer = rest
+            for line in lines:
+                pending.discard(line.decode().partition(" ")[0])
+        dead = {n: c for n, c in _exited(children).items() if n in pending}
+        if dead:
+            log.error("uwbquad up: %s exited (code %s) before it was running; stopping the stack",
+                      ", ".join(dead), ", ".join(str(c) for c in dead.values()))
+            return 1
+        if pending and time.monotonic() - last_note > timeout:
+            last_note = time.monotonic()
+            log.warning("uwbquad up: still starting after %.0f s: %s", last_note - t0, ", ".join(sorted(pending)))
+    return None
+
+
+def _watch(children: dict[str, subprocess.Popen[bytes]], stop: StopRequest) -> int:
+    while not stop.event.wait(0.2):
+        dead = _exited(children)
+        # Ctrl-C reaches the children too: one may end a moment before this process hears of it.
+        if dead and not stop.event.wait(0.5):
+            log.error("uwbquad up: %s exited by itself (code %s); stopping the stack", ", ".join(dead),
+                      ", ".join(str(c) for c in dead.values()))
+            return 1
+    return _stopped_code(stop)
+
+
+def _terminate(children: dict[str, subprocess.Popen[bytes]]) -> bool:
+    """SIGTERM every child still running, kill those that outlive STOP_GRACE. True if every child
+    ended as a stopped node does (code 0, or by the stop signal)."""
+    running = [n for n, p in children.items() if p.poll() is None]
+    for name in running:
+        children[name].send_signal(signal.SIGTERM)
+    clean = True
     deadline = time.monotonic() + STOP_GRACE
-    for name, p in children.items():
+    for name in running:
+        p = children[name]
         try:
             p.wait(timeout=max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
             log.warning("%s did not stop within %.0f s; killing it", name, STOP_GRACE)
             p.kill()
             p.wait()
+    for name, p in children.items():
+        if p.returncode not in _STOPPED_CODES:
+            log.error("%s ended with code %s", name, p.returncode)
+            clean = False
+    return clean

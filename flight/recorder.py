@@ -19,10 +19,33 @@ from uwbquad.common.keys import Topic
 from uwbquad.common.messages import Command, Estimate, Setpoint, TruthState, UwbFix
 from uwbquad.common.model import PSI, X, Y
 
-COLUMNS = (
-    "t", "true_x", "true_y", "true_z", "true_psi", "est_x", "est_y", "est_psi", "fix_x", "fix_y", "fix_n_used",
-    "ref_x", "ref_y", "ref_psi", "u_phi", "u_theta", "u_psidot", "mcc_weight", "nis", "accepted", "trace_p",
-)
+# name: (unit, meaning). The columns of flight.csv, in order; README's table says the same.
+COLUMN_DOCS: dict[str, tuple[str, str]] = {
+    "t": ("s", "bus time of the estimate (the flight starts at 0)"),
+    "true_x": ("m", "true position x (east), from the plant"),
+    "true_y": ("m", "true position y (north)"),
+    "true_z": ("m", "true altitude z (up)"),
+    "true_psi": ("rad", "true yaw"),
+    "est_x": ("m", "estimated x"),
+    "est_y": ("m", "estimated y"),
+    "est_psi": ("rad", "estimated yaw"),
+    "fix_x": ("m", "latest UWB fix x (0 for a failed fix)"),
+    "fix_y": ("m", "latest UWB fix y (0 for a failed fix)"),
+    "fix_n_used": ("count", "anchors in the latest fix (0: failed fix)"),
+    "ref_x": ("m", "setpoint x"),
+    "ref_y": ("m", "setpoint y"),
+    "ref_psi": ("rad", "setpoint yaw"),
+    "u_phi": ("rad", "roll command"),
+    "u_theta": ("rad", "pitch command"),
+    "u_psidot": ("rad/s", "yaw-rate command"),
+    "mcc_weight": ("1", "MCC weight L_k of eq. 13 (1 for the KF)"),
+    "nis": ("1", "squared innovation norm, R^-1-weighted (MCC kernel) or S^-1-weighted (gated KF)"),
+    "accepted": ("0/1", "1 if the update took the fix in"),
+    "trace_p": ("mixed", "trace of the posterior covariance P (sum of rad^2, rad^2/s^2, m^2, m^2/s^2 terms)"),
+}
+COLUMNS = tuple(COLUMN_DOCS)
+INTEGER_COLUMNS = frozenset(("fix_n_used", "accepted"))
+TIME_DECIMALS = 6  # bus times are written to the microsecond: no 0.30000000000000004
 
 
 @dataclass
@@ -63,14 +86,22 @@ class FlightRecorder:
         return np.array(self.rows, dtype=float).reshape(-1, len(COLUMNS))
 
 
+def _cell(name: str, value: float) -> str | int | float:
+    if name in INTEGER_COLUMNS and math.isfinite(value):
+        return int(value)
+    if name == "t":
+        return round(value, TIME_DECIMALS)
+    return value
+
+
 def write_csv(data: np.ndarray, path: Path) -> None:
-    """Flight rows as CSV with a header of COLUMNS."""
+    """Flight rows as CSV with a header of COLUMNS (units in COLUMN_DOCS): counts as integers, times
+    rounded to TIME_DECIMALS, other values as Python writes a float (exact round trip)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(COLUMNS)
-        w.writerows(data.tolist())
-
+        w.writerows([_cell(name, v) for name, v in zip(COLUMNS, row, strict=True)] for row in data.tolist())
 
 
 def column(data: np.ndarray, name: str) -> np.ndarray:

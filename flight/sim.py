@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from uwbquad.common.bus.sim_bus import SimLoop
@@ -49,7 +50,10 @@ def simulate(cfg: StackConfig, seconds: float = 60.0) -> SimResult:
 
 
 def write_outputs(result: SimResult, out: Path, cfg: StackConfig, seconds: float) -> None:
+    """out/flight.csv (flight.recorder.COLUMN_DOCS) and out/summary.json: the metrics, the seconds flown
+    and the whole configuration flown under "config", as a --config file would give it."""
     out.mkdir(parents=True, exist_ok=True)
     write_csv(result.data, out / "flight.csv")
-    summary = dict(result.summary, seconds=seconds, seed=cfg.seed, estimator=cfg.estimator.kind)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
+    summary = dict(result.summary, seconds=seconds, seed=cfg.seed, estimator=str(cfg.estimator.kind),
+                   config=msgspec.to_builtins(cfg))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
