@@ -79,28 +79,39 @@ def _config(path: str | None) -> StackConfig:
     return load_config(path) if path else StackConfig()
 
 
+def _unwritable(folder: Path) -> str | None:
+    """Why files cannot be written in `folder` (created if missing), or None if they can."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except FileExistsError:
+        return f"{str(folder)!r} is a file, not a folder"
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None
+
+
 def writable_dir(path: str | Path, flag: str) -> Path:
     """Create folder `path` now and prove a file can be written there, before any work that would be
     lost; ConfigError naming `flag` otherwise."""
     p = Path(path)
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=p):
-            pass
-    except FileExistsError:
-        raise ConfigError(f"{flag} {str(p)!r} is a file, not a folder") from None
-    except OSError as exc:
-        raise ConfigError(f"{flag} {str(p)!r} cannot be written: {exc.strerror}") from None
+    if p.is_file():
+        raise ConfigError(f"{flag} {str(p)!r} is a file, not a folder")
+    reason = _unwritable(p)
+    if reason is not None:
+        raise ConfigError(f"{flag} {str(p)!r} cannot be written: {reason}")
     return p
 
 
 def writable_file(path: str | Path, flag: str) -> Path:
+    """As writable_dir, for a file to be written (its folder is created now)."""
     p = Path(path)
     if p.is_dir():
         raise ConfigError(f"{flag} {str(p)!r} is a folder, not a file")
-    writable_dir(p.parent, flag)
-    if p.exists() and not os.access(p, os.W_OK):
-        raise ConfigError(f"{flag} {str(p)!r} cannot be written: permission denied")
+    reason = _unwritable(p.parent) or (None if not p.exists() or os.access(p, os.W_OK) else "permission denied")
+    if reason is not None:
+        raise ConfigError(f"{flag} {str(p)!r} cannot be written: {reason}")
     return p
 
 
@@ -121,21 +132,22 @@ def _check_endpoints(ns: argparse.Namespace, *, listen_port_zero: bool = True) -
 
 
 def _cmd_up(ns: argparse.Namespace) -> int:
-    stop = StopRequest().install()
+    if ns.mode not in (None, "router"):
+        raise ConfigError(f"--mode {ns.mode}: up hosts a zenoh router; its nodes are clients of it")
+    _check_endpoints(ns, listen_port_zero=False)
+    stop = StopRequest().install()  # before the heavy imports, so a signal while starting is honoured
     from uwbquad.app.endpoints import endpoints_of
     from uwbquad.app.launcher import up
     from uwbquad.app.manifest import MachineManifest, load_manifest
     from uwbquad.common.bus.zenoh_config import config_from_args
 
-    if ns.mode not in (None, "router"):
-        raise ConfigError(f"--mode {ns.mode}: up hosts a zenoh router; its nodes are clients of it")
-    _check_endpoints(ns, listen_port_zero=False)
     if ns.machine:
         machine = load_manifest(ns.machine)
         config = ns.config or machine.config or None
     else:
         machine = MachineManifest(
             name="this machine", services=tuple(ServiceName), router_listen="" if ns.connect else DEFAULT_ROUTER,
+            connect=ns.connect[0] if ns.connect else "",
             dashboard=not ns.no_dashboard, dashboard_host=ns.host, dashboard_port=ns.port, time_scale=ns.time_scale)
         config = ns.config
     router_conf = None
@@ -164,7 +176,6 @@ def _zenoh_conf(ns: argparse.Namespace) -> Any:
     from uwbquad.app.endpoints import endpoints_of
     from uwbquad.common.bus.zenoh_config import config_from_args
 
-    _check_endpoints(ns)
     conf = config_from_args(ns)
     if json.loads(conf.get_json("mode")) == "client" and not endpoints_of(conf, "connect/endpoints"):
         conf.insert_json5("connect/endpoints", json.dumps([DEFAULT_ROUTER]))
@@ -174,7 +185,8 @@ def _zenoh_conf(ns: argparse.Namespace) -> Any:
 
 
 def _cmd_run(ns: argparse.Namespace) -> int:
-    stop = StopRequest().install()  # first, so a signal while importing or connecting is honoured
+    _check_endpoints(ns)
+    stop = StopRequest().install()  # before the heavy imports, so a signal while starting is honoured
     from uwbquad.app.launcher import run_service
 
     cfg = _config(ns.config)
@@ -185,14 +197,14 @@ def _cmd_run(ns: argparse.Namespace) -> int:
 
 
 def _cmd_router(ns: argparse.Namespace) -> int:
+    if ns.mode not in (None, "router"):
+        raise ConfigError(f"--mode {ns.mode}: `uwbquad router` runs a zenoh router only; run a {ns.mode} "
+                          f"with `uwbquad run NODE --mode {ns.mode}`")
+    _check_endpoints(ns)
     stop = StopRequest().install()
     from uwbquad.app.launcher import run_router
     from uwbquad.common.bus.zenoh_config import config_from_args
 
-    if ns.mode not in (None, "router"):
-        raise ConfigError(f"--mode {ns.mode}: `uwbquad router` runs a zenoh router only; run a {ns.mode} "
-                          "with `uwbquad run NODE --mode " + ns.mode + "`")
-    _check_endpoints(ns)
     if not ns.listen and ns.zenoh_config is None:
         ns.listen = ["tcp/0.0.0.0:7447"]
     ns.mode = "router"
@@ -227,9 +239,10 @@ def _cmd_bench(ns: argparse.Namespace) -> int:
 
             return perf_main(ns)
         except ModuleNotFoundError as exc:
-            if exc.name is None or exc.name.partition(".")[0] == "uwbquad":
+            package = (exc.name or "uwbquad").partition(".")[0]
+            if package == "uwbquad":
                 raise
-            raise ConfigError(f"bench perf compares with the package {exc.name!r}, which is not installed: "
+            raise ConfigError(f"bench perf compares with the package {package!r}, which is not installed: "
                               "pip install -e '.[test]'") from None
     writable_dir(ns.out, "--out")  # before the flights, so that a bad path loses nothing
     if ns.bench == "paper":
@@ -390,7 +403,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     ns = parser.parse_args(argv)
     logging.basicConfig(level=ns.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    prog = f"uwbquad {ns.command}"
+    prog = " ".join(["uwbquad", ns.command, *([ns.bench] if ns.command == "bench" else [])])
     try:
         return int(ns.func(ns))
     except UwbquadError as exc:
