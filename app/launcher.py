@@ -164,9 +164,31 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
         if ready_fd is not None:
             os.write(ready_fd, f"{node_name} {url}\n".encode())
             os.close(ready_fd)
-        bus.spin(stop.event)
+        _spin_off_main_thread(bus, stop, who)
     log.info("%s stopped", node_name)
     return 0
+
+
+def _spin_off_main_thread(bus: ZenohBus, stop: StopRequest, who: str) -> None:
+    """bus.spin in a thread of its own while the main thread, where signal handlers run, waits for the
+    stop. On CPython 3.11 a signal handled inside SimpleQueue.get(timeout) that outlasts the timeout
+    leaves the get blocked for good, and spin waits on one."""
+    failure: list[BaseException] = []
+
+    def spin() -> None:
+        try:
+            bus.spin(stop.event)
+        except BaseException as exc:  # raised again in the main thread
+            failure.append(exc)
+
+    spinner = threading.Thread(target=spin, name=f"bus-{who}", daemon=True)
+    spinner.start()
+    while spinner.is_alive() and not stop.event.wait(0.2):
+        pass
+    bus.stop()
+    spinner.join()
+    if failure:
+        raise failure[0]
 
 
 def served_url(host: str, port: int) -> str:
