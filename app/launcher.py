@@ -142,6 +142,8 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
             raise ConfigError("--epoch is required with --time-scale other than 1, so that every process "
                               "shares one bus clock")
         epoch = 0.0  # bus time = Unix time: processes on NTP-synchronised machines agree
+    if node_name is NodeName.DASHBOARD:  # before waiting for a router, which may take long
+        check_port_free(*dashboard_bind, what="dashboard", flag="--port")
     keys = Keys(cfg.root, cfg.vehicle)
     client = json.loads(conf.get_json("mode")) == "client"
     if client and retry:
