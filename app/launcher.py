@@ -149,7 +149,7 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
     if client and retry:
         conf.insert_json5("connect/timeout_ms", "0")
     who = str(node_name)
-    session = open_client(conf, stop.event, who) if client else open_listening(conf, stop.event, who)
+    session = open_client(conf, stop.event, who) if client else open_listening(conf, stop.event, "zenoh")
     if session is None:
         log.info("%s stopped before it connected", node_name)
         return 0

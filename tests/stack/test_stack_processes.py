@@ -216,3 +216,25 @@ def test_up_leaves_no_service_behind_however_it_is_stopped(stop_signal: int, cod
         _stop(proc)
         for pid in _processes_mentioning(children):
             os.kill(pid, signal.SIGKILL)
+
+
+def test_up_stops_the_stack_and_exits_1_when_a_service_crashes(tmp_path: Path) -> None:
+    cfg = unique_config()
+    config_file = tmp_path / "stack.json"
+    config_file.write_text(json.dumps({"root": cfg.root}))
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    children = f"--connect {endpoint}"
+    proc = _cli(["up", "--no-dashboard", "--config", str(config_file), "--listen", endpoint, "--log-level", "WARNING"])
+    out = _Lines(proc)
+    try:
+        wait_for(lambda: out.has("Ctrl-C stops everything") or proc.poll() is not None, 120, "the banner")
+        (plant,) = [pid for pid in _processes_mentioning(children)
+                    if "run plant" in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()]
+        os.kill(plant, signal.SIGKILL)
+        assert proc.wait(timeout=30) == 1, out.text()
+        assert out.has("plant exited by itself")
+        wait_for(lambda: _processes_mentioning(children) == [], 15, "the other services to stop")
+    finally:
+        _stop(proc)
+        for pid in _processes_mentioning(children):
+            os.kill(pid, signal.SIGKILL)
