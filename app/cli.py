@@ -403,6 +403,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     ns = parser.parse_args(argv)
     logging.basicConfig(level=ns.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if ns.log_level != "DEBUG":  # the web server's per-connection chatter is for debugging
+        logging.getLogger("websockets").setLevel(logging.WARNING)
     prog = " ".join(["uwbquad", ns.command, *([ns.bench] if ns.command == "bench" else [])])
     try:
         return int(ns.func(ns))
