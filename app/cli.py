@@ -11,6 +11,7 @@ import argparse
 import logging
 import math
 import os
+import re
 import sys
 import tempfile
 from collections.abc import Callable, Sequence
@@ -27,6 +28,7 @@ from uwbquad.common.vocabulary import EstimatorKind, NodeName, ServiceName
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"   # what `up` hosts and what `run` reaches without --connect
 DEFAULT_DASHBOARD_PORT = 8080
+_RUST_LOCATION = re.compile(r"\s+at \S+[.]rs:\d+[.]?")
 
 
 class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -186,6 +188,9 @@ def _zenoh_conf(ns: argparse.Namespace) -> Any:
 
 def _cmd_run(ns: argparse.Namespace) -> int:
     _check_endpoints(ns)
+    if ns.epoch is None and ns.time_scale != 1.0:
+        raise ConfigError("--epoch is required with --time-scale other than 1, so that every process shares "
+                          "one bus clock")
     stop = StopRequest().install()  # before the heavy imports, so a signal while starting is honoured
     from uwbquad.app.launcher import run_service
 
@@ -409,7 +414,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(ns.func(ns))
     except UwbquadError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
+        # zenoh appends the Rust source location of its errors: not for the person reading this.
+        message = _RUST_LOCATION.sub("", str(exc))
+        print(f"{prog}: error: {message}", file=sys.stderr)
         return 2
     except OSError as exc:  # a file that cannot be read or written, a socket refused
         print(f"{prog}: error: {exc}", file=sys.stderr)

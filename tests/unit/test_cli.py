@@ -60,6 +60,9 @@ def _walk(parser: argparse.ArgumentParser, path: str = "uwbquad") -> Iterator[tu
     ["run", "plant", "--connect", "tcp/127.0.0.1"],
     ["run", "plant", "--connect", "127.0.0.1:7447"],
     ["dashboard", "--connect", "tpc/127.0.0.1:7447"],
+    ["run", "plant", "--time-scale", "4"],
+    ["run", "plant", "--cfg", "nonsense"],
+    ["run", "plant", "--zenoh-config", "/nonexistent/zenoh.json5"],
     ["dashboard", "--port", "70000"],
     ["router", "--mode", "peer"],
     ["router", "--listen", "tcp/0.0.0.0:http"],
@@ -76,7 +79,7 @@ def test_a_command_line_mistake_is_one_line_on_stderr_and_exit_code_2(
     code, err = _run(argv, capsys)
     assert code == 2
     assert len(err.strip().splitlines()) == 1, err
-    assert "Traceback" not in err and err.startswith("uwbquad")
+    assert "Traceback" not in err and ".rs:" not in err and err.startswith("uwbquad")
 
 
 def test_version_names_the_installed_package(capsys: pytest.CaptureFixture[str]) -> None:
