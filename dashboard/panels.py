@@ -1,13 +1,13 @@
 """The dashboard's GUI: controls (left), live plots (right) and the services table.
 
-Widgets are only built and read here; what a change does is decided by the Dashboard, which hands
-every command to the bus thread. Labels are stable: tests and people find controls by them
+Widgets are only built and read here, and the tables' text is rendered from the state model
+(dashboard/state.py); what a change does is decided there. Labels are stable: tests and people find controls by them
 ("occlude anchor 2", "Move setpoint", "estimator").
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,15 +15,13 @@ import viser
 from viser import uplot
 
 from uwbquad.common.config import StackConfig
-from uwbquad.common.messages import ServiceHealth
+from uwbquad.common.model import N_MEAS
 from uwbquad.common.vocabulary import EstimatorKind
+from uwbquad.dashboard.state import GateReport, ServiceRow
 
 # Dropdown labels of the estimator kinds.
 KIND_LABELS = {str(k): k.label for k in EstimatorKind}
 LABEL_KINDS = {v: k for k, v in KIND_LABELS.items()}
-
-NOT_COUNTED_AS_REJECTED = ("link_loss",)  # emulated link loss is not a rejected message
-MAX_REASONS = 4  # "topic/reason" counters listed per service
 
 
 def occlude_label(anchor_id: int) -> str:
@@ -63,7 +61,9 @@ def build_controls(gui: viser.GuiApi, cfg: StackConfig, link: tuple[float, float
         move = gui.add_button("Move setpoint")
     with gui.add_folder("Estimator"):
         est = gui.add_dropdown("estimator", tuple(KIND_LABELS.values()),
-                               initial_value=KIND_LABELS[cfg.estimator.kind])
+                               initial_value=KIND_LABELS[cfg.estimator.kind],
+                               hint="gated KF: the KF that does not use a fix whose nis exceeds its chi-square "
+                                    "gate; 'Gate' on the right shows whether it has fired")
         sigma = gui.add_number("MCC sigma", float(cfg.estimator.sigma), step=0.1,
                                hint="kernel size of the MCC-KF on the R^-1-weighted innovation norm")
         apply_sigma = gui.add_button("Apply sigma")
@@ -94,7 +94,7 @@ def add_occlude_checkbox(gui: viser.GuiApi, controls: Controls, anchor_id: int, 
         controls.occlude[anchor_id] = gui.add_checkbox(occlude_label(anchor_id), occluded)
 
 
-# Plots: each is (title, series labels and colours); x is bus time in s.
+# Plots: each is (title, series labels and colours); x is mission time in s.
 _PLOTS: dict[str, tuple[str, tuple[tuple[str, str], ...]]] = {
     "x": ("x (m)", (("reference", "#e0a000"), ("truth", "#333340"), ("estimate", "#3c78e6"))),
     "y": ("y (m)", (("reference", "#e0a000"), ("truth", "#333340"), ("estimate", "#3c78e6"))),
@@ -105,20 +105,20 @@ _PLOTS: dict[str, tuple[str, tuple[tuple[str, str], ...]]] = {
 
 
 class Plots:
-    """uPlot charts of x, y, estimation error, L_k and nis against bus time (s since the first estimate)."""
+    """uPlot charts of x, y, estimation error, L_k and nis against mission time (s since the mission start)."""
 
     def __init__(self, gui: viser.GuiApi) -> None:
         self.handles: dict[str, viser.GuiUplotHandle] = {}
         empty = np.zeros(2)
         for key, (title, series) in _PLOTS.items():
-            specs = (uplot.Series(label="t (s) since the first estimate"),
+            specs = (uplot.Series(label="mission time (s)"),
                      *(uplot.Series(label=label, stroke=colour, width=1.5) for label, colour in series))
             self.handles[key] = gui.add_uplot(
                 tuple(empty for _ in specs), specs, title=title, scales={"x": uplot.Scale(time=False)},
                 aspect=2.2)
 
     def update(self, rows: np.ndarray) -> None:
-        """rows: (n, 10) of [t, ref_x, truth_x, est_x, ref_y, truth_y, est_y, error, L_k, nis]."""
+        """rows: (n, 10) of dashboard.state.PLOT_COLUMNS (t in s of mission time)."""
         if rows.shape[0] < 2:
             return
         c = rows.T
@@ -129,31 +129,36 @@ class Plots:
         self.handles["nis"].data = (c[0], c[9])
 
 
-def rejected(dropped: dict[str, int]) -> int:
-    return sum(n for k, n in dropped.items() if k.rsplit("/", 1)[-1] not in NOT_COUNTED_AS_REJECTED)
-
-
-def services_table(names: Sequence[str], alive: dict[str, bool], health: dict[str, ServiceHealth],
-                   fresh: Iterable[str]) -> str:
+def services_table(rows: Sequence[ServiceRow]) -> str:
     """Markdown table of every service: liveliness (zenoh token, else recent health), state,
     counters, and the rejected messages by "topic/reason"."""
-    fresh_set = set(fresh)
+    if not rows:
+        return "no service seen yet"
     lines = ["| service | alive | state | received | published | rejected |", "|---|---|---|---|---|---|"]
     notes = []
-    for name in names:
-        if name in alive:
-            status = "alive" if alive[name] else "gone"
-        else:
-            status = "alive (health)" if name in fresh_set else "silent"
-        h = health.get(name)
+    for row in rows:
+        h = row.health
         if h is None:
-            lines.append(f"| {name} | {status} | | | | |")
+            lines.append(f"| {row.name} | {row.status} | | | | |")
             continue
         state = h.state.replace("|", "/")
-        lines.append(f"| {name} | {status} | {state} | {h.received} | {h.published} | {rejected(h.dropped)} |")
-        if h.dropped:
-            top = sorted(h.dropped.items(), key=lambda kv: -kv[1])[:MAX_REASONS]
-            notes.append(f"- {name}: " + ", ".join(f"{k} {n}" for k, n in top))
+        lines.append(f"| {row.name} | {row.status} | {state} | {h.received} | {h.published} | {row.rejected} |")
+        if row.top_drops:
+            notes.append(f"- {row.name}: " + ", ".join(f"{k} {n}" for k, n in row.top_drops))
     if notes:
         lines += ["", "dropped by topic/reason:", "", *notes]
     return "\n".join(lines)
+
+
+def gate_note(g: GateReport) -> str:
+    """Why the gated KF does or does not differ from the KF, from the estimates seen (markdown)."""
+    head = (f"The **gated KF** is the KF with a gate: a fix whose nis exceeds **{g.threshold:.2f}** "
+            f"(chi-square, {N_MEAS} measurements, p = {g.gate_probability:g}) is not used.")
+    if g.steps == 0 or g.largest_nis is None:
+        return head + " No KF or gated-KF estimate seen yet (the MCC-KF's nis is another statistic)."
+    seen = (f" Seen: {g.steps} KF or gated-KF steps, {g.above} with nis above the gate "
+            f"(largest nis {g.largest_nis:.2f}), {g.gated_out} fixes gated out.")
+    if g.above == 0:
+        return head + seen + (" Every nis so far is below the gate, so the gate has not fired and the gated KF "
+                              "has used every fix, as the KF does.")
+    return head + seen

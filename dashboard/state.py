@@ -1,0 +1,536 @@
+"""What the dashboard knows, with no GUI in it: the latest message of each kind, the plot rows and
+trails, the anchors as the UWB service reports them, the commands people asked for, what was sent
+or refused, and which services are alive and what they dropped. `dashboard/app.py` draws it.
+
+Times: every `now` here is bus time (s), the clock of the messages' stamps. People read mission
+time, `now - mission_start` (s since the mission started). A widget a person just changed is held
+for WIDGET_HOLD s of wall time (WIDGET_HOLD * time_scale bus s) before reported state overwrites it.
+
+Threads: `request` (a person's command, from any thread) and `on_liveliness` may run outside the
+bus thread and take a lock; everything else runs in the bus thread (callbacks, drain, the view's
+timers). Positions are m in the world frame ENU, attitudes ZYX Euler angles in rad (see scene.py).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import scipy.stats
+
+from uwbquad.common.bus.base import Bus
+from uwbquad.common.config import StackConfig
+from uwbquad.common.errors import ConfigError
+from uwbquad.common.keys import Topic
+from uwbquad.common.messages import (
+    AnchorCommand,
+    AnchorLayout,
+    Estimate,
+    Message,
+    RangeSet,
+    ServiceHealth,
+    Setpoint,
+    TruthState,
+    UwbFix,
+)
+from uwbquad.common.model import N_MEAS, PHI, PSI, THETA, X, Y
+from uwbquad.common.vocabulary import EstimatorKind, NodeName
+from uwbquad.dashboard import commands
+from uwbquad.dashboard.scene import (
+    AnchorState,
+    RoomBounds,
+    SceneFrame,
+    classify_anchors,
+    ray_segments,
+    room_bounds,
+)
+
+log = logging.getLogger(__name__)
+
+TRAIL_POINTS = 60    # trail length, in scene frames (2.4 s of wall time at 25 Hz)
+FIX_HISTORY = 40     # raw fixes shown (2 s at the 20 Hz UWB rate)
+PLOT_WINDOW = 30.0   # s of mission time shown in the plots
+PLOT_ROWS = 2000     # at most this many plot samples kept
+WIDGET_HOLD = 2.0    # s (wall) a widget a person changed is not overwritten by reported state
+HEALTH_SLACK = 1.0   # s (wall) beyond 3 health periods before a service without liveliness is "silent"
+STATUS_LINES = 4     # command results shown under "Messages"
+NOT_COUNTED_AS_REJECTED = ("link_loss",)  # emulated link loss is not a rejected message
+MAX_REASONS = 4      # "topic/reason" counters listed per service
+SERVICE_ORDER = tuple(NodeName)
+# Plot row columns: [t mission s, ref x, truth x, est x, ref y, truth y, est y, |error| m, L_k, nis].
+PLOT_COLUMNS = ("t", "ref_x", "truth_x", "est_x", "ref_y", "truth_y", "est_y", "error", "L_k", "nis")
+
+Widget = str  # "estimator" or "anchor<id>": a widget whose shown value follows reported state
+
+
+def anchor_widget(anchor_id: int) -> Widget:
+    return f"anchor{anchor_id}"
+
+
+# What a person asks for (read from the widgets in viser's threads, built into messages in the bus
+# thread, so every check and publish happens there).
+
+@dataclass(frozen=True)
+class SetpointRequest:
+    x: float    # m ENU
+    y: float    # m ENU
+    psi: float  # rad
+
+    def describe(self) -> str:
+        return f"setpoint x={self.x:g} m y={self.y:g} m psi={self.psi:g} rad"
+
+
+@dataclass(frozen=True)
+class EstimatorRequest:
+    kind: str
+    sigma: float
+    what: Literal["switch", "sigma", "reset"]
+
+    def describe(self) -> str:
+        if self.what == "switch":
+            label = EstimatorKind(self.kind).label if self.kind in set(EstimatorKind) else self.kind
+            return f"estimator {label} (sigma {self.sigma:g})"
+        return "estimator reset" if self.what == "reset" else f"estimator sigma {self.sigma:g}"
+
+
+@dataclass(frozen=True)
+class OcclusionRequest:
+    """Occlude or clear one anchor, keeping the NLOS settings the UWB service reports for it (the
+    page's NLOS values, m and probability, are used for an anchor it has not reported)."""
+
+    anchor_id: int
+    occluded: bool
+    nlos_bias: float
+    nlos_spread: float
+    nlos_dropout: float
+
+    def describe(self) -> str:
+        return f"{'occlude' if self.occluded else 'clear'} anchor {self.anchor_id}"
+
+
+@dataclass(frozen=True)
+class NlosRequest:
+    """The same NLOS settings for every anchor, each keeping its occlusion: bias m, spread m (std),
+    extra dropout probability, heavy-tailed excess."""
+
+    nlos_bias: float
+    nlos_spread: float
+    nlos_dropout: float
+    heavy_tail: bool
+
+    def describe(self) -> str:
+        return (f"NLOS bias {self.nlos_bias:g} m, spread {self.nlos_spread:g} m, dropout {self.nlos_dropout:g}"
+                f"{', heavy-tailed' if self.heavy_tail else ''}")
+
+
+@dataclass(frozen=True)
+class LinkRequest:
+    delay: float   # s
+    jitter: float  # s
+    loss: float    # probability
+
+    def describe(self) -> str:
+        return f"link delay {self.delay:g} s jitter {self.jitter:g} s loss {self.loss:g}"
+
+
+Request = SetpointRequest | EstimatorRequest | OcclusionRequest | NlosRequest | LinkRequest
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """A request that was not published: why, the page it came from (`origin`, told by the view) and
+    the widget to show reported state again (None: nothing to undo)."""
+
+    what: str
+    reason: str
+    origin: object | None
+    restore: Widget | None
+
+
+@dataclass(frozen=True)
+class LayoutUpdate:
+    """What a new AnchorLayout changes on the page: `room` is True when positions changed (rebuild
+    the room); `occlusion` is each anchor's reported occlusion to show (anchors a person is changing
+    left out); an anchor without a checkbox yet needs one."""
+
+    room: bool
+    occlusion: dict[int, bool]
+
+
+@dataclass(frozen=True)
+class ServiceRow:
+    """One row of the services table. status: "alive"/"gone" from liveliness, else "alive (health)"
+    while health arrives, else "silent"; rejected: dropped messages except emulated link loss."""
+
+    name: str
+    status: str
+    health: ServiceHealth | None
+    rejected: int
+    top_drops: tuple[tuple[str, int], ...]
+
+
+@dataclass(frozen=True)
+class GateReport:
+    """What the gated KF's chi-square gate did to the estimates seen. `threshold` is the gate on nis
+    = nu^T S^-1 nu (chi2.ppf(gate_probability, N_MEAS)); the KF and the gated KF both report that nis.
+    steps: KF or gated-KF estimates; above: those with nis > threshold; gated_out: gated-KF estimates
+    whose fix was not used; largest_nis: over `steps` (None before the first)."""
+
+    threshold: float
+    gate_probability: float
+    steps: int
+    above: int
+    gated_out: int
+    largest_nis: float | None
+
+
+def gate_threshold(gate_probability: float) -> float:
+    """The gated KF's gate: chi2.ppf(gate_probability, N_MEAS) on the nis."""
+    return float(scipy.stats.chi2.ppf(gate_probability, N_MEAS))
+
+
+def rejected(dropped: dict[str, int]) -> int:
+    return sum(n for k, n in dropped.items() if k.rsplit("/", 1)[-1] not in NOT_COUNTED_AS_REJECTED)
+
+
+@dataclass
+class _Queued:
+    request: Request
+    origin: object | None
+
+
+@dataclass
+class _Trails:
+    truth: deque[np.ndarray] = field(default_factory=lambda: deque(maxlen=TRAIL_POINTS))
+    estimate: deque[np.ndarray] = field(default_factory=lambda: deque(maxlen=TRAIL_POINTS))
+
+
+class DashboardState:
+    """The dashboard's model for the vehicle of `cfg`. mission_start: bus time (s) the mission
+    started at; time_scale: bus s per wall s (sets the wall-time holds and freshness in bus time)."""
+
+    def __init__(self, cfg: StackConfig, *, mission_start: float, time_scale: float = 1.0) -> None:
+        if not math.isfinite(mission_start):
+            raise ConfigError(f"dashboard mission_start must be a finite bus time in s, got {mission_start!r}")
+        if not (math.isfinite(time_scale) and time_scale > 0):
+            raise ConfigError(f"dashboard time_scale must be a positive number, got {time_scale!r}")
+        self.cfg = cfg
+        self.mission_start = float(mission_start)
+        self.time_scale = float(time_scale)
+        self.hold = WIDGET_HOLD * self.time_scale                                     # bus s
+        self.fresh_for = 3.0 * cfg.bus.health_period + HEALTH_SLACK * self.time_scale  # bus s
+
+        self.truth: TruthState | None = None
+        self.estimate: Estimate | None = None
+        self.ranges: RangeSet | None = None
+        self.layout: AnchorLayout | None = None
+        self.reference: tuple[float, float, float] = (
+            float(cfg.controller.reference[0]), float(cfg.controller.reference[1]), float(cfg.controller.reference[2]))
+        self.fixes: deque[tuple[list[float], bool]] = deque(maxlen=FIX_HISTORY)
+        self.health: dict[str, ServiceHealth] = {}
+        self._health_at: dict[str, float] = {}  # bus time each service's health last arrived
+        self._rows: deque[tuple[float, ...]] = deque(maxlen=PLOT_ROWS)
+        self.rows_changed = False
+        self._trails = _Trails()
+
+        self.anchor_positions: dict[int, np.ndarray] = {
+            a.id: np.asarray(a.position, dtype=float) for a in cfg.uwb.anchors}
+        self.anchor_occluded: dict[int, bool] = {a.id: a.id in cfg.uwb.occluded for a in cfg.uwb.anchors}
+        self.bounds: RoomBounds = room_bounds(np.array(list(self.anchor_positions.values())))
+        self._heavy_tail = {a.id: cfg.uwb.nlos_heavy_tail for a in cfg.uwb.anchors}  # not in AnchorLayout
+        self.layout_changed = False
+        self._room_changed = False
+
+        self._lock = threading.Lock()  # guards what other threads touch: holds and liveliness
+        self._requests: queue.SimpleQueue[_Queued] = queue.SimpleQueue()
+        self._held: dict[Widget, float] = {}  # widget -> bus time until which reports do not overwrite it
+        self.alive: dict[str, bool] = {}
+        self._status: deque[str] = deque(maxlen=STATUS_LINES)
+        self.status_changed = True
+        self.sent = 0
+        self.refused = 0
+
+        self._gate = GateReport(gate_threshold(cfg.estimator.gate_probability), cfg.estimator.gate_probability,
+                                0, 0, 0, None)
+
+    def mission_time(self, t: float) -> float:
+        """Seconds since the mission started at bus time `t` (s)."""
+        return t - self.mission_start
+
+    def attach(self, bus: Bus) -> None:
+        """Subscribe to everything the dashboard shows (its callbacks run in the bus thread)."""
+        bus.subscribe(Topic.TRUTH, TruthState, self.on_truth)
+        bus.subscribe(Topic.ESTIMATE, Estimate, self.on_estimate)
+        bus.subscribe(Topic.FIX, UwbFix, self.on_fix)
+        bus.subscribe(Topic.RANGES, RangeSet, self.on_ranges)
+        bus.subscribe(Topic.ANCHORS, AnchorLayout, self.on_layout)
+        bus.subscribe(Topic.SETPOINT, Setpoint, self.on_setpoint)
+        bus.subscribe(Topic.HEALTH, ServiceHealth, lambda m: self.on_health(m, bus.now()), service="*")
+
+    # Bus callbacks.
+
+    def on_truth(self, m: TruthState) -> None:
+        self.truth = m
+
+    def on_estimate(self, m: Estimate) -> None:
+        self.estimate = m
+        self._count_gate(m)
+        t = self.truth
+        if t is None:
+            return
+        s = m.state
+        ex, ey = s[X] - t.position[0], s[Y] - t.position[1]
+        r = self.reference
+        self._rows.append((self.mission_time(m.stamp), r[0], t.position[0], s[X], r[1], t.position[1], s[Y],
+                           math.hypot(ex, ey), m.mcc_weight, m.nis))
+        self.rows_changed = True
+
+    def _count_gate(self, m: Estimate) -> None:
+        if m.estimator not in (EstimatorKind.KF, EstimatorKind.GATED_KF):
+            return  # the MCC-KF's nis is nu^T R^-1 nu, not the gate's statistic
+        g = self._gate
+        largest = m.nis if g.largest_nis is None else max(g.largest_nis, m.nis)
+        self._gate = GateReport(g.threshold, g.gate_probability, g.steps + 1, g.above + (m.nis > g.threshold),
+                                g.gated_out + (m.estimator == EstimatorKind.GATED_KF and not m.accepted), largest)
+
+    def on_fix(self, m: UwbFix) -> None:
+        self.fixes.append((m.position, m.n_used == 0))
+
+    def on_ranges(self, m: RangeSet) -> None:
+        self.ranges = m
+
+    def on_layout(self, m: AnchorLayout) -> None:
+        """The UWB service's anchors are the truth: take their positions and occlusion."""
+        self.layout = m
+        p = np.asarray(m.positions, dtype=float).reshape(-1, 3)
+        positions = {aid: p[i] for i, aid in enumerate(m.anchor_ids)}
+        self.anchor_occluded = dict(zip(m.anchor_ids, m.occluded, strict=True))
+        if positions.keys() != self.anchor_positions.keys() or any(
+                not np.array_equal(positions[k], self.anchor_positions[k]) for k in positions):
+            self.anchor_positions = positions
+            self.bounds = room_bounds(p)
+            self._room_changed = True
+        for aid in m.anchor_ids:
+            self._heavy_tail.setdefault(aid, self.cfg.uwb.nlos_heavy_tail)
+        self.layout_changed = True
+
+    def on_setpoint(self, m: Setpoint) -> None:
+        self.reference = (m.reference[0], m.reference[1], m.reference[2])
+
+    def on_health(self, m: ServiceHealth, now: float) -> None:
+        self.health[m.service] = m
+        self._health_at[m.service] = now
+
+    def on_liveliness(self, service: str, alive: bool) -> None:
+        with self._lock:
+            self.alive[service] = alive
+
+    # Commands.
+
+    def request(self, req: Request, *, origin: object | None = None, now: float | None = None) -> None:
+        """Queue a person's command (any thread). A change of the estimator or of an occlusion holds
+        its widget from bus time `now` (default: from the drain) so reports do not undo it meanwhile."""
+        if now is not None:
+            self._hold_for(req, now)
+        self._requests.put(_Queued(req, origin))
+
+    def _hold_for(self, req: Request, now: float) -> None:
+        widget = self._widget_of(req)
+        if widget is not None and not (isinstance(req, EstimatorRequest) and req.what != "switch"):
+            with self._lock:
+                self._held[widget] = max(self._held.get(widget, -math.inf), now + self.hold)
+
+    @staticmethod
+    def _widget_of(req: Request) -> Widget | None:
+        if isinstance(req, EstimatorRequest):
+            return "estimator"
+        if isinstance(req, OcclusionRequest):
+            return anchor_widget(req.anchor_id)
+        return None
+
+    def pending(self) -> bool:
+        return not self._requests.empty()
+
+    def drain(self, bus: Bus) -> list[Refusal]:
+        """Build, check and publish every queued request (bus thread), stamped bus.now(); a request
+        that fails its check publishes nothing and comes back as a Refusal (also under the status)."""
+        refusals: list[Refusal] = []
+        while True:
+            try:
+                queued = self._requests.get_nowait()
+            except queue.Empty:
+                return refusals
+            req = queued.request
+            now = bus.now()
+            if self._widget_of(req) is not None:
+                self._hold_for(req, now)
+            try:
+                out = self._build(req)
+            except ConfigError as exc:
+                refusals.append(self._refuse(req, str(exc), queued.origin, now))
+                continue
+            for topic, msg in out:
+                msg.stamp = now
+                bus.publish(topic, msg)
+                if isinstance(msg, AnchorCommand):
+                    self._heavy_tail[msg.anchor_id] = msg.heavy_tail
+            self.sent += 1
+            self._say(now, f"Sent: {req.describe()}")
+            log.info("dashboard sent %s", req.describe())
+
+    def _refuse(self, req: Request, reason: str, origin: object | None, now: float) -> Refusal:
+        self.refused += 1
+        self._say(now, f"**Refused:** {reason}")
+        log.info("dashboard refused %s: %s", req.describe(), reason)
+        restore = self._widget_of(req)
+        if restore is not None:
+            with self._lock:
+                self._held.pop(restore, None)
+        return Refusal(req.describe(), reason, origin, restore)
+
+    def _build(self, req: Request) -> list[tuple[Topic, Message]]:
+        """The messages for `req`; raises ConfigError for an impossible value (commands.py)."""
+        if isinstance(req, SetpointRequest):
+            return [(Topic.SETPOINT, commands.setpoint_command(req.x, req.y, req.psi, self.bounds))]
+        if isinstance(req, EstimatorRequest):
+            return [(Topic.ESTIMATOR_CMD, commands.estimator_command(req.kind, req.sigma, reset=req.what == "reset"))]
+        if isinstance(req, LinkRequest):
+            return [(Topic.LINK_CMD, commands.link_command(req.delay, req.jitter, req.loss))]
+        if isinstance(req, OcclusionRequest):
+            bias, spread, dropout = self.anchor_nlos(req.anchor_id) or (
+                req.nlos_bias, req.nlos_spread, req.nlos_dropout)
+            return [(Topic.ANCHOR_CMD, self._anchor_command(req.anchor_id, req.occluded, bias, spread, dropout,
+                                                            self._heavy_tail.get(req.anchor_id, False)))]
+        # NlosRequest: every anchor known now, each keeping the occlusion the UWB service reports.
+        return [(Topic.ANCHOR_CMD, self._anchor_command(aid, self.anchor_occluded.get(aid, False), req.nlos_bias,
+                                                        req.nlos_spread, req.nlos_dropout, req.heavy_tail))
+                for aid in sorted(self.anchor_occluded)]
+
+    @staticmethod
+    def _anchor_command(anchor_id: int, occluded: bool, bias: float, spread: float, dropout: float,
+                        heavy_tail: bool) -> AnchorCommand:
+        return commands.anchor_command(anchor_id, occluded=occluded, nlos_bias=bias, nlos_spread=spread,
+                                       nlos_dropout=dropout, heavy_tail=heavy_tail)
+
+    def anchor_nlos(self, anchor_id: int) -> tuple[float, float, float] | None:
+        """(bias m, spread m, dropout) the UWB service last reported for the anchor, if it did."""
+        layout = self.layout
+        if layout is None or anchor_id not in layout.anchor_ids:
+            return None
+        i = layout.anchor_ids.index(anchor_id)
+        return layout.nlos_bias[i], layout.nlos_spread[i], layout.nlos_dropout[i]
+
+    def _say(self, now: float, text: str) -> None:
+        self._status.appendleft(f"t {self.mission_time(now):.1f} s · {text}")
+        self.status_changed = True
+
+    def status_text(self) -> str:
+        """The latest command results, newest first (markdown); clears status_changed."""
+        self.status_changed = False
+        return "\n\n".join(self._status) if self._status else "no command sent yet"
+
+    # What the view shows.
+
+    def held(self, widget: Widget, now: float) -> bool:
+        with self._lock:
+            return self._held.get(widget, -math.inf) >= now
+
+    def take_layout_update(self, now: float) -> LayoutUpdate | None:
+        """What the latest AnchorLayout changes on the page, once (None if nothing new)."""
+        if not self.layout_changed:
+            return None
+        self.layout_changed = False
+        room, self._room_changed = self._room_changed, False
+        shown = {aid: occ for aid, occ in self.anchor_occluded.items() if not self.held(anchor_widget(aid), now)}
+        return LayoutUpdate(room, shown)
+
+    def estimator_to_show(self, now: float) -> str | None:
+        """The dropdown label of the estimator the service reports, unless a person is changing it."""
+        est = self.estimate
+        if est is None or self.held("estimator", now) or est.estimator not in set(EstimatorKind):
+            return None
+        return EstimatorKind(est.estimator).label
+
+    def anchor_states(self) -> dict[int, AnchorState]:
+        ids = list(self.anchor_positions)
+        return classify_anchors(ids, [self.anchor_occluded.get(a, False) for a in ids], self.ranges)
+
+    def scene_frame(self) -> SceneFrame:
+        """The scene now; each call adds the current poses to the trails (one point per frame)."""
+        truth = self.truth
+        est = self.estimate
+        z = truth.position[2] if truth is not None else self.cfg.plant.initial_position[2]
+        tp = ta = ep = ea = None
+        trails = self._trails
+        if truth is not None:
+            tp = np.asarray(truth.position)
+            ta = np.asarray(truth.attitude)
+            if not trails.truth or not np.array_equal(trails.truth[-1], tp):
+                trails.truth.append(tp)
+        if est is not None:
+            s = est.state
+            # The estimator holds no altitude (z is not a state): the ghost flies at the true height.
+            ep = np.array([s[X], s[Y], z])
+            ea = np.array([s[PHI], s[THETA], s[PSI]])
+            if not trails.estimate or not np.array_equal(trails.estimate[-1], ep):
+                trails.estimate.append(ep)
+        rays = None
+        if self.ranges is not None and tp is not None:
+            rays = ray_segments(self.anchor_positions, self.ranges, tp)
+        fixes = np.array([f[0] for f in self.fixes], dtype=float).reshape(-1, 3)
+        zero = np.array([f[1] for f in self.fixes], dtype=bool)
+        return SceneFrame(tp, ta, ep, ea, fixes, zero, np.array(trails.truth).reshape(-1, 3),
+                          np.array(trails.estimate).reshape(-1, 3), self.anchor_states(), rays, self.reference, z)
+
+    def plot_rows(self) -> np.ndarray:
+        """(n, 10) rows of PLOT_COLUMNS over the last PLOT_WINDOW s of mission time; clears rows_changed."""
+        self.rows_changed = False
+        rows = np.array(self._rows, dtype=float).reshape(-1, len(PLOT_COLUMNS))
+        if rows.shape[0] == 0:
+            return rows
+        return rows[rows[:, 0] >= rows[-1, 0] - PLOT_WINDOW]
+
+    def service_rows(self, now: float) -> list[ServiceRow]:
+        """Every service seen (liveliness or health), the graph's own first, in build order."""
+        with self._lock:
+            alive = dict(self.alive)
+        seen = set(alive) | set(self.health)
+        names = [n for n in SERVICE_ORDER if n in seen] + sorted(seen - set(SERVICE_ORDER))
+        rows = []
+        for name in names:
+            if name in alive:
+                status = "alive" if alive[name] else "gone"
+            else:
+                fresh = now - self._health_at.get(name, -math.inf) < self.fresh_for
+                status = "alive (health)" if fresh else "silent"
+            h = self.health.get(name)
+            dropped = h.dropped if h is not None else {}
+            top = tuple(sorted(dropped.items(), key=lambda kv: -kv[1])[:MAX_REASONS])
+            rows.append(ServiceRow(name, status, h, rejected(dropped), top))
+        return rows
+
+    def gate_report(self) -> GateReport:
+        return self._gate
+
+    def status_lines(self, now: float) -> list[str]:
+        """The header: mission time, estimator, setpoint, anchors, the latest filter step (markdown)."""
+        est = self.estimate
+        r = self.reference
+        states = self.anchor_states()
+        # Occlusion as the UWB service holds it (steady); dropouts of the latest round (flickering).
+        occluded = [str(a) for a, occ in self.anchor_occluded.items() if occ]
+        dropped = [str(a) for a, s in states.items() if s is AnchorState.DROPPED]
+        lines = [f"**mission time** {self.mission_time(now):.1f} s · **estimator** {est.estimator if est else '-'}"
+                 f" · **setpoint** ({r[0]:.2f}, {r[1]:.2f}) m, {r[2]:.2f} rad",
+                 f"**anchors occluded** {', '.join(occluded) or 'none'}"
+                 f" · **dropped out now** {', '.join(dropped) or 'none'}"]
+        if est is not None:
+            lines.append(f"**L_k** {est.mcc_weight:.3f} · **nis** {est.nis:.2f} · "
+                         f"{'accepted' if est.accepted else 'gated out'}")
+        return lines
