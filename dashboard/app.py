@@ -156,11 +156,11 @@ class Dashboard:
             self.status_md = gui.add_markdown("waiting for the stack...")
             with gui.add_folder("Services"):
                 self.services_md = gui.add_markdown("no service seen yet")
-            with gui.add_folder("Plots"):
-                self.plots = Plots(gui)
-            with gui.add_folder("Gate", expand_by_default=False):
+            with gui.add_folder("Gate of the gated KF"):
                 self._gate_text = gate_note(self.state.gate_report())
                 self.gate_md = gui.add_markdown(self._gate_text)
+            with gui.add_folder("Plots"):
+                self.plots = Plots(gui)
         gui.main_panel.dock_left()
         live.dock_right()
         live.set_width(440)

@@ -63,7 +63,7 @@ def build_controls(gui: viser.GuiApi, cfg: StackConfig, link: tuple[float, float
         est = gui.add_dropdown("estimator", tuple(KIND_LABELS.values()),
                                initial_value=KIND_LABELS[cfg.estimator.kind],
                                hint="gated KF: the KF that does not use a fix whose nis exceeds its chi-square "
-                                    "gate; 'Gate' on the right shows whether it has fired")
+                                    "gate; 'Gate of the gated KF' on the right shows whether it has fired")
         sigma = gui.add_number("MCC sigma", float(cfg.estimator.sigma), step=0.1,
                                hint="kernel size of the MCC-KF on the R^-1-weighted innovation norm")
         apply_sigma = gui.add_button("Apply sigma")

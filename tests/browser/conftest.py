@@ -30,6 +30,7 @@ from uwbquad.common.messages import (
     TruthState,
 )
 from uwbquad.dashboard.app import Dashboard
+from uwbquad.dashboard.node import build_dashboard
 from uwbquad.flight.inprocess import InProcessStack, start_stack
 from uwbquad.services.graph import SERVICE_NAMES
 
@@ -125,7 +126,7 @@ def live(browser: Browser) -> Iterator[LiveDashboard]:
     cfg = browser_config()
     with start_stack(cfg, time_scale=TIME_SCALE) as stack:
         recorder = stack.add("recorder", Recorder).service
-        node = stack.add("dashboard", lambda bus: Dashboard(bus, cfg, host="127.0.0.1", port=0))
+        node = stack.add("dashboard", lambda bus: build_dashboard(bus, cfg, "127.0.0.1", 0))
         dash: Dashboard = node.service
         context = browser.new_context(viewport={"width": 1600, "height": 900})
         requests: list[str] = []

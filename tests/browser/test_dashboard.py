@@ -31,8 +31,12 @@ def test_the_page_renders_the_scene_lists_the_live_services_and_loads_nothing_fr
     page = live.page
     for name in SERVICE_NAMES:
         expect(service_row(page, name)).to_be_visible()
-    # Estimates reach the page: the status line names the estimator the service runs.
+    # Estimates reach the page: the status line names the estimator the service runs, and its clock
+    # is mission time (seconds since the mission started, not a Unix stamp of ten digits).
     expect(page.get_by_text(f"estimator {live.cfg.estimator.kind}")).to_be_visible()
+    expect(page.get_by_text(re.compile(r"mission time \d{1,5}\.\d s"))).to_be_visible()
+    # The page says what the gated KF's gate is and what it has done.
+    expect(page.get_by_text(re.compile(r"The gated KF is the KF with a gate"))).to_be_visible()
     for i in range(len(live.cfg.uwb.anchors)):
         expect(page.get_by_role("checkbox", name=f"occlude anchor {i}")).to_be_visible()
     assert live.dashboard.frames > 0
