@@ -27,6 +27,9 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 def _add_realtime_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--time-scale", type=float, default=1.0,
                    help="bus time runs this many times faster than the wall clock (default 1)")
+    p.add_argument("--mission-start", type=float, default=None,
+                   help="bus time (s) at which the mission began, shared by every process of it (uwbquad up "
+                        "passes its own); default: now")
 
 
 def _cmd_up(ns: argparse.Namespace) -> int:
@@ -42,7 +45,7 @@ def _cmd_up(ns: argparse.Namespace) -> int:
             dashboard_host=ns.dashboard_host, dashboard_port=ns.dashboard_port, time_scale=ns.time_scale)
         config = ns.config
     cfg = _config(config)
-    return up(cfg, Path(config).resolve() if config else None, machine)
+    return up(cfg, Path(config).resolve() if config else None, machine, mission_start=ns.mission_start)
 
 
 def _cmd_run(ns: argparse.Namespace) -> int:
@@ -50,7 +53,7 @@ def _cmd_run(ns: argparse.Namespace) -> int:
     from uwbquad.common.bus.zenoh_config import config_from_args
 
     run_service(ns.service, _config(ns.config), config_from_args(ns), time_scale=ns.time_scale, epoch=ns.epoch,
-                dashboard_bind=(ns.host, ns.port))
+                mission_start=ns.mission_start, dashboard_bind=(ns.host, ns.port))
     return 0
 
 

@@ -38,9 +38,11 @@ def _stop_on_signals(stop: threading.Event) -> None:
 
 
 def run_service(name: str, cfg: StackConfig, conf: zenoh.Config, *, time_scale: float = 1.0,
-                epoch: float | None = None, stop: threading.Event | None = None,
+                epoch: float | None = None, mission_start: float | None = None,
+                stop: threading.Event | None = None,
                 dashboard_bind: tuple[str, int] = ("127.0.0.1", 8080)) -> None:
-    """Run service `name` on a zenoh session until `stop` is set (or SIGINT/SIGTERM in the main thread)."""
+    """Run service `name` on a zenoh session until `stop` is set (or SIGINT/SIGTERM in the main thread).
+    `mission_start`: bus time (s) the mission began (`uwbquad up` passes its own); default now."""
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
         _stop_on_signals(stop)
@@ -50,8 +52,11 @@ def run_service(name: str, cfg: StackConfig, conf: zenoh.Config, *, time_scale: 
                               "shares one bus clock")
         epoch = 0.0  # bus time = Unix time: processes on NTP-synchronised machines agree
     keys = Keys(cfg.root, cfg.vehicle)
-    with ZenohBus(name, keys, conf=conf, links=cfg.links, bus_cfg=cfg.bus, time_scale=time_scale,
-                  epoch=epoch) as bus, contextlib.ExitStack() as running:
+    with ZenohBus.from_config(name, cfg, conf=conf, time_scale=time_scale, epoch=epoch,
+                              mission_start=mission_start) as bus, contextlib.ExitStack() as running:
+        if mission_start is None:
+            log.info("%s: the mission starts now, at bus time %r s (pass --mission-start to join another)",
+                     name, bus.mission_start)
         if name == "dashboard":
             from uwbquad.dashboard.app import Dashboard
 
@@ -74,9 +79,11 @@ def run_router(conf: zenoh.Config, stop: threading.Event | None = None) -> None:
     log.info("router stopped")
 
 
-def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest) -> int:
+def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, *,
+       mission_start: float | None = None) -> int:
     """Run what `machine` lists on this machine: a router in this process if it hosts one, and each
-    service (and the dashboard) as its own OS process. Blocks until Ctrl-C; returns an exit code."""
+    service (and the dashboard) as its own OS process. Blocks until Ctrl-C; returns an exit code.
+    Every child gets one `mission_start` (bus time, s; default: the bus time now)."""
     stop = threading.Event()
     _stop_on_signals(stop)
     whole_stack = set(machine.services) == set(SERVICE_NAMES)
@@ -85,11 +92,14 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest) -> 
     # At time scale 1 bus time is Unix time, so a dashboard or service started later on any machine
     # agrees with it; a scaled stack counts from its own start (joining processes need its --epoch).
     epoch = 0.0 if machine.time_scale == 1.0 else time.time()
+    if mission_start is None:
+        mission_start = (time.time() - epoch) * machine.time_scale
     children: dict[str, subprocess.Popen[bytes]] = {}
     with contextlib.ExitStack() as stack:
         if machine.router_listen:
             stack.enter_context(zenoh.open(make_config(mode="router", listen=[machine.router_listen])))
-        common = ["--connect", machine.endpoint, "--time-scale", str(machine.time_scale), "--epoch", repr(epoch)]
+        common = ["--connect", machine.endpoint, "--time-scale", str(machine.time_scale), "--epoch", repr(epoch),
+                  "--mission-start", repr(mission_start)]
         log_level = ["--log-level", logging.getLevelName(logging.getLogger().level)]
         if config_path is not None:
             common += ["--config", str(config_path)]
@@ -105,8 +115,9 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest) -> 
         if machine.dashboard:
             host = "127.0.0.1" if machine.dashboard_host == "0.0.0.0" else machine.dashboard_host
             print(f"dashboard: http://{host}:{machine.dashboard_port}/")
-        if epoch:
-            print(f"bus time counts from {epoch!r}: processes that join this stack need --epoch {epoch!r}")
+        joining = f"--mission-start {mission_start!r}" + (f" --epoch {epoch!r}" if epoch else "")
+        print(f"mission time counts from bus time {mission_start!r} s: processes that join this mission need "
+              f"{joining}")
         print("Ctrl-C stops everything", flush=True)
         code = 0
         while not stop.wait(0.2):

@@ -16,7 +16,6 @@ import os
 import platform
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
@@ -159,25 +158,21 @@ def pacing(t: np.ndarray) -> dict[str, float]:
             "late_estimate_fraction": float(np.mean(dt > LATE_FACTOR * np.median(dt)))}
 
 
-AT_ZERO = ("uwb", "plant")  # services whose own clocks start at construction: built at bus time 0
 ZENOH_WARM_UP = 0.5  # s of simulated time flown on the deterministic transport first
-ZENOH_START_MARGIN = 1.0  # s of wall time to build and start the services before bus time 0
+ZENOH_START_MARGIN = 1.0  # s of wall time to build and start the nodes before the mission starts
 
 
 def fly_zenoh(cfg: StackConfig, seconds: float,
               time_scale: float) -> tuple[np.ndarray, dict[str, dict[str, int]], dict[str, Any]]:
-    """Fly cfg on real zenoh in this process: a router session on a free 127.0.0.1 port (multicast
-    off), one client session per service and one for a FlightRecorder, each bus spinning in its own
-    thread, bus time scaled by `time_scale`. Returns the recorder's rows, the drop counts and the
-    service objects (as flight.sim.simulate does)."""
-    import zenoh
-
+    """Fly cfg on real zenoh in this process: `flight.inprocess.start_stack` (a router on a free
+    127.0.0.1 port, one client session per service and one for a FlightRecorder, each bus spinning
+    in its own thread), bus time scaled by `time_scale`, the mission starting at bus time 0 once
+    every node is built. Returns the recorder's rows, the drop counts and the service objects (as
+    flight.sim.simulate does)."""
     from uwbquad.common.bus.sim_bus import SimLoop
-    from uwbquad.common.bus.zenoh_bus import ZenohBus
-    from uwbquad.common.bus.zenoh_config import make_config
     from uwbquad.common.keys import Keys, Topic
     from uwbquad.common.messages import Setpoint
-    from uwbquad.flight.inprocess import free_tcp_port
+    from uwbquad.flight.inprocess import start_stack
     from uwbquad.flight.recorder import FlightRecorder
     from uwbquad.services.graph import SERVICE_NAMES, build_service
 
@@ -188,63 +183,20 @@ def fly_zenoh(cfg: StackConfig, seconds: float,
         build_service(name, warm.bus(name, Keys(cfg.root, cfg.vehicle), bus_cfg=cfg.bus), cfg)
     warm.run_until(ZENOH_WARM_UP)
 
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    keys = Keys(cfg.root, cfg.vehicle)
-    with zenoh.open(make_config(mode="router", listen=[endpoint], multicast=False)):
-        early = tuple(n for n in SERVICE_NAMES if n not in AT_ZERO)
-        names = ("recorder", *early, *AT_ZERO)
-        sessions = {n: zenoh.open(make_config(mode="client", connect=[endpoint], multicast=False)) for n in names}
-        buses: dict[str, ZenohBus] = {}
-        services: dict[str, Any] = {}
-        threads: list[threading.Thread] = []
-        stop = threading.Event()
-
-        def start(n: str) -> None:
-            th = threading.Thread(target=buses[n].spin, args=(stop,), name=f"zenoh-{n}", daemon=True)
-            th.start()
-            threads.append(th)
-
-        try:
-            # Bus time 0 lies START_MARGIN ahead: the event-driven services are built and spinning
-            # (and their routes settled) before it; the services whose clocks start when they are
-            # built (plant: its state's time; uwb: the occlusion schedule) are built at 0.
-            epoch = time.time() + ZENOH_START_MARGIN
-            for n in names:
-                buses[n] = ZenohBus(n, keys, session=sessions[n], links=cfg.links if n != "recorder" else (),
-                                    bus_cfg=cfg.bus, time_scale=time_scale, epoch=epoch, seed=cfg.seed)
-            recorder = FlightRecorder(buses["recorder"], cfg.controller.reference)
-            for n in early:
-                services[n] = build_service(n, buses[n], cfg)
-            buses["recorder"].publish(Topic.SETPOINT, Setpoint(stamp=buses["recorder"].now(),
-                                                               reference=list(cfg.controller.reference)))
-            for n in ("recorder", *early):
-                start(n)
-            clock = buses["recorder"]
-            if clock.now() < 0:
-                time.sleep(-clock.now() / time_scale)
-            else:
-                log.warning("zenoh flight: services took longer than %.1f s to start; the flight starts %.2f s "
-                            "of bus time late", ZENOH_START_MARGIN, clock.now())
-            for n in AT_ZERO:
-                services[n] = build_service(n, buses[n], cfg)
-            for n in AT_ZERO:
-                start(n)
-            clock = buses["recorder"]
-            while not stop.is_set():
-                left = (seconds - clock.now()) / time_scale
-                if left <= 0:
-                    break
-                stop.wait(min(left, 0.5))
-        finally:
-            stop.set()
-            for th in threads:
-                th.join(timeout=5.0)
-            for bus in buses.values():
-                bus.close()
-            for s in sessions.values():
-                s.close()
-        data = recorder.array()
-        dropped = {n: bus.drop_counts() for n, bus in buses.items() if n != "recorder"}
+    reference = cfg.controller.reference
+    with start_stack(cfg, time_scale=time_scale, lead=ZENOH_START_MARGIN,
+                     observers={"recorder": lambda bus: FlightRecorder(bus, reference)}) as stack:
+        clock = stack.nodes["recorder"].bus
+        recorder: FlightRecorder = stack.nodes["recorder"].service
+        clock.publish(Topic.SETPOINT, Setpoint(stamp=clock.now(), reference=list(reference)))
+        if clock.mission_time() > 0:
+            log.warning("zenoh flight: the nodes took longer than %.1f s to start; they joined the mission "
+                        "%.2f s of bus time late", ZENOH_START_MARGIN, clock.mission_time())
+        while (left := (seconds - clock.mission_time()) / time_scale) > 0:
+            time.sleep(min(left, 0.5))
+        services = {n: stack.nodes[n].service for n in SERVICE_NAMES}
+        dropped = {n: stack.nodes[n].bus.drop_counts() for n in SERVICE_NAMES}
+    data = recorder.array()
     t = data[:, COLUMNS.index("t")] if len(data) else data
     return (data[t <= seconds] if len(data) else data), dropped, services
 

@@ -98,15 +98,13 @@ class Dashboard:
                  time_scale: float | None = None) -> None:
         self.bus = bus
         self.cfg = cfg
-        scale = time_scale if time_scale is not None else float(getattr(bus, "time_scale", 1.0))
+        scale = time_scale if time_scale is not None else bus.time_scale
         if not math.isfinite(scale) or scale <= 0:
             raise ConfigError(f"dashboard time_scale must be a positive number, got {scale!r}")
         self.time_scale = scale
         self._closed = False
         self._commands: queue.SimpleQueue[_Command] = queue.SimpleQueue()
-        # Commands from viser's threads run in the bus thread: at once where the bus can be woken
-        # from another thread (ZenohBus.call_soon), else at the next drain tick.
-        self._call_soon: Callable[..., None] | None = getattr(bus, "call_soon", None)
+        # Commands from viser's threads run in the bus thread, woken by bus.call_soon.
 
         # Latest state, written by bus callbacks (bus thread) and read by the timers (bus thread).
         self.truth: TruthState | None = None
@@ -157,15 +155,8 @@ class Dashboard:
         bus.subscribe(Topic.ANCHORS, AnchorLayout, self._on_layout)
         bus.subscribe(Topic.SETPOINT, Setpoint, self._on_setpoint)
         bus.subscribe(Topic.HEALTH, ServiceHealth, self._on_health, service="*")
-        watch = getattr(bus, "watch_liveliness", None)
-        if watch is not None:
-            watch(self._on_liveliness)
-        else:
-            log.info("bus %s has no liveliness; services count as alive while their health arrives",
-                     type(bus).__name__)
+        bus.watch_liveliness(self._on_liveliness)
         bus.every(scale / SCENE_HZ, self._tick)
-        if self._call_soon is None:
-            bus.every(scale / COMMAND_HZ, self._drain_commands)
 
     @property
     def url(self) -> str:
@@ -291,8 +282,7 @@ class Dashboard:
         if self._closed:
             return
         self._commands.put(cmd)
-        if self._call_soon is not None:
-            self._call_soon(self._drain_commands, self.bus.now())
+        self.bus.call_soon(lambda: self._drain_commands(self.bus.now()))
 
     # Bus thread: commands.
 

@@ -1,15 +1,21 @@
 """The whole stack in one process on real zenoh: a router session and one ZenohBus per service, each
 spinning in its own thread. Used by the stack and browser tests and by `bench paper --transport zenoh`.
+
+Time: the mission starts at bus time 0, `lead` s of wall time after start_stack is called; bus time
+runs from -lead * time_scale meanwhile, so nodes built during the lead (observers first, then the
+services) are spinning, with their routes settled, when the mission begins. Every bus gets the
+stack's epoch, mission start and the configuration's seed (ZenohBus.from_config).
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -18,6 +24,7 @@ import zenoh
 from uwbquad.common.bus.zenoh_bus import ZenohBus
 from uwbquad.common.bus.zenoh_config import make_config
 from uwbquad.common.config import StackConfig
+from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Keys
 from uwbquad.services.graph import SERVICE_NAMES, build_service
 
@@ -44,12 +51,14 @@ class Node:
 
 @dataclass
 class InProcessStack:
-    """Started by `start_stack`; `nodes` by service name; `endpoint` is the router's."""
+    """Started by `start_stack`; `nodes` by node name; `endpoint` is the router's; `epoch` the wall
+    time (s since 1970) of bus time 0; `mission_start` the bus time (s) the mission begins."""
 
     cfg: StackConfig
     endpoint: str
     time_scale: float
     epoch: float
+    mission_start: float = 0.0
     nodes: dict[str, Node] = field(default_factory=dict)
 
     @property
@@ -62,8 +71,8 @@ class InProcessStack:
     def add(self, name: str, make: Callable[[ZenohBus], Any] | None = None) -> Node:
         """Start a bus named `name` spinning in a thread; `make(bus)` builds what runs on it
         (default: the service of that name). Build happens before spinning starts."""
-        bus = ZenohBus(name, self.keys, conf=self.client_config(), links=self.cfg.links, bus_cfg=self.cfg.bus,
-                       time_scale=self.time_scale, epoch=self.epoch)
+        bus = ZenohBus.from_config(name, self.cfg, conf=self.client_config(), time_scale=self.time_scale,
+                                   epoch=self.epoch, mission_start=self.mission_start)
         service = make(bus) if make is not None else build_service(name, bus, self.cfg)
         stop = threading.Event()
         thread = threading.Thread(target=bus.spin, args=(stop,), name=f"bus-{name}", daemon=True)
@@ -82,12 +91,19 @@ class InProcessStack:
 
 @contextlib.contextmanager
 def start_stack(cfg: StackConfig, *, services: Sequence[str] = SERVICE_NAMES, time_scale: float = 1.0,
-                port: int | None = None) -> Iterator[InProcessStack]:
-    """A router on 127.0.0.1 (multicast off) and the listed services, each on its own session."""
+                port: int | None = None, lead: float = 0.0,
+                observers: Mapping[str, Callable[[ZenohBus], Any]] | None = None) -> Iterator[InProcessStack]:
+    """A router on 127.0.0.1 (multicast off), then the `observers` (name -> make(bus), e.g. a
+    recorder that must hear everything from the first message), then the listed services, each on
+    its own session. The mission starts at bus time 0, `lead` s of wall time from now."""
+    if not (math.isfinite(lead) and lead >= 0):
+        raise ConfigError(f"stack lead must be a finite number of s >= 0, got {lead!r}")
     endpoint = f"tcp/127.0.0.1:{port or free_tcp_port()}"
     with zenoh.open(make_config(mode="router", listen=[endpoint])):
-        stack = InProcessStack(cfg, endpoint, time_scale, epoch=time.time())
+        stack = InProcessStack(cfg, endpoint, time_scale, epoch=time.time() + lead, mission_start=0.0)
         try:
+            for name, make in (observers or {}).items():
+                stack.add(name, make)
             for name in services:
                 stack.add(name)
             yield stack

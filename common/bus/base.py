@@ -1,4 +1,5 @@
-"""The bus interface every service talks to: publish, subscribe, timers, now().
+"""The bus interface every service and the dashboard talk to: publish, subscribe, timers, the clock,
+call_soon, liveliness, close.
 
 Two transports implement it: `common.bus.zenoh_bus.ZenohBus` (real zenoh sessions, paced to the wall
 clock, optionally scaled) and `common.bus.sim_bus.SimBus` (an in-process discrete-event loop in
@@ -6,6 +7,14 @@ simulated time). Both run the same receive path (`BusCore`): apply the link's lo
 receipt, then at delivery decode, validate, check stamp and sequence, count drops per topic and
 reason, and call the subscriber's callback in the service's own thread of control. A callback never
 sees a bad message, and nothing a payload or a callback does raises out of the transport.
+
+Time: now() is bus time (s), one clock shared by every node of a stack (simulated time, or scaled
+wall time since an epoch). `mission_start` is the bus time at which the mission began; it is given to
+every bus when it is built (SimLoop(..., mission_start=), ZenohBus(..., mission_start=), `uwbquad
+run --mission-start`), never taken from when a service happened to start. Whatever is scheduled in
+the scenario (the occlusion schedule, the plant's clock) counts mission time, mission_time(t) =
+t - mission_start, so a node restarted mid-mission keeps the mission's schedule. Messages are
+stamped in bus time.
 
 Counters (published in ServiceHealth every `BusConfig.health_period` s):
 - received: payloads that reached this bus's subscriptions (before link loss and validation);
@@ -19,10 +28,11 @@ Counters (published in ServiceHealth every `BusConfig.health_period` s):
 from __future__ import annotations
 
 import logging
+import math
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable
-from typing import Any, TypeVar
+from typing import Any, Self, TypeVar
 
 from uwbquad.common.bus.links import LinkTable
 from uwbquad.common.config import BusConfig, LinkConfig
@@ -33,11 +43,13 @@ from uwbquad.common.messages import LinkCommand, Message, ServiceHealth, decode,
 M = TypeVar("M", bound=Message)
 Callback = Callable[[Any], None]
 TimerCallback = Callable[[float], None]
+LivelinessCallback = Callable[[str, bool], None]
 
 log = logging.getLogger(__name__)
 
 LOG_INTERVAL = 5.0  # s of wall time between two log lines of one "topic/reason"
 TIMER = "timer"     # the "topic" under which failing timer callbacks are counted
+CALL = "call_soon"  # ... and failing call_soon functions
 
 
 class Bus(ABC):
@@ -70,6 +82,51 @@ class Bus(ABC):
     def drop_counts(self) -> dict[str, int]:
         """Dropped messages so far, keyed "topic/reason"."""
 
+    @abstractmethod
+    def call_soon(self, fn: Callable[[], None]) -> None:
+        """Run fn() in this bus's own thread soon; safe to call from any thread. Its exceptions are
+        counted under "call_soon/callback_error", never raised."""
+
+    @abstractmethod
+    def watch_liveliness(self, callback: LivelinessCallback) -> None:
+        """Call callback(node name, alive) in this bus's thread whenever a node of this vehicle
+        (this bus included) appears (True) or goes (False); nodes present already are reported first."""
+
+    @property
+    @abstractmethod
+    def time_scale(self) -> float:
+        """Bus seconds per wall second: how fast this bus's clock runs against the wall clock."""
+
+    @property
+    @abstractmethod
+    def mission_start(self) -> float:
+        """Bus time (s) at which the mission began: time zero of every schedule (occlusions) and of
+        the plant's clock. Every node of one mission is given the same value."""
+
+    def mission_time(self, t: float | None = None) -> float:
+        """Mission time (s since mission_start) of bus time `t` (default: now())."""
+        return (self.now() if t is None else t) - self.mission_start
+
+    def mission_tick(self, period: float) -> float:
+        """The first bus time after now() on the grid mission_start + k period, k >= 1: where a
+        periodic service starts its timer so that its ticks fall at whole periods of mission time
+        (before the mission starts: its first period; built late, e.g. restarted: the next one)."""
+        if not (math.isfinite(period) and period > 0):
+            raise ConfigError(f"timer period must be a positive finite number of s, got {period!r}")
+        start = self.mission_start
+        k = max(1, math.floor((self.now() - start) / period) + 1)
+        return start + k * period
+
+    @abstractmethod
+    def close(self) -> None:
+        """Stop timers and subscriptions and leave the network. Idempotent."""
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def set_state(self, state: str) -> None:
         """Free-form state string carried by this service's ServiceHealth ("mcc_kf sigma=3")."""
         self.state = state
@@ -91,6 +148,12 @@ class Subscription:
         self.last_seq: dict[tuple[str, int], int] = {}
         self.active = True
         self.handle: Any = None  # the transport's own subscriber object
+
+
+def check_time(name: str, value: float) -> None:
+    """Refuse a clock setting (epoch, mission start; s) that is not a finite number."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ConfigError(f"{name} must be a finite number of s, got {value!r}")
 
 
 def _as_topic(topic: Topic | str) -> Topic:
@@ -225,6 +288,12 @@ class BusCore(Bus):
             sub.callback(msg)
         except Exception as exc:  # a failing service callback is counted and logged, never fatal
             self._drop(sub.topic, "callback_error", f"{key}: {type(exc).__name__}: {exc}", exc=exc)
+
+    def _call(self, what: str, fn: Callable[..., object], args: tuple[Any, ...] = ()) -> None:
+        try:
+            fn(*args)
+        except Exception as exc:  # counted and logged like a subscription callback
+            self._drop(what, "callback_error", f"{fn!r}: {type(exc).__name__}: {exc}", exc=exc)
 
     def _run_timer(self, callback: TimerCallback, now: float) -> None:
         try:

@@ -7,10 +7,19 @@ bytes exactly as the zenoh transport does. Events at equal times run in the orde
 scheduled, so a zero-delay delivery runs after the event that published it, at the same time.
 Everything random comes from Generators derived from the loop's seed: two loops with one seed run
 bit for bit alike.
+
+The loop's thread is whichever thread calls run_until/run_for: every callback runs there.
+`call_soon` may be called from any thread; the loop runs the function at its current simulated time,
+before its next event (or at the start of the next run_until, if it is idle). Liveliness: a bus is
+alive from when it is built until it is closed, and watchers of the same Keys hear of it.
+`mission_start` (default 0) and `time_scale` (default 1: simulated time has no wall clock of its
+own, so a simulated second stands for a wall second to whatever paces itself by the bus, such as the
+dashboard's timers) are the loop's, shared by its buses.
 """
 
 from __future__ import annotations
 
+import collections
 import heapq
 import itertools
 import math
@@ -19,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from uwbquad.common.bus.base import BusCore, Subscription, TimerCallback
+from uwbquad.common.bus.base import CALL, BusCore, LivelinessCallback, Subscription, TimerCallback, check_time
 from uwbquad.common.bus.links import stable_hash
 from uwbquad.common.config import BusConfig, LinkConfig
 from uwbquad.common.errors import ConfigError
@@ -28,6 +37,7 @@ from uwbquad.common.messages import Message
 
 # A heap entry: (time s, FIFO counter, function, arguments).
 _Event = tuple[float, int, Callable[..., None], tuple[Any, ...]]
+LIVELINESS = "alive"  # the "topic" under which failing liveliness callbacks are counted
 
 
 def key_matches(expr: str, key: str) -> bool:
@@ -59,12 +69,23 @@ class _Timer:
 
 
 class SimLoop:
-    """Simulated clock (s, from 0) and event heap shared by the SimBuses of one simulation."""
+    """Simulated clock (s, from 0) and event heap shared by the SimBuses of one simulation.
+    `seed` seeds everything random (boot ids, link Generators); `mission_start` is the bus time (s)
+    the mission begins; `time_scale` is what the buses report as bus s per wall s."""
 
-    def __init__(self, seed: int) -> None:
+    def __init__(self, seed: int, *, mission_start: float = 0.0, time_scale: float = 1.0) -> None:
         if seed < 0:
             raise ConfigError(f"SimLoop seed must be >= 0, got {seed}")
+        check_time("mission_start", mission_start)
+        if not (math.isfinite(time_scale) and time_scale > 0):
+            raise ConfigError(f"time_scale must be a positive finite number, got {time_scale!r}")
         self.seed = seed
+        self.mission_start = float(mission_start)
+        self.time_scale = float(time_scale)
+        # call_soon from any thread: deque append/popleft are atomic, so no lock is needed.
+        self._calls: collections.deque[tuple[SimBus, Callable[[], None]]] = collections.deque()
+        self._watchers: list[tuple[SimBus, LivelinessCallback]] = []
+        self._tokens: dict[tuple[Keys, str], int] = {}
         self._rng = np.random.default_rng(np.random.SeedSequence([seed, stable_hash("boot")]))
         self._now = 0.0
         self._heap: list[_Event] = []
@@ -92,6 +113,7 @@ class SimLoop:
         self._boots.add(boot)
         bus = SimBus(self, service, keys, links=links, bus_cfg=bus_cfg, boot=boot)
         self._buses.append(bus)
+        self._token(keys, service, +1)
         return bus
 
     def schedule(self, t: float, fn: Callable[..., None], *args: Any) -> None:
@@ -105,8 +127,13 @@ class SimLoop:
         if not t >= self._now:
             raise ConfigError(f"run_until t = {t} s is before now = {self._now} s")
         heap = self._heap
+        calls = self._calls
         pop = heapq.heappop
-        while heap and heap[0][0] <= t:
+        while True:
+            if calls:
+                self._run_calls()
+            if not (heap and heap[0][0] <= t):
+                break
             when, _, fn, args = pop(heap)
             self._now = when
             fn(*args)
@@ -154,6 +181,38 @@ class SimLoop:
     def _remove_bus(self, bus: SimBus) -> None:
         self._subs = [(b, s) for b, s in self._subs if b is not bus]
         self._routes.clear()
+        self._watchers = [(b, cb) for b, cb in self._watchers if b is not bus]
+        self._token(bus.keys, bus.service, -1)
+
+    def _post(self, bus: SimBus, fn: Callable[[], None]) -> None:
+        self._calls.append((bus, fn))
+
+    def _run_calls(self) -> None:
+        calls = self._calls
+        while calls:
+            bus, fn = calls.popleft()
+            if not bus._closed:
+                bus._call(CALL, fn)
+
+    # Liveliness: one token per open bus, counted per (keys, name) as zenoh keys them.
+
+    def _token(self, keys: Keys, name: str, change: int) -> None:
+        count = self._tokens.get((keys, name), 0) + change
+        self._tokens[(keys, name)] = count
+        if (count == 1 and change > 0) or count == 0:
+            for bus, callback in self._watchers:
+                if bus.keys == keys:
+                    self._tell(bus, callback, name, count > 0)
+
+    def _watch(self, bus: SimBus, callback: LivelinessCallback) -> None:
+        self._watchers.append((bus, callback))
+        for (keys, name), count in self._tokens.items():
+            if count > 0 and keys == bus.keys:
+                self._tell(bus, callback, name, True)
+
+    def _tell(self, bus: SimBus, callback: LivelinessCallback, name: str, alive: bool) -> None:
+        # Delivered as an event at the current time, as zenoh delivers it after the change.
+        self.schedule(self._now, bus._on_liveliness, callback, name, alive)
 
     def _send(self, key: str, payload: bytes) -> None:
         now = self._now
@@ -178,6 +237,28 @@ class SimBus(BusCore):
 
     def now(self) -> float:
         return self.loop._now
+
+    @property
+    def time_scale(self) -> float:
+        return self.loop.time_scale
+
+    @property
+    def mission_start(self) -> float:
+        return self.loop.mission_start
+
+    def call_soon(self, fn: Callable[[], None]) -> None:
+        """Run fn() in the loop's thread at its current simulated time, before its next event
+        (safe from any thread)."""
+        self.loop._post(self, fn)
+
+    def watch_liveliness(self, callback: LivelinessCallback) -> None:
+        """callback(name, alive) for every bus of this loop with these Keys: open ones at once
+        (as events at the current time), then each one built (True) or closed (False)."""
+        self.loop._watch(self, callback)
+
+    def _on_liveliness(self, callback: LivelinessCallback, name: str, alive: bool) -> None:
+        if not self._closed:
+            self._call(LIVELINESS, callback, (name, alive))
 
     def every(self, period: float, callback: TimerCallback, *, start: float | None = None) -> None:
         if not (math.isfinite(period) and period > 0):
@@ -218,9 +299,3 @@ class SimBus(BusCore):
         for sub in self._subs:
             sub.active = False
         self.loop._remove_bus(self)
-
-    def __enter__(self) -> SimBus:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

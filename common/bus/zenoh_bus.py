@@ -1,6 +1,8 @@
 """The zenoh transport: real sessions, paced to the wall clock (optionally scaled).
 
-Bus time is now() = (time.time() - epoch) * time_scale, s. zenoh calls subscriber callbacks on its
+Bus time is now() = (time.time() - epoch) * time_scale, s; the mission starts at bus time
+`mission_start` (default: the bus time at which the bus is built; a stack passes every node the same
+value). zenoh calls subscriber callbacks on its
 own threads; they only put (receipt time, key, payload) on a queue. The service's thread runs
 `spin()`, which sleeps until the next sample or the next due event (timer tick or delayed delivery),
 and does all decoding, callbacks and publishing, so service code is single-threaded. `publish` and
@@ -27,9 +29,9 @@ from typing import Any
 
 import zenoh
 
-from uwbquad.common.bus.base import BusCore, Subscription, TimerCallback
+from uwbquad.common.bus.base import CALL, BusCore, LivelinessCallback, Subscription, TimerCallback, check_time
 from uwbquad.common.bus.zenoh_config import make_config
-from uwbquad.common.config import BusConfig, LinkConfig
+from uwbquad.common.config import BusConfig, LinkConfig, StackConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import Message
@@ -39,9 +41,6 @@ log = logging.getLogger(__name__)
 MAX_WAIT = 0.1     # s of wall time: spin re-checks its stop event at least this often
 DRAIN_BATCH = 256  # samples handled between two looks at the timers
 LIVELINESS = "alive"
-CALL = "call_soon"
-
-LivelinessCallback = Callable[[str, bool], None]
 
 # Queue items: (subscription, receipt bus time, key, payload) for samples; (None, what, fn, args) for
 # work to run in the service thread; None to wake spin.
@@ -60,23 +59,29 @@ class _Timer:
 
 class ZenohBus(BusCore):
     """A service's bus on zenoh. Pass an open `session` (shared, left open by close()) or a `conf`
-    to open one (default: make_config(), a peer without multicast). `seed` seeds the link
-    Generators; the boot id is always fresh OS entropy, since it exists to tell restarts apart."""
+    to open one (default: make_config(), a peer without multicast). `time_scale` bus s per wall s,
+    `epoch` the wall-clock time (s since 1970) of bus time 0, `mission_start` the bus time (s) the
+    mission began (default: now, as this bus is built). `seed` seeds the link Generators (a stack
+    passes its configuration's seed: `from_config`); the boot id is always fresh OS entropy, since it
+    exists to tell restarts apart."""
 
     def __init__(self, service: str, keys: Keys, session: zenoh.Session | None = None,
                  conf: zenoh.Config | None = None, links: Iterable[LinkConfig] = (),
                  bus_cfg: BusConfig = BusConfig(),  # noqa: B008 (BusConfig is frozen)
-                 time_scale: float = 1.0, epoch: float = 0.0, *, seed: int = 0) -> None:
+                 time_scale: float = 1.0, epoch: float = 0.0, *, seed: int = 0,
+                 mission_start: float | None = None) -> None:
         if not (math.isfinite(time_scale) and time_scale > 0):
             raise ConfigError(f"time_scale must be a positive finite number, got {time_scale!r}")
-        if not math.isfinite(epoch):
-            raise ConfigError(f"epoch must be a finite number of s, got {epoch!r}")
+        check_time("epoch", epoch)
+        if mission_start is not None:
+            check_time("mission_start", mission_start)
         if session is not None and conf is not None:
             raise ConfigError("ZenohBus takes a session or a conf, not both")
         super().__init__(service, keys, links=links, bus_cfg=bus_cfg, link_seed=seed,
                          boot=secrets.randbits(31))
-        self.time_scale = time_scale
-        self.epoch = epoch
+        self._time_scale = float(time_scale)
+        self.epoch = float(epoch)
+        self._mission_start = self.now() if mission_start is None else float(mission_start)
         self._queue: queue.SimpleQueue[_Item] = queue.SimpleQueue()
         self._heap: list[tuple[float, int, Callable[..., None], tuple[Any, ...]]] = []
         self._counter = itertools.count()
@@ -98,10 +103,29 @@ class ZenohBus(BusCore):
             self.close()
             raise
 
+    @classmethod
+    def from_config(cls, service: str, cfg: StackConfig, *, session: zenoh.Session | None = None,
+                    conf: zenoh.Config | None = None, time_scale: float = 1.0, epoch: float = 0.0,
+                    mission_start: float | None = None, links: bool = True) -> ZenohBus:
+        """The bus of node `service` of stack `cfg`: its keys, bus settings, links (unless `links`
+        is False, for a node that is not part of the emulated network such as a recorder) and the
+        link Generators seeded from cfg.seed, as SimLoop(cfg.seed) seeds them."""
+        return cls(service, Keys(cfg.root, cfg.vehicle), session=session, conf=conf,
+                   links=cfg.links if links else (), bus_cfg=cfg.bus, time_scale=time_scale, epoch=epoch,
+                   seed=cfg.seed, mission_start=mission_start)
+
     # Clock and timers.
 
+    @property
+    def time_scale(self) -> float:
+        return self._time_scale
+
+    @property
+    def mission_start(self) -> float:
+        return self._mission_start
+
     def now(self) -> float:
-        return (time.time() - self.epoch) * self.time_scale
+        return (time.time() - self.epoch) * self._time_scale
 
     def every(self, period: float, callback: TimerCallback, *, start: float | None = None) -> None:
         if not (math.isfinite(period) and period > 0):
@@ -152,9 +176,9 @@ class ZenohBus(BusCore):
         self._handles.append(sub.handle)
 
     def watch_liveliness(self, callback: LivelinessCallback | None = None) -> None:
-        """Call callback(service_name, alive) in the service thread whenever a service of this
-        vehicle declares (True) or loses (False) its liveliness token; tokens that exist already
-        are reported first. Without a callback, only keeps alive_services() up to date."""
+        """Call callback(node name, alive) in the service thread whenever a node of this vehicle
+        declares (True) or loses (False) its liveliness token; tokens that exist already are
+        reported first. Without a callback, only keeps alive_services() up to date."""
         if callback is not None:
             self._liveliness_callbacks.append(callback)
         if self._liveliness is not None:
@@ -185,9 +209,9 @@ class ZenohBus(BusCore):
         self.watch_liveliness()
         return self._alive.copy()
 
-    def call_soon(self, fn: Callable[..., object], *args: Any) -> None:
-        """Run fn(*args) in the service thread (thread-safe); its exceptions are counted."""
-        self._queue.put((None, CALL, fn, args))
+    def call_soon(self, fn: Callable[[], None]) -> None:
+        """Run fn() in the service thread (thread-safe): the next time spin() looks at its queue."""
+        self._queue.put((None, CALL, fn, ()))
 
     # The service thread.
 
@@ -201,7 +225,7 @@ class ZenohBus(BusCore):
             self._run_due()
             wait = MAX_WAIT
             if heap:
-                wait = min(wait, (heap[0][0] - self.now()) / self.time_scale)
+                wait = min(wait, (heap[0][0] - self.now()) / self._time_scale)
             if give_up is not None:
                 left = give_up - time.monotonic()
                 if left <= 0:
@@ -240,12 +264,6 @@ class ZenohBus(BusCore):
         else:
             self._push(t + delay, self._deliver, sub, key, payload)
 
-    def _call(self, what: str, fn: Callable[..., object], args: tuple[Any, ...]) -> None:
-        try:
-            fn(*args)
-        except Exception as exc:  # counted and logged like a subscription callback
-            self._drop(what, "callback_error", f"{fn!r}: {type(exc).__name__}: {exc}", exc=exc)
-
     def stop(self) -> None:
         """Make spin() return within about MAX_WAIT s; safe from any thread or a signal handler."""
         self._stop.set()
@@ -273,9 +291,3 @@ class ZenohBus(BusCore):
         self._publishers.clear()
         if self._owns_session and getattr(self, "session", None) is not None:
             self.session.close()
-
-    def __enter__(self) -> ZenohBus:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

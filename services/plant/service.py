@@ -21,17 +21,21 @@ _LEVEL = np.zeros(3)
 class PlantService:
     """Applies the latest command (zero-order hold) and publishes truth and IMU at cfg.rate_hz.
     Like the autopilot's SDK failsafe, a command older than cfg.cmd_timeout is replaced by level
-    attitude and zero yaw rate until commands resume."""
+    attitude and zero yaw rate until commands resume. The truth starts at rest at the mission start
+    (built later, e.g. restarted: at the last whole period of mission time) and ticks at whole
+    periods of mission time."""
 
     def __init__(self, bus: Bus, cfg: PlantConfig, rng: np.random.Generator, imu_rng: np.random.Generator):
         self.bus = bus
         self.cfg = cfg
-        self.core = PlantCore(cfg, rng, imu_rng=imu_rng, t0=bus.now())
+        period = 1.0 / cfg.rate_hz
+        first = bus.mission_tick(period)
+        self.core = PlantCore(cfg, rng, imu_rng=imu_rng, t0=first - period)
         self.u = _LEVEL
-        self.cmd_time = bus.now()
+        self.cmd_time = first - period
         self.failsafe = False
         bus.subscribe(Topic.CMD, Command, self._on_cmd)
-        bus.every(1.0 / cfg.rate_hz, self._tick)
+        bus.every(period, self._tick, start=first)
 
     def _on_cmd(self, cmd: Command) -> None:
         self.u = np.asarray(cmd.u)

@@ -19,16 +19,17 @@ LAYOUT_PERIOD = 1.0  # s between AnchorLayout publications
 
 
 class UwbService:
-    """Publishes ranges and the fix at cfg.rate_hz from the latest true position; applies AnchorCommands."""
+    """Publishes ranges and the fix at cfg.rate_hz from the latest true position; applies AnchorCommands.
+    Ticks at whole periods of mission time, and the occlusion schedule counts mission time, so a
+    service restarted mid-mission keeps the mission's schedule."""
 
     def __init__(self, bus: Bus, cfg: UwbConfig, rng: np.random.Generator):
         self.bus = bus
         self.core = UwbCore(cfg, rng)
-        self.t0 = bus.now()  # the core's clock (and its occlusion schedule) starts with the service
         self.tag: np.ndarray | None = None
         bus.subscribe(Topic.TRUTH, TruthState, self._on_truth)
         bus.subscribe(Topic.ANCHOR_CMD, AnchorCommand, self._on_anchor_cmd)
-        bus.every(1.0 / cfg.rate_hz, self._tick)
+        bus.every(1.0 / cfg.rate_hz, self._tick, start=bus.mission_tick(1.0 / cfg.rate_hz))
         bus.every(LAYOUT_PERIOD, self._publish_layout, start=bus.now())
 
     def _on_truth(self, truth: TruthState) -> None:
@@ -47,7 +48,7 @@ class UwbService:
     def _tick(self, t: float) -> None:
         if self.tag is None:
             return  # no truth yet: nothing to range to
-        out = self.core.step(t - self.t0, self.tag)
+        out = self.core.step(self.bus.mission_time(t), self.tag)
         self.bus.publish(Topic.RANGES, RangeSet(
             stamp=t, anchor_ids=list(out.anchor_ids), ranges=[float(r) for r in out.ranges],
             valid=[bool(v) for v in out.valid], nlos=[bool(v) for v in out.nlos]))
