@@ -3,14 +3,18 @@
 from __future__ import annotations
 
 import math
+import threading
+from dataclasses import replace
 
 import msgpack
 import zenoh
 
 from tests.stack.conftest import Probe, horizontal_error, unique_config
 from tests.waiting import wait_for
+from uwbquad.common.bus.base import Bus
+from uwbquad.common.config import OcclusionEvent
 from uwbquad.common.keys import Topic
-from uwbquad.common.messages import Command, ImuSample, UwbFix, encode
+from uwbquad.common.messages import Command, ImuSample, RangeSet, TruthState, UwbFix, encode
 from uwbquad.flight.inprocess import start_stack
 
 TIME_SCALE = 4.0  # bus time runs 4x the wall clock: a 40 s flight takes 10 s
@@ -91,3 +95,43 @@ def test_malformed_messages_on_every_key_are_dropped_and_counted_while_the_loop_
             wait_for(lambda name=name: sum(probe.health[name].dropped.values()) > 0 if name in probe.health
                      else False, 15, f"{name} to report its drops")
         wait_for(lambda: horizontal_error(probe, ref[:2]) < 0.15, 60, "the vehicle to reach the setpoint anyway")
+
+
+class Rounds:
+    """Every UWB round (boot, stamp, whether anchor 3 was occluded) and every truth stamp."""
+
+    def __init__(self, bus: Bus) -> None:
+        self.lock = threading.Lock()
+        self.rounds: list[tuple[int, float, bool]] = []
+        self.truth_stamps: list[float] = []
+        bus.subscribe(Topic.RANGES, RangeSet, self._on_ranges)
+        bus.subscribe(Topic.TRUTH, TruthState, self._on_truth)
+
+    def _on_ranges(self, m: RangeSet) -> None:
+        with self.lock:
+            self.rounds.append((m.boot, m.stamp, m.nlos[m.anchor_ids.index(3)]))
+
+    def _on_truth(self, m: TruthState) -> None:
+        with self.lock:
+            self.truth_stamps.append(m.stamp)
+
+    def of(self, boot: int) -> list[tuple[int, float, bool]]:
+        with self.lock:
+            return [r for r in self.rounds if r[0] == boot]
+
+
+def test_services_wait_for_the_mission_and_a_restarted_uwb_keeps_the_missions_occlusion_schedule() -> None:
+    base = unique_config()
+    cfg = replace(base, uwb=replace(base.uwb, occluded=(), occlusion_schedule=(OcclusionEvent(2.0, 3),)))
+    with start_stack(cfg, time_scale=TIME_SCALE, lead=0.5, observers={"rounds": Rounds}) as stack:
+        rounds: Rounds = stack.nodes["rounds"].service
+        first = stack.nodes["uwb"].bus.boot
+        wait_for(lambda: any(occluded for _, _, occluded in rounds.of(first)), 15,
+                 "the schedule to occlude anchor 3 at mission time 2 s")
+        stack.remove("uwb")
+        restarted = stack.add("uwb").bus
+        assert restarted.mission_time() > 2.0
+        wait_for(lambda: bool(rounds.of(restarted.boot)), 15, "the restarted UWB service's first round")
+        assert rounds.of(restarted.boot)[0][2], "the restarted service started the schedule over"
+    # Built during the lead (bus time < 0), the plant waited for the mission: no truth before one period.
+    assert rounds.truth_stamps and min(rounds.truth_stamps) >= 1.0 / cfg.plant.rate_hz - 1e-9

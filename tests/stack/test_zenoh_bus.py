@@ -12,6 +12,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 from typing import Any
 
 import msgpack
@@ -19,9 +20,11 @@ import pytest
 import zenoh
 
 from tests.conftest import Router
+from uwbquad.app.launcher import run_service
+from uwbquad.common.bus.sim_bus import SimLoop
 from uwbquad.common.bus.zenoh_bus import ZenohBus
 from uwbquad.common.bus.zenoh_config import add_zenoh_args, config_from_args, make_config
-from uwbquad.common.config import BusConfig, LinkConfig
+from uwbquad.common.config import BusConfig, LinkConfig, StackConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import LinkCommand, ServiceHealth, UwbFix
@@ -290,6 +293,65 @@ def test_health_is_published_over_zenoh(zenoh_router: Router, keys: Keys) -> Non
         health = inbox.got[-1][1]
         assert (health.service, health.state, health.boot) == ("uwb", "ranging", uwb.boot)
         assert health.published == health.seq  # only health so far, each counted before the next
+
+
+def test_the_mission_clock_is_given_or_starts_when_the_bus_is_built(zenoh_router: Router, keys: Keys) -> None:
+    epoch = time.time() - 100.0
+    with (ZenohBus("uwb", keys, conf=zenoh_router.peer_config(), time_scale=2.0, epoch=epoch,
+                   mission_start=150.0) as given,
+          ZenohBus("estimator", keys, conf=zenoh_router.peer_config(), time_scale=2.0, epoch=epoch) as default):
+        assert (given.time_scale, given.mission_start) == (2.0, 150.0)
+        assert given.mission_time(160.0) == 10.0
+        assert 200.0 <= given.mission_time() + 150.0 <= given.now()
+        # Default: the bus time at construction (about 200 s here: 100 s of wall time at 2x).
+        assert 200.0 <= default.mission_start <= default.now()
+    with pytest.raises(ConfigError, match="mission_start"):
+        ZenohBus("uwb", keys, conf=zenoh_router.peer_config(), mission_start=math.inf)
+
+
+def sim_link_losses(cfg: StackConfig, n: int) -> int:
+    """How many of n fixes the estimator's configured uwb/fix link loses on SimLoop(cfg.seed)."""
+    loop = SimLoop(cfg.seed)
+    keys = Keys(cfg.root, cfg.vehicle)
+    uwb, est = loop.bus("uwb", keys), loop.bus("estimator", keys, links=cfg.links)
+    est.subscribe(Topic.FIX, UwbFix, lambda m: None)
+    for i in range(n):
+        uwb.publish(Topic.FIX, lossy_fix(float(i)))
+    loop.run_until(0.0)
+    return est.drop_counts().get("uwb/fix/link_loss", 0)
+
+
+def lossy_fix(stamp: float) -> UwbFix:
+    return UwbFix(stamp=stamp, position=[0.0, 0.0, 0.0], n_used=0, residual_rms=0.0, filtered=False)
+
+
+def test_uwbquad_run_draws_link_loss_from_the_configurations_seed(zenoh_router: Router, key_root: str) -> None:
+    n = 200
+    cfg = StackConfig(root=key_root, seed=7, links=(LinkConfig("estimator", "uwb/fix", loss=0.5),),
+                      bus=BusConfig(health_period=0.1, max_age=1e9, max_future=1e9))
+    # The seed decides which (and so how many) fixes are lost: seeds 7 and 0 lose different numbers.
+    expected = sim_link_losses(cfg, n)
+    assert expected != sim_link_losses(replace(cfg, seed=0), n)
+    stop = threading.Event()
+    service = threading.Thread(target=run_service, args=("estimator", cfg, zenoh_router.client_config()),
+                               kwargs={"stop": stop}, daemon=True)
+    keys = Keys(cfg.root, cfg.vehicle)
+    with ZenohBus("uwb", keys, conf=zenoh_router.peer_config(), bus_cfg=cfg.bus) as uwb:
+        health: list[ServiceHealth] = []
+        uwb.subscribe(Topic.HEALTH, ServiceHealth, health.append, service="estimator")
+        service.start()
+        try:
+            with spinning(uwb):
+                assert wait_until(lambda: bool(health)), "the estimator's first health message"
+                for i in range(n):
+                    uwb.publish(Topic.FIX, lossy_fix(uwb.now() - n + i))
+                assert wait_until(lambda: health[-1].received >= n), health[-1:]
+        finally:
+            stop.set()
+            service.join(DEADLINE)
+    assert not service.is_alive()
+    assert health[-1].received == n
+    assert health[-1].dropped.get("uwb/fix/link_loss", 0) == expected
 
 
 # zenoh configuration helpers.
