@@ -17,6 +17,7 @@ from types import FrameType
 import zenoh
 
 from uwbquad.app.manifest import MachineManifest
+from uwbquad.common.bus.base import check_time
 from uwbquad.common.bus.zenoh_bus import ZenohBus
 from uwbquad.common.bus.zenoh_config import make_config
 from uwbquad.common.config import StackConfig
@@ -27,6 +28,7 @@ from uwbquad.services.graph import SERVICE_NAMES, build_service
 log = logging.getLogger(__name__)
 
 STOP_GRACE = 3.0  # s a child gets to exit after SIGTERM before it is killed
+MISSION_LEAD = 3.0  # s of wall time from `up` to its mission start: the children start and build meanwhile
 
 
 def _stop_on_signals(stop: threading.Event) -> None:
@@ -83,7 +85,7 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, *,
        mission_start: float | None = None) -> int:
     """Run what `machine` lists on this machine: a router in this process if it hosts one, and each
     service (and the dashboard) as its own OS process. Blocks until Ctrl-C; returns an exit code.
-    Every child gets one `mission_start` (bus time, s; default: the bus time now)."""
+    Every child gets one `mission_start` (bus time, s; default: MISSION_LEAD s of wall time from now)."""
     stop = threading.Event()
     _stop_on_signals(stop)
     whole_stack = set(machine.services) == set(SERVICE_NAMES)
@@ -92,8 +94,9 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, *,
     # At time scale 1 bus time is Unix time, so a dashboard or service started later on any machine
     # agrees with it; a scaled stack counts from its own start (joining processes need its --epoch).
     epoch = 0.0 if machine.time_scale == 1.0 else time.time()
-    if mission_start is None:
-        mission_start = (time.time() - epoch) * machine.time_scale
+    if mission_start is None:  # rounded to the ms: it is printed for people to copy
+        mission_start = round((time.time() - epoch + MISSION_LEAD) * machine.time_scale, 3)
+    check_time("--mission-start", mission_start)
     children: dict[str, subprocess.Popen[bytes]] = {}
     with contextlib.ExitStack() as stack:
         if machine.router_listen:
@@ -116,8 +119,7 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, *,
             host = "127.0.0.1" if machine.dashboard_host == "0.0.0.0" else machine.dashboard_host
             print(f"dashboard: http://{host}:{machine.dashboard_port}/")
         joining = f"--mission-start {mission_start!r}" + (f" --epoch {epoch!r}" if epoch else "")
-        print(f"mission time counts from bus time {mission_start!r} s: processes that join this mission need "
-              f"{joining}")
+        print(f"the mission starts at bus time {mission_start!r} s: processes that join it need {joining}")
         print("Ctrl-C stops everything", flush=True)
         code = 0
         while not stop.wait(0.2):
