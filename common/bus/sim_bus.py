@@ -113,7 +113,7 @@ class SimLoop:
         self._boots.add(boot)
         bus = SimBus(self, service, keys, links=links, bus_cfg=bus_cfg, boot=boot)
         self._buses.append(bus)
-        self._token(keys, service, +1)
+        self._token(keys, str(service), +1)
         return bus
 
     def schedule(self, t: float, fn: Callable[..., None], *args: Any) -> None:
@@ -182,7 +182,7 @@ class SimLoop:
         self._subs = [(b, s) for b, s in self._subs if b is not bus]
         self._routes.clear()
         self._watchers = [(b, cb) for b, cb in self._watchers if b is not bus]
-        self._token(bus.keys, bus.service, -1)
+        self._token(bus.keys, str(bus.service), -1)
 
     def _post(self, bus: SimBus, fn: Callable[[], None]) -> None:
         self._calls.append((bus, fn))
