@@ -53,7 +53,7 @@ CALL = "call_soon"  # ... and failing call_soon functions
 
 
 class Bus(ABC):
-    """One service's view of the bus. `service` names it (plant, uwb, estimator, controller,
+    """One node's view of the bus. `service` names it (plant, uwb, estimator, controller,
     dashboard, or a test's own name); link settings are keyed by (service, topic)."""
 
     service: str
@@ -95,7 +95,8 @@ class Bus(ABC):
     @property
     @abstractmethod
     def time_scale(self) -> float:
-        """Bus seconds per wall second: how fast this bus's clock runs against the wall clock."""
+        """Bus seconds per wall second: how fast this bus's clock runs against the wall clock (ZenohBus:
+        its time_scale; SimBus: its loop's, 1 unless given, since simulated time has no wall clock)."""
 
     @property
     @abstractmethod

@@ -302,7 +302,9 @@ def test_the_mission_clock_is_given_or_starts_when_the_bus_is_built(zenoh_router
           ZenohBus("estimator", keys, conf=zenoh_router.peer_config(), time_scale=2.0, epoch=epoch) as default):
         assert (given.time_scale, given.mission_start) == (2.0, 150.0)
         assert given.mission_time(160.0) == 10.0
-        assert 200.0 <= given.mission_time() + 150.0 <= given.now()
+        before = given.now()
+        elapsed = given.mission_time()
+        assert before - 150.0 <= elapsed <= given.now() - 150.0
         # Default: the bus time at construction (about 200 s here: 100 s of wall time at 2x).
         assert 200.0 <= default.mission_start <= default.now()
     with pytest.raises(ConfigError, match="mission_start"):
