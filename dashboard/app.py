@@ -6,7 +6,7 @@ Threads: bus callbacks (in the bus thread) only update the model. Bus timers, al
 push the scene at SCENE_HZ inside `server.atomic()`, the plots at PLOT_HZ and the tables at PANEL_HZ,
 always from the newest state, so the page never falls behind a fast stack: it skips, it does not
 queue. viser runs GUI callbacks on its own threads; they only read the widgets and queue a request
-in the model, drained in the bus thread (woken by call_soon, else by a timer), so every publish and
+in the model, drained in the bus thread (woken by bus.call_soon), so every publish and
 every check of a command happens in the bus thread. Impossible values are refused there, shown under
 "Messages" and as a notification on the page that sent them; nothing is published for them.
 
@@ -56,32 +56,26 @@ log = logging.getLogger(__name__)
 SCENE_HZ = 25.0      # scene pushes per wall second
 PLOT_HZ = 10.0       # plot pushes per wall second
 PANEL_HZ = 2.0       # services table and status per wall second
-COMMAND_HZ = 50.0    # command queue drains per wall second, on a bus without call_soon
 
 
 class Dashboard:
     """The dashboard of one vehicle on `bus`; serves http://host:port/ (port 0: any free port).
 
     `time_scale` (bus seconds per wall second) sets the timer periods in bus time so the page
-    updates at SCENE_HZ of wall time; default: the bus's own `time_scale`, else 1.
+    updates at SCENE_HZ of wall time; default: the bus's own `time_scale`. Times on the page count
+    from `bus.mission_start`.
     """
 
     def __init__(self, bus: Bus, cfg: StackConfig, *, host: str = "127.0.0.1", port: int = 8080,
                  time_scale: float | None = None) -> None:
         self.bus = bus
         self.cfg = cfg
-        scale = time_scale if time_scale is not None else float(getattr(bus, "time_scale", 1.0))
+        scale = time_scale if time_scale is not None else bus.time_scale
         if not math.isfinite(scale) or scale <= 0:
             raise ConfigError(f"dashboard time_scale must be a positive number, got {scale!r}")
         self.time_scale = scale
         self._closed = False
-        # Commands from viser's threads run in the bus thread: at once where the bus can be woken
-        # from another thread (ZenohBus.call_soon), else at the next drain tick.
-        self._call_soon: Callable[..., None] | None = getattr(bus, "call_soon", None)
-        # Until every Bus has mission_start: a bus without it counts the mission from this dashboard's start.
-        start = getattr(bus, "mission_start", None)
-        self.state = DashboardState(cfg, mission_start=float(start) if start is not None else bus.now(),
-                                    time_scale=scale)
+        self.state = DashboardState(cfg, mission_start=bus.mission_start, time_scale=scale)
         self.frames = 0
         self.frame_seconds = 0.0  # wall time spent building frames, total
         self._rate_mark = (0, time.monotonic())  # (frames, wall) at the last status update
@@ -99,15 +93,7 @@ class Dashboard:
         log.info("dashboard for %s on http://%s:%d/", cfg.vehicle, host, self.port)
 
         self.state.attach(bus)
-        watch = getattr(bus, "watch_liveliness", None)
-        if watch is not None:
-            watch(self._on_liveliness)
-        else:
-            log.info("bus %s has no liveliness; services count as alive while their health arrives",
-                     type(bus).__name__)
         bus.every(scale / SCENE_HZ, self._tick)
-        if self._call_soon is None:
-            bus.every(scale / COMMAND_HZ, self._drain_commands)
 
     @property
     def url(self) -> str:
@@ -215,12 +201,11 @@ class Dashboard:
         if self._closed:
             return
         self.state.request(req, origin=client, now=self.bus.now())
-        if self._call_soon is not None:
-            self._call_soon(self._drain_commands, self.bus.now())
+        self.bus.call_soon(self._drain_commands)  # checked and published in the bus thread
 
     # Bus thread.
 
-    def _drain_commands(self, now: float | None = None) -> None:
+    def _drain_commands(self) -> None:
         if self._closed:
             return
         for refusal in self.state.drain(self.bus):
@@ -238,9 +223,6 @@ class Dashboard:
             for aid, box in self.controls.occlude.items():
                 if anchor_widget(aid) == r.restore:
                     _show(box, self.state.anchor_occluded.get(aid, False))
-
-    def _on_liveliness(self, service: str, alive: bool) -> None:
-        self.state.on_liveliness(service, alive)
 
     def _due(self, what: str, hz: float) -> bool:
         """Whether `what` is due again (wall clock), so a late or bunched timer does not push twice."""

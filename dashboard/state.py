@@ -264,7 +264,8 @@ class DashboardState:
         return t - self.mission_start
 
     def attach(self, bus: Bus) -> None:
-        """Subscribe to everything the dashboard shows (its callbacks run in the bus thread)."""
+        """Subscribe to everything the dashboard shows and watch the nodes' liveliness (callbacks run
+        in the bus thread)."""
         bus.subscribe(Topic.TRUTH, TruthState, self.on_truth)
         bus.subscribe(Topic.ESTIMATE, Estimate, self.on_estimate)
         bus.subscribe(Topic.FIX, UwbFix, self.on_fix)
@@ -272,6 +273,7 @@ class DashboardState:
         bus.subscribe(Topic.ANCHORS, AnchorLayout, self.on_layout)
         bus.subscribe(Topic.SETPOINT, Setpoint, self.on_setpoint)
         bus.subscribe(Topic.HEALTH, ServiceHealth, lambda m: self.on_health(m, bus.now()), service="*")
+        bus.watch_liveliness(self.on_liveliness)
 
     # Bus callbacks.
 

@@ -17,7 +17,14 @@ from uwbquad.common.bus.sim_bus import SimBus, SimLoop
 from uwbquad.common.config import AnchorConfig, LinkConfig, StackConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Keys, Topic
-from uwbquad.common.messages import AnchorCommand, Estimate, EstimatorCommand, LinkCommand, Setpoint
+from uwbquad.common.messages import (
+    AnchorCommand,
+    Estimate,
+    EstimatorCommand,
+    LinkCommand,
+    ServiceHealth,
+    Setpoint,
+)
 from uwbquad.common.model import N_MEAS
 from uwbquad.common.vocabulary import EstimatorKind, ServiceName
 from uwbquad.dashboard.panels import gate_note, services_table
@@ -81,7 +88,7 @@ def start_mission(cfg: StackConfig, *, service_cfg: StackConfig | None = None, t
     """The four services (built from service_cfg, default cfg) starting at bus time START, the
     dashboard's model on its own bus (from cfg), and a recorder of the command topics."""
     keys = Keys(cfg.root, cfg.vehicle)
-    loop = SimLoop(cfg.seed)
+    loop = SimLoop(cfg.seed, mission_start=START)
     loop.run_until(START)
     flown = service_cfg or cfg
     buses = {name: loop.bus(name, keys, links=flown.links, bus_cfg=flown.bus) for name in SERVICE_NAMES}
@@ -291,7 +298,7 @@ def test_the_gate_report_counts_what_the_gate_of_the_gated_kf_did() -> None:
     assert "the gate has not fired" not in gate_note(after)
 
 
-def test_service_rows_follow_liveliness_else_fresh_health_and_show_what_was_rejected() -> None:
+def test_service_rows_follow_the_nodes_liveliness_and_show_what_each_rejected() -> None:
     cfg = quiet_config()
     # The dashboard's own fix link loses everything: emulated loss is counted but not "rejected".
     cfg = replace(cfg, links=(LinkConfig(service="dashboard", topic=Topic.FIX.value, loss=1.0),))
@@ -301,19 +308,32 @@ def test_service_rows_follow_liveliness_else_fresh_health_and_show_what_was_reje
     m.fly(1.5)
     rows = {r.name: r for r in m.state.service_rows(m.now)}
     assert list(rows) == [*ServiceName, "dashboard", "recorder"]  # the graph's order, then the rest
-    assert {r.status for r in rows.values()} == {"alive (health)"}
+    assert {r.status for r in rows.values()} == {"alive"}
     dash = rows["dashboard"]
     assert dash.health is not None and dash.health.dropped[f"{Topic.FIX.value}/link_loss"] > 10
     assert dash.rejected == 1 and ("truth/garbage", 1) in dash.top_drops
     assert rows["uwb"].rejected == 1 and rows["plant"].rejected == 0
-    assert "| dashboard | alive (health) |" in services_table(list(rows.values()))
+    assert "| dashboard | alive |" in services_table(list(rows.values()))
 
-    m.state.on_liveliness("uwb", False)   # the transport's liveliness beats health
-    m.state.on_liveliness("plant", True)
-    m.buses["controller"].close()         # no more health from it
+    m.buses["controller"].close()  # its liveliness token goes with it
+    m.fly(0.1)
+    assert {r.name: r.status for r in m.state.service_rows(m.now)}["controller"] == "gone"
+
+
+def test_without_liveliness_a_service_counts_as_alive_while_its_health_arrives() -> None:
+    cfg = quiet_config()
+    m = start_mission(cfg)
+    # A second model fed only the health messages (as from a node whose liveliness it never heard).
+    health_only = DashboardState(cfg, mission_start=START)
+    m.bus.subscribe(Topic.HEALTH, ServiceHealth, lambda h: health_only.on_health(h, m.now), service="*")
+    m.fly(2.5)
+    assert {r.status for r in health_only.service_rows(m.now)} == {"alive (health)"}
+    m.buses["controller"].close()  # no more health from it
     m.fly(3.0 * cfg.bus.health_period + 1.5)
-    rows = {r.name: r for r in m.state.service_rows(m.now)}
-    assert (rows["uwb"].status, rows["plant"].status, rows["controller"].status) == ("gone", "alive", "silent")
+    rows = {r.name: r.status for r in health_only.service_rows(m.now)}
+    assert (rows["controller"], rows["plant"]) == ("silent", "alive (health)")
+    health_only.on_liveliness("plant", False)  # liveliness, once heard, decides
+    assert {r.name: r.status for r in health_only.service_rows(m.now)}["plant"] == "gone"
 
 
 def test_rejected_counts_every_reason_but_emulated_link_loss() -> None:
