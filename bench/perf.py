@@ -50,37 +50,16 @@ def _estimator_data(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.nd
 
 
 def bench_estimators(number: int, repeat: int) -> dict[str, float]:
-    import contextlib
-    import os
-    from collections.abc import Iterator
-
     from filterpy.kalman import KalmanFilter as FilterpyKF
 
     from uwbquad.common.model import measurement_matrix
     from uwbquad.services.estimator.core import EstimatorCore
     from uwbquad.services.estimator.filters import (
-        NO_C_KERNEL_ENV,
         GatedKalmanFilter,
         KalmanFilter,
         LinearModel,
         MccKalmanFilter,
     )
-
-    @contextlib.contextmanager
-    def kernel_env(value: str | None) -> Iterator[None]:
-        """NO_C_KERNEL_ENV set to `value` (None: unset) while filters are built; they read it then."""
-        before = os.environ.get(NO_C_KERNEL_ENV)
-        if value is None:
-            os.environ.pop(NO_C_KERNEL_ENV, None)
-        else:
-            os.environ[NO_C_KERNEL_ENV] = value
-        try:
-            yield
-        finally:
-            if before is None:
-                os.environ.pop(NO_C_KERNEL_ENV, None)
-            else:
-                os.environ[NO_C_KERNEL_ENV] = before
 
     cfg = EstimatorConfig()
     core = EstimatorCore(cfg)
@@ -100,14 +79,11 @@ def bench_estimators(number: int, repeat: int) -> dict[str, float]:
             counter[0] = k + 1
         return step
 
-    # Our filters as the stack runs them: the compiled kernel whenever it is built, whatever the caller's
-    # environment says; the numpy path of the MCC-KF beside them for comparison.
-    with kernel_env(None):
-        mcc, kf = MccKalmanFilter(model, cfg.sigma), KalmanFilter(model)
-        gated = GatedKalmanFilter(model, cfg.gate_probability)
-    with kernel_env("1"):
-        mcc_numpy = MccKalmanFilter(model, cfg.sigma)
-    out["compiled_kernel"] = float(mcc.backend == "compiled")  # 1.0: the figures below are the C kernel's
+    # The compiled kernel is retired: every filter is the numpy one (mcc_kf_numpy_* repeat mcc_kf_*).
+    mcc, kf = MccKalmanFilter(model, cfg.sigma), KalmanFilter(model)
+    gated = GatedKalmanFilter(model, cfg.gate_probability)
+    mcc_numpy = MccKalmanFilter(model, cfg.sigma)
+    out["compiled_kernel"] = 0.0
     out["mcc_kf_step_us"] = _per_call_us(ours(mcc), number, repeat)
     out["kf_step_us"] = _per_call_us(ours(kf), number, repeat)
     out["gated_kf_step_us"] = _per_call_us(ours(gated), number, repeat)

@@ -1,30 +1,22 @@
-"""Linear filters of the estimator: Kalman filter, MCC-KF (PAPER.md eqs. 11-16) and chi-square gated KF.
+"""Linear filters of the estimator: Kalman filter, MCC-KF (the paper's eqs. 11-16) and chi-square gated KF.
 
 Pure: no I/O, no clock, no randomness. A filter holds only constants (the model and its tuning); the
 belief (x, P) is passed in and new arrays are returned, so the caller can switch filter at run time and
 keep x and P. Units and frames are those of the model the filter is built with (common.model: rad,
 rad/s, m, m/s, world ENU). A filter reuses private scratch buffers: use one filter object per thread.
 
-The hot path trusts its inputs (float64 arrays of the model's shapes); validate once at the edge with
-`as_vector` / `as_covariance` (EstimatorCore does).
-
-A step runs in the compiled kernel services/estimator/_kalman.c when it was built (KERNEL_AVAILABLE) and
-the model fits it, else in numpy; the numpy code is the reference and the two agree to rounding.
-UWBQUAD_NO_C_KERNEL=1 in the environment when a filter is built makes that filter use numpy;
-`KalmanFilter.backend` tells which path a filter takes.
+The hot path trusts the shapes of its inputs (float64 arrays of the model's shapes); validate once at
+the edge with `as_vector` / `as_covariance` (EstimatorCore does). Every filter refuses a measurement
+with a NaN or infinite entry: that step is predict only, marked not accepted.
 """
 
 from __future__ import annotations
 
-import functools
-import importlib
 import itertools
 import logging
 import math
-import os
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 import scipy.linalg
@@ -35,19 +27,6 @@ from uwbquad.common.errors import ConfigError
 from uwbquad.common.vocabulary import Eq13Denominator, EstimatorKind, choices
 
 log = logging.getLogger(__name__)
-
-
-def _load_kernel() -> Any:
-    try:
-        return importlib.import_module("services.estimator._kalman")
-    except ImportError as exc:  # not built (no compiler at install time): the numpy path
-        log.debug("compiled estimator kernel not available (%s): filters use numpy", exc)
-        return None
-
-
-_kalman: Any = _load_kernel()
-KERNEL_AVAILABLE: bool = _kalman is not None
-NO_C_KERNEL_ENV = "UWBQUAD_NO_C_KERNEL"  # set (to anything but "" or "0") to force the numpy path
 
 DEFAULT_WRAP_INDICES = (2,)  # psi in the measurement [phi, theta, psi, x, y]
 # The literal form of (13) can give L > 1; capping log L at ln(1e6) keeps L finite and P well conditioned
@@ -204,8 +183,9 @@ class StepDiagnostics:
     """What one filter step saw and did.
 
     innovation: y - C x_pred (m,), angle channels wrapped to [-pi, pi); units of y.
-    nis: the squared innovation size the estimator used: nu^T R^-1 nu for the MCC-KF (the kernel's
-        argument), nu^T S^-1 nu with S = C P_pred C^T + R for the KF and the gated KF.
+    nis: the squared innovation size the estimator used: ||nu||^2_{R^-1} for the MCC-KF (the kernel's
+        argument, nu^T R^-1 nu or |R^-1 nu|^2 by its norm reading), nu^T S^-1 nu with
+        S = C P_pred C^T + R for the KF and the gated KF. Not finite when y was (the step refused it).
     mcc_weight: L_k of (13) (1.0 for the KF and gated KF).
     trace_p: trace of the returned P (mixed units: rad^2, m^2, ...).
     accepted: the measurement was used (False: the gate rejected it, or predict only).
@@ -216,13 +196,6 @@ class StepDiagnostics:
     mcc_weight: float
     trace_p: float
     accepted: bool
-
-
-def _compiled_kernel_wanted() -> bool:
-    return KERNEL_AVAILABLE and os.environ.get(NO_C_KERNEL_ENV, "") in ("", "0")
-
-
-_KernelStep = Callable[..., tuple[float, float, float, bool]]
 
 
 class KalmanFilter:
@@ -264,71 +237,9 @@ class KalmanFilter:
         # Right-hand side [C P_pred | nu] of the gain solve, Fortran order so LAPACK works in place.
         self._B = np.zeros((m, n + 1), order="F")
         self._Bp = self._B[:, :n]
-        self._cstep = self._compiled_kernel()
-        self._cpredict: Callable[..., None] | None = None
-        if self._cstep is not None:
-            self._cpredict = functools.partial(_kalman.predict, self._Phi, self._Gamma, self._Q)
-
-    @property
-    def backend(self) -> str:
-        """Which code runs `step`: "compiled" (services/estimator/_kalman.c) or "numpy" (the reference)."""
-        return "numpy" if self._cstep is None else "compiled"
-
-    def _compiled_kernel(
-        self,
-        sigma: float = 1.0,
-        denominator: str = "izanloo",
-        max_log_weight: float = 0.0,
-        gate_threshold: float = math.inf,
-    ) -> _KernelStep | None:
-        """The C step with this filter's constants bound, or None for the numpy path (kernel not built,
-        UWBQUAD_NO_C_KERNEL set, a model larger than the kernel's MAX_DIM, or a kind it does not know)."""
-        model = self.model
-        if (
-            not _compiled_kernel_wanted()
-            or max(model.n_state, model.n_input, model.n_meas) > _kalman.MAX_DIM
-            or self.kind not in set(EstimatorKind)
-        ):
-            return None
-        return functools.partial(
-            _kalman.step,
-            self._Phi,
-            self._Gamma,
-            self._Q,
-            self._R,
-            np.array(model.measured, dtype=np.int64),
-            np.array(self._wrap, dtype=np.int64),
-            self.kind,
-            float(sigma),
-            denominator,
-            float(max_log_weight),
-            float(gate_threshold),
-        )
-
-    def _compiled_step(
-        self, cstep: _KernelStep, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, StepDiagnostics]:
-        """`step` in the C kernel: the same equations as the numpy path, into new arrays."""
-        x_new, P_new, nu = np.empty(self._n), np.empty((self._n, self._n)), np.empty(self._m)
-        try:
-            try:
-                nis, weight, trace_p, accepted = cstep(x, P, u, y, x_new, P_new, nu)
-            except TypeError:  # not C-contiguous float64 (a view, a list, integers): convert, as numpy would
-                nis, weight, trace_p, accepted = cstep(*_float_arrays(x, P, u, y), x_new, P_new, nu)
-        except _kalman.NotPositiveDefiniteError as exc:
-            raise np.linalg.LinAlgError(str(exc)) from None
-        return x_new, P_new, StepDiagnostics(nu, nis, weight, trace_p, accepted)
 
     def predict(self, x: np.ndarray, P: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One time update without a measurement: (x_pred, P_pred), new arrays."""
-        cpredict = self._cpredict
-        if cpredict is not None:  # the arithmetic of the compiled step, so a rejected gated step equals it
-            x_pred, P_pred = np.empty(self._n), np.empty((self._n, self._n))
-            try:
-                cpredict(x, P, u, x_pred, P_pred)
-            except TypeError:  # not C-contiguous float64: convert, as numpy would
-                cpredict(*_float_arrays(x, P, u), x_pred, P_pred)
-            return x_pred, P_pred
         x_pred = self._Phi.dot(x) + self._Gamma.dot(u)  # (11)
         P_pred = self._Phi.dot(P).dot(self._PhiT) + self._Q  # (12)
         return x_pred, P_pred
@@ -337,13 +248,13 @@ class KalmanFilter:
         self, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, StepDiagnostics]:
         """Predict with the applied input u, then update with measurement y: (x, P, diagnostics)."""
-        cstep = self._cstep
-        if cstep is not None:
-            return self._compiled_step(cstep, x, P, u, y)
         _, x_pred, nu = self._prior(x, P, u, y)
         K, s_inv_nu = self._gain_and_whitened(nu)
+        nis = float(nu.dot(s_inv_nu))  # nu^T S^-1 nu
+        if not math.isfinite(nis):  # a NaN or inf in y
+            return self._refused(x_pred, nu, nis)
         x_new, P_new = self._apply(K, x_pred, nu)
-        return x_new, P_new, StepDiagnostics(nu, float(nu.dot(s_inv_nu)), 1.0, _trace(P_new), True)
+        return x_new, P_new, StepDiagnostics(nu, nis, 1.0, _trace(P_new), True)
 
     # The parts of a step, shared by every filter. They work in the scratch buffers.
 
@@ -371,16 +282,19 @@ class KalmanFilter:
             raise np.linalg.LinAlgError(f"innovation covariance S is not positive definite (LAPACK info {info})")
         return X[:, : self._n].T, X[:, self._n]
 
+    def _refused(
+        self, x_pred: np.ndarray, nu: np.ndarray, nis: float
+    ) -> tuple[np.ndarray, np.ndarray, StepDiagnostics]:
+        """The step without its measurement: (x_pred, P_pred, diagnostics marked not accepted)."""
+        P_pred = self._Wp.copy()
+        return x_pred, P_pred, StepDiagnostics(nu, nis, 1.0, _trace(P_pred), False)
+
     def _apply(self, K: np.ndarray, x_pred: np.ndarray, nu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(15) and (16) for gain K; new arrays."""
         x_new = x_pred + K.dot(nu)  # (15)
         M = self._E - K.dot(self._F)  # [I - K C, K]
         P_new = M.dot(self._W).dot(M.T)  # (16) (I - K C) P_pred (I - K C)^T + K R K^T
         return x_new, P_new
-
-
-def _float_arrays(*values: object) -> list[np.ndarray]:
-    return [np.ascontiguousarray(v, dtype=float) for v in values]
 
 
 def _trace(P: np.ndarray) -> float:
@@ -395,6 +309,10 @@ class MccKalmanFilter(KalmanFilter):
     filter, so 0 < L <= 1 and L falls with the innovation. "literal": (13) as printed,
     G_sigma(||Gamma u||_{P_pred^-1}) since x_pred - Phi x_prev = Gamma u; then L may exceed 1 (a
     measurement trusted more than R says), capped at exp(max_log_weight).
+
+    The weighted norm ||v||_A of (13) is read as sqrt(v^T A v) (the Mahalanobis distance, Izanloo's
+    form, dimensionless). product_norm=True reads it with the paper's notation ||v||_A = ||A v||, i.e.
+    ||R^-1 nu|| and ||P_pred^-1 Gamma u||, which are in inverse units of the channels (1/m, 1/rad).
     """
 
     kind: ClassVar[str] = "mcc_kf"
@@ -405,6 +323,8 @@ class MccKalmanFilter(KalmanFilter):
         sigma: float,
         denominator: str = "izanloo",
         max_log_weight: float = DEFAULT_MAX_LOG_WEIGHT,
+        *,
+        product_norm: bool = False,
     ) -> None:
         super().__init__(model)
         if isinstance(sigma, bool) or not isinstance(sigma, int | float) or not math.isfinite(sigma) or sigma <= 0:
@@ -417,9 +337,9 @@ class MccKalmanFilter(KalmanFilter):
         self.denominator = denominator
         self.max_log_weight = float(max_log_weight)
         self._literal = denominator == "literal"
+        self.product_norm = bool(product_norm)
         # R^-1 once, by Cholesky (R is validated positive definite).
         self._Rinv = scipy.linalg.cho_solve(scipy.linalg.cho_factor(self._R), np.eye(model.n_meas))
-        self._cstep = self._compiled_kernel(self.sigma, denominator, self.max_log_weight)
 
     def log_weight(self, innovation_norm: float, drift_norm: float = 0.0) -> float:
         """log L of (13) from ||y - C x_pred||_{R^-1} and ||x_pred - Phi x_prev||_{P_pred^-1}.
@@ -444,18 +364,19 @@ class MccKalmanFilter(KalmanFilter):
     def step(
         self, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, StepDiagnostics]:
-        cstep = self._cstep
-        if cstep is not None:
-            return self._compiled_step(cstep, x, P, u, y)
         gu, x_pred, nu = self._prior(x, P, u, y)
-        e2 = float(nu.dot(self._Rinv.dot(nu)))  # ||y - C x_pred||^2_{R^-1}
+        r_inv_nu = self._Rinv.dot(nu)
+        # ||y - C x_pred||^2_{R^-1}: nu^T R^-1 nu, or |R^-1 nu|^2 with the product reading.
+        e2 = float(r_inv_nu.dot(r_inv_nu) if self.product_norm else nu.dot(r_inv_nu))
+        if not math.isfinite(e2):  # a NaN or inf in y
+            return self._refused(x_pred, nu, e2)
         d = 0.0
         if self._literal:
-            # ||Gamma u||^2_{P_pred^-1}; a copy of P_pred is factorised, the step still needs it.
+            # ||Gamma u||_{P_pred^-1}; a copy of P_pred is factorised, the step still needs it.
             _, z, info = dposv(self._Wp, gu)
             if info != 0:
                 raise np.linalg.LinAlgError(f"P_pred is not positive definite (LAPACK info {info})")
-            d = math.sqrt(max(float(gu.dot(z)), 0.0))
+            d = math.sqrt(float(z.dot(z)) if self.product_norm else max(float(gu.dot(z)), 0.0))
         weight = math.exp(self.log_weight(math.sqrt(e2), d))  # (13); exp underflows to 0.0: K = 0
         x_new, P_new = self._apply(self._mcc_gain(weight), x_pred, nu)  # (15), (16)
         return x_new, P_new, StepDiagnostics(nu, e2, weight, _trace(P_new), True)
@@ -486,20 +407,15 @@ class GatedKalmanFilter(KalmanFilter):
         self.gate_probability = float(gate_probability)
         # chi2.ppf(p, m) as the inverse of the complemented chi-square distribution.
         self.threshold = float(scipy.special.chdtri(model.n_meas, 1.0 - self.gate_probability))
-        self._cstep = self._compiled_kernel(gate_threshold=self.threshold)
 
     def step(
         self, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, StepDiagnostics]:
-        cstep = self._cstep
-        if cstep is not None:
-            return self._compiled_step(cstep, x, P, u, y)
         _, x_pred, nu = self._prior(x, P, u, y)
         K, s_inv_nu = self._gain_and_whitened(nu)
         nis = float(nu.dot(s_inv_nu))  # nu^T S^-1 nu
-        if not nis <= self.threshold:  # also rejects a NaN NIS
-            P_pred = self._Wp.copy()
-            return x_pred, P_pred, StepDiagnostics(nu, nis, 1.0, _trace(P_pred), False)
+        if not nis <= self.threshold:  # also rejects a NaN NIS (a NaN or inf in y)
+            return self._refused(x_pred, nu, nis)
         x_new, P_new = self._apply(K, x_pred, nu)
         return x_new, P_new, StepDiagnostics(nu, nis, 1.0, _trace(P_new), True)
 
@@ -512,12 +428,13 @@ def make_filter(
     denominator: str = "izanloo",
     gate_probability: float = 0.997,
     max_log_weight: float = DEFAULT_MAX_LOG_WEIGHT,
+    product_norm: bool = False,
 ) -> KalmanFilter:
     """The filter named by `kind` ("kf", "mcc_kf" or "gated_kf"); unused tuning is ignored."""
     if kind == "kf":
         return KalmanFilter(model)
     if kind == "mcc_kf":
-        return MccKalmanFilter(model, sigma, denominator, max_log_weight)
+        return MccKalmanFilter(model, sigma, denominator, max_log_weight, product_norm=product_norm)
     if kind == "gated_kf":
         return GatedKalmanFilter(model, gate_probability)
     raise ConfigError(f"kind must be one of {choices(EstimatorKind)}, got {kind!r}")

@@ -245,6 +245,34 @@ def test_zero_fix_outlier_moves_mcc_far_less_than_kf_and_the_gate_rejects_it() -
     assert shifts["gated_kf"] < 0.01 * shifts["kf"]
 
 
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("channel", [0, 2, 3])
+@pytest.mark.parametrize(
+    "build",
+    [
+        lambda m: KalmanFilter(m),
+        lambda m: MccKalmanFilter(m, CFG.sigma),
+        lambda m: MccKalmanFilter(m, CFG.sigma, "literal"),
+        lambda m: MccKalmanFilter(m, CFG.sigma, product_norm=True),
+        lambda m: GatedKalmanFilter(m, CFG.gate_probability),
+    ],
+)
+def test_every_filter_refuses_a_measurement_that_is_not_finite(build: object, channel: int, bad: float) -> None:
+    f = build(model())  # type: ignore[operator]
+    y = HOVER_Y.copy()
+    y[channel] = bad
+    u = np.array([0.01, -0.02, 0.1])
+    x_new, P_new, diag = f.step(X0, P0, u, y)
+    x_pred, P_pred = f.predict(X0, P0, u)
+    assert not diag.accepted
+    np.testing.assert_array_equal(x_new, x_pred)
+    np.testing.assert_array_equal(P_new, P_pred)
+    assert not math.isfinite(diag.nis)
+    # The filter goes on with the next, finite measurement.
+    _, _, after = f.step(x_new, P_new, u, HOVER_Y)
+    assert after.accepted
+
+
 def test_gate_threshold_is_the_chi_square_quantile_and_passes_ordinary_fixes() -> None:
     f = GatedKalmanFilter(model(), 0.99)
     assert f.threshold == pytest.approx(scipy.stats.chi2.ppf(0.99, 5), rel=1e-12)
