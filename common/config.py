@@ -179,8 +179,10 @@ class EstimatorConfig:
     p0: float = 4.0                        # P0 = p0 I
     initial_state: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 3.0, 0.0, 3.0, 0.0)
     gate_probability: float = 0.997        # chi-square gate of the gated KF
-    init_from_first_fix: bool = True       # start (and restart after reset) at the first real fix
-    relock_after: int = 40                 # MCC-KF steps with L_k < 1e-3 before re-initialising at the fix; 0 off
+    gated_process_noise: tuple[float, ...] = PAPER_PROCESS_NOISE  # diag Q of the gated KF (docs/FIDELITY.md)
+    mcc_product_norm: bool = False         # eq. 13's ||v||_A read as ||A v|| (the paper's notation), not sqrt(v'Av)
+    init_from_first_fix: bool = True       # start (and restart after reset) at two agreeing real fixes
+    relock_after: int = 40                 # MCC-KF steps with L_k < 1e-3, then re-initialise at a validated fix; 0 off
 
     def __post_init__(self) -> None:
         _member("estimator.kind", EstimatorKind, self.kind)
@@ -191,6 +193,11 @@ class EstimatorConfig:
             raise ConfigError(f"estimator.process_noise must have 10 entries, got {len(self.process_noise)}")
         for i, q in enumerate(self.process_noise):
             _nonneg(f"estimator.process_noise[{i}]", q)
+        if len(self.gated_process_noise) != 10:
+            raise ConfigError(
+                f"estimator.gated_process_noise must have 10 entries, got {len(self.gated_process_noise)}")
+        for i, q in enumerate(self.gated_process_noise):
+            _nonneg(f"estimator.gated_process_noise[{i}]", q)
         _positive("estimator.r_xy", self.r_xy)
         _positive("estimator.r_attitude", self.r_attitude)
         _positive("estimator.p0", self.p0)

@@ -15,7 +15,7 @@ import numpy as np
 
 from uwbquad.common.config import EstimatorConfig
 from uwbquad.common.errors import ConfigError
-from uwbquad.common.model import N_INPUT, N_MEAS, N_STATE, VehicleParams, discrete_model, measurement_matrix
+from uwbquad.common.model import N_INPUT, N_MEAS, N_STATE, VehicleParams, X, Y, discrete_model, measurement_matrix
 from uwbquad.common.vocabulary import EstimatorKind, choices
 from uwbquad.services.estimator.filters import (
     KalmanFilter,
@@ -30,6 +30,10 @@ log = logging.getLogger(__name__)
 
 MAX_COAST_STEPS = 100  # extra predictions for missed fixes before the time base is re-initialised
 LOCKED_WEIGHT = 1e-3   # an MCC weight below this means the measurement was, in effect, ignored
+# A fix validates a (re-)initialisation when it and the fix before it are real (not failed) and their
+# horizontal positions agree within this (m): a single fix may be a failed one published as zeros, or
+# a moving median still filling up with one (it then averages a zero in).
+INIT_AGREEMENT = 0.5
 # A gap is counted in whole periods; this slack absorbs jitter in the stamps (fraction of a period).
 _PERIOD_ROUNDING = 0.5
 
@@ -55,11 +59,15 @@ class EstimatorCore:
     R = diag(cfg.measurement_noise); x0 = cfg.initial_state; P0 = cfg.p0 I; the psi innovation is
     wrapped to [-pi, pi).
 
-    With cfg.init_from_first_fix the first step (and the first after reset()) puts the measured
-    channels of x0 at the measurement instead of filtering it: an MCC-KF started far from the truth
-    otherwise rejects every fix, since its kernel sees the innovation against R, not against P.
-    With cfg.relock_after = n > 0, n consecutive MCC steps with L_k < LOCKED_WEIGHT (the filter has
-    locked out) re-initialise the same way; `relocks` counts them.
+    The gated KF runs on its own process noise, Q = diag(cfg.gated_process_noise) (`gated_model`).
+
+    Start rule: with cfg.init_from_first_fix the core publishes nothing (step returns None) until a
+    validated fix, one that is real (not `failed`) and within INIT_AGREEMENT of the real fix before
+    it; that fix puts the measured channels of x0 at the measurement instead of being filtered (also
+    after reset()). An MCC-KF started far from the truth otherwise rejects every fix, since its
+    kernel sees the innovation against R, not against P. With cfg.relock_after = n > 0, after n
+    consecutive MCC steps with L_k < LOCKED_WEIGHT (the filter has locked out) the next validated
+    fix re-initialises the same way (a failed fix never does); `relocks` counts them.
     """
 
     def __init__(
@@ -83,6 +91,11 @@ class EstimatorCore:
             R=np.diag(cfg.measurement_noise),
             wrap_indices=(2,),  # psi
         )
+        self.gated_model = LinearModel(
+            Phi=Phi, Gamma=Gamma, C=measurement_matrix(), Q=np.diag(cfg.gated_process_noise),
+            R=np.diag(cfg.measurement_noise), wrap_indices=(2,))
+        measured = self.model.measured
+        self._xy = [measured.index(X), measured.index(Y)]  # the fix's (x, y) within y
         self._x0 = as_vector("estimator.initial_state", cfg.initial_state, N_STATE)
         self._P0 = as_covariance("P0", cfg.p0 * np.eye(N_STATE), N_STATE)
         self._sigma = cfg.sigma
@@ -92,11 +105,12 @@ class EstimatorCore:
         self._t_prev: float | None = None
         self._initialised = not cfg.init_from_first_fix
         self._locked_steps = 0
+        self._previous_fix: np.ndarray | None = None  # (x, y) of the last real fix, m
         self.relocks = 0
 
     @property
     def initialised(self) -> bool:
-        """False until the first fix when cfg.init_from_first_fix (and again after reset())."""
+        """False until the first validated fix when cfg.init_from_first_fix (and again after reset())."""
         return self._initialised
 
     @property
@@ -121,19 +135,24 @@ class EstimatorCore:
         """t of the last step or prediction (s), None before the first and after reset()."""
         return self._t_prev
 
-    def step(self, t: float, u: np.ndarray, y: np.ndarray) -> EstimateOutput:
-        """Fuse measurement y taken at time t (s); u is the command applied over the last period."""
+    def step(self, t: float, u: np.ndarray, y: np.ndarray, *, failed: bool = False) -> EstimateOutput | None:
+        """Fuse measurement y taken at time t (s); u is the command applied over the last period.
+
+        failed: the fix in y is a failed one (the UWB fix's n_used == 0, published as zeros or averaged
+        into a median); it is filtered like any other but never validates a (re-)initialisation.
+        Returns None while the start rule waits for a validated fix (class docstring)."""
         t = self._check_time(t)
         u_arr = as_vector("u", u, N_INPUT)
         y_arr = as_vector("y", y, N_MEAS)
+        validated = self._validates(y_arr, failed)
         if not self._initialised:
-            return self._initialise(t, y_arr)
+            return self._initialise(t, y_arr) if validated else None
         coasted = self._coast(t, u_arr)
         self._x, self._P, diag = self._filter.step(self._x, self._P, u_arr, y_arr)
         self._t_prev = t
         if self.cfg.relock_after and diag.mcc_weight < LOCKED_WEIGHT:
             self._locked_steps += 1
-            if self._locked_steps >= self.cfg.relock_after:
+            if self._locked_steps >= self.cfg.relock_after and validated:
                 log.warning("MCC-KF locked out for %d steps at t = %.2f s: re-initialising at the fix",
                             self._locked_steps, t)
                 self.relocks += 1
@@ -141,6 +160,15 @@ class EstimatorCore:
         else:
             self._locked_steps = 0
         return EstimateOutput(t, self._x.copy(), self._P.copy(), diag, self.kind, coasted)
+
+    def _validates(self, y: np.ndarray, failed: bool) -> bool:
+        """The start rule: this fix and the one before it are real and agree within INIT_AGREEMENT."""
+        if failed:
+            self._previous_fix = None
+            return False
+        here, before = y[self._xy], self._previous_fix
+        self._previous_fix = here
+        return before is not None and math.dist(here.tolist(), before.tolist()) <= INIT_AGREEMENT
 
     def _initialise(self, t: float, y: np.ndarray) -> EstimateOutput:
         """x0 with its measured channels at y, P0; velocities and rates from x0 (zero by default)."""
@@ -177,23 +205,25 @@ class EstimatorCore:
         self._sigma = float(new_sigma)
 
     def reset(self) -> None:
-        """Back to x0, P0 and no time base (re-initialised at the next fix if cfg.init_from_first_fix);
-        the filter kind and sigma stay."""
+        """Back to x0, P0 and no time base (re-initialised at the next validated fix if
+        cfg.init_from_first_fix, the fix before the reset not counted); the filter kind and sigma stay."""
         self._x = self._x0.copy()
         self._P = self._P0.copy()
         self._t_prev = None
         self._initialised = not self.cfg.init_from_first_fix
         self._locked_steps = 0
+        self._previous_fix = None
 
     def _make(self, kind: str, sigma: float) -> KalmanFilter:
         if kind not in set(EstimatorKind):
             raise ConfigError(f"kind must be one of {choices(EstimatorKind)}, got {kind!r}")
         return make_filter(
             kind,
-            self.model,
+            self.gated_model if kind == EstimatorKind.GATED_KF else self.model,
             sigma=sigma,
             denominator=self.cfg.mcc_denominator,
             gate_probability=self.cfg.gate_probability,
+            product_norm=self.cfg.mcc_product_norm,
         )
 
     def _check_time(self, t: float) -> float:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import math
 
 import numpy as np
 
@@ -16,21 +15,18 @@ from uwbquad.services.estimator.core import EstimatorCore
 
 log = logging.getLogger(__name__)
 
-# Two consecutive fixes this close (m) are needed to (re-)initialise: a single fix may be a failed one
-# published as zeros, or a moving median still filling up with one (it then averages a zero in).
-INIT_AGREEMENT = 0.5
-
 
 class EstimatorService:
     """One predict+update per UWB fix (the paper runs at the UWB rate); publishes the estimate with
-    its covariance and diagnostics. Switchable at run time between KF, MCC-KF and gated KF."""
+    its covariance and diagnostics. Switchable at run time between KF, MCC-KF and gated KF. When it
+    starts and re-initialises is the core's start rule (EstimatorCore); the shell tells it which
+    fixes failed (n_used == 0)."""
 
     def __init__(self, bus: Bus, cfg: EstimatorConfig, vehicle: VehicleParams | None = None):
         self.bus = bus
         self.core = EstimatorCore(cfg, vehicle)
         self.attitude = np.zeros(3)
         self.u = np.zeros(3)  # the command the plant is applying (it holds the latest one)
-        self.previous_fix: tuple[float, float] | None = None
         bus.subscribe(Topic.IMU, ImuSample, self._on_imu)
         bus.subscribe(Topic.CMD, Command, self._on_cmd)
         bus.subscribe(Topic.FIX, UwbFix, self._on_fix)
@@ -50,19 +46,15 @@ class EstimatorService:
         self.core.set_kind(cmd.kind, cmd.sigma)
         if cmd.reset:
             self.core.reset()
-            self.previous_fix = None
         log.info("estimator now %s (sigma %g)%s", cmd.kind, cmd.sigma, ", reset" if cmd.reset else "")
         self._report_state()
 
     def _on_fix(self, fix: UwbFix) -> None:
-        if not self.core.initialised:
-            here, before = (fix.position[0], fix.position[1]), self.previous_fix
-            self.previous_fix = here
-            if fix.n_used == 0 or before is None or math.dist(here, before) > INIT_AGREEMENT:
-                return
         # y = [phi, theta, psi, x, y]: attitude from the IMU, horizontal position from the fix.
         y = np.array([self.attitude[0], self.attitude[1], self.attitude[2], fix.position[0], fix.position[1]])
-        out = self.core.step(fix.stamp, self.u, y)
+        out = self.core.step(fix.stamp, self.u, y, failed=fix.n_used == 0)
+        if out is None:  # waiting for a validated fix to start
+            return
         d = out.diagnostics
         self.bus.publish(Topic.ESTIMATE, Estimate(
             stamp=fix.stamp, estimator=out.kind, state=out.state.tolist(),

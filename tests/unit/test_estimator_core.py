@@ -213,25 +213,65 @@ def test_failed_set_kind_keeps_the_running_filter() -> None:
     assert core.kind == "kf" and core.sigma == CFG.sigma
 
 
-def test_first_fix_initialises_the_measured_channels_instead_of_filtering() -> None:
+def fix(x: float, y: float) -> np.ndarray:
+    """y = [phi, theta, psi, x, y] of a level vehicle at heading 0 with its fix at (x, y) m."""
+    return np.array([0.0, 0.0, 0.0, x, y])
+
+
+def test_a_validated_fix_initialises_the_measured_channels_instead_of_filtering() -> None:
     core = EstimatorCore(EstimatorConfig(kind="mcc_kf"))
     assert not core.initialised
     y = np.array([0.01, -0.02, 0.3, 2.0, 4.0])
-    out = core.step(0.0, np.zeros(3), y)
-    assert out.initialised and core.initialised
+    assert core.step(0.0, np.zeros(3), y) is None  # one fix alone does not start the filter
+    out = core.step(H, np.zeros(3), y)
+    assert out is not None and out.initialised and core.initialised
     np.testing.assert_array_equal(out.state[list(MEASURED)], y)
     np.testing.assert_array_equal(out.covariance, CFG.p0 * np.eye(10))
     # The next step filters as usual.
-    assert not core.step(H, np.zeros(3), y).initialised
+    nxt = core.step(2 * H, np.zeros(3), y)
+    assert nxt is not None and not nxt.initialised
 
 
-def test_reset_waits_for_the_next_fix_to_reinitialise() -> None:
+@pytest.mark.parametrize(
+    "fixes",
+    [
+        [(fix(0.0, 0.0), True), (fix(3.0, 3.0), False)],                       # a failed fix, then one real
+        [(fix(3.0, 3.0), True), (fix(3.0, 3.0), False)],                       # failed fixes never count
+        [(fix(3.0, 3.0), False), (fix(3.0, 3.0), True)],
+        [(fix(1.5, 1.5), False), (fix(3.0, 3.0), False)],                      # 2.1 m apart
+        [(fix(3.0, 3.0), False), (fix(0.0, 0.0), True), (fix(3.0, 3.0), False)],  # a failure between
+    ],
+)
+def test_the_start_waits_for_two_agreeing_real_fixes(fixes: list[tuple[np.ndarray, bool]]) -> None:
     core = EstimatorCore(EstimatorConfig(kind="mcc_kf"))
-    core.step(0.0, np.zeros(3), np.array([0.0, 0.0, 0.0, 3.0, 3.0]))
+    for k, (y, failed) in enumerate(fixes):
+        assert core.step(k * H, np.zeros(3), y, failed=failed) is None
+    assert not core.initialised
+    # Then two real fixes that agree (0.1 m), far from all of the above: the second starts the filter.
+    n = len(fixes)
+    assert core.step(n * H, np.zeros(3), fix(2.0, 4.0)) is None
+    out = core.step((n + 1) * H, np.zeros(3), fix(2.1, 4.0))
+    assert out is not None and out.initialised
+    assert (out.state[XI], out.state[YI]) == (2.1, 4.0)
+
+
+def test_agreement_is_within_half_a_metre() -> None:
+    core = EstimatorCore(EstimatorConfig(kind="mcc_kf"))
+    core.step(0.0, np.zeros(3), fix(3.0, 3.0))
+    assert core.step(H, np.zeros(3), fix(3.0, 3.51)) is None
+    assert core.step(2 * H, np.zeros(3), fix(3.0, 3.01)) is not None  # 0.5 m from (3, 3.51)
+
+
+def test_reset_waits_again_for_a_validated_fix() -> None:
+    core = EstimatorCore(EstimatorConfig(kind="mcc_kf"))
+    core.step(0.0, np.zeros(3), fix(3.0, 3.0))
+    assert core.step(H, np.zeros(3), fix(3.0, 3.0)) is not None
     core.reset()
-    out = core.step(1.0, np.zeros(3), np.array([0.0, 0.0, 0.0, 2.0, 4.0]))
-    assert out.initialised
-    assert (out.state[XI], out.state[YI]) == (2.0, 4.0)
+    # The fix before the reset does not count: a new pair is needed.
+    assert core.step(1.0, np.zeros(3), fix(3.0, 3.0)) is None
+    out = core.step(1.0 + H, np.zeros(3), fix(3.0, 2.7))
+    assert out is not None and out.initialised
+    assert (out.state[XI], out.state[YI]) == (3.0, 2.7)
 
 
 def test_a_locked_out_mcc_kf_reinitialises_at_the_fix_after_relock_after_steps() -> None:
@@ -256,3 +296,37 @@ def test_relock_is_off_with_zero() -> None:
     for k in range(50):
         out = core.step(k * H, np.zeros(3), np.array([0.0, 0.0, 0.0, 2.0, 4.0]))
     assert core.relocks == 0 and abs(out.state[XI] - 3.0) < 0.05
+
+
+def locked_out_core(relock_after: int) -> EstimatorCore:
+    """An MCC-KF started at (3, 3) with the vehicle at (2, 4): L_k ~ 0 at every fix (innovation ~60 in
+    R^-1 units), so it locks out."""
+    cfg = EstimatorConfig(kind="mcc_kf", sigma=3.0, init_from_first_fix=False, relock_after=relock_after,
+                          process_noise=(1e-6,) * 10)
+    return EstimatorCore(cfg)
+
+
+def test_a_failed_fix_after_the_lock_out_does_not_reinitialise() -> None:
+    core = locked_out_core(relock_after=5)
+    for k in range(4):
+        out = core.step(k * H, np.zeros(3), fix(2.0, 4.0))
+    # The fifth locked step is a failed fix published as zeros: no re-initialisation at (0, 0).
+    out = core.step(4 * H, np.zeros(3), fix(0.0, 0.0), failed=True)
+    assert out is not None and not out.initialised and core.relocks == 0
+    assert math.hypot(out.state[XI], out.state[YI]) > 4.0
+    # The next real fix agrees with none before it (a failure came between): still no re-initialisation.
+    out = core.step(5 * H, np.zeros(3), fix(2.0, 4.0))
+    assert out is not None and not out.initialised and core.relocks == 0
+    # The one after validates: re-initialised there.
+    out = core.step(6 * H, np.zeros(3), fix(2.01, 3.99))
+    assert out is not None and out.initialised and core.relocks == 1
+    assert (out.state[XI], out.state[YI]) == (2.01, 3.99)
+
+
+def test_a_fix_that_disagrees_with_the_one_before_does_not_reinitialise() -> None:
+    core = locked_out_core(relock_after=3)
+    for k, y in enumerate([fix(2.0, 4.0), fix(2.0, 4.0), fix(5.0, 1.0), fix(5.0, 1.1)]):
+        out = core.step(k * H, np.zeros(3), y)
+    # The third locked step (5, 1) is 4.2 m from the fix before it; (5, 1.1) then agrees with it.
+    assert out is not None and out.initialised and core.relocks == 1
+    assert (out.state[XI], out.state[YI]) == (5.0, 1.1)

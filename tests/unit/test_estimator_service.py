@@ -11,9 +11,9 @@ from uwbquad.services.estimator.service import EstimatorService
 KEYS = Keys("test", "uav0")
 
 
-def _fly(fixes: list[tuple[float, float, int]]) -> list[Estimate]:
+def _fly(fixes: list[tuple[float, float, int]], cfg: EstimatorConfig | None = None) -> list[Estimate]:
     loop = SimLoop(0)
-    EstimatorService(loop.bus("estimator", KEYS), EstimatorConfig(kind="mcc_kf"))
+    EstimatorService(loop.bus("estimator", KEYS), cfg or EstimatorConfig(kind="mcc_kf"))
     src = loop.bus("uwb", KEYS)
     got: list[Estimate] = []
     loop.bus("probe", KEYS).subscribe(Topic.ESTIMATE, Estimate, got.append)
@@ -43,3 +43,16 @@ def test_a_reset_waits_again_for_two_agreeing_fixes() -> None:
     src.publish(Topic.ESTIMATOR_CMD, EstimatorCommand(stamp=0.2, kind="kf", sigma=3.0, reset=True))
     loop.run_until(0.25)
     assert not service.core.initialised and service.core.kind == "kf"
+
+
+def test_a_locked_out_mcc_kf_never_reinitialises_at_a_failed_fix() -> None:
+    # Started at (3, 3); the fixes then say (2, 4), 63 sqrt(R) away, so L_k ~ 0 and the filter locks
+    # out; the third locked step is a failed fix published as (0, 0).
+    fixes = [(3.0, 3.0, 6), (3.0, 3.0, 6), (2.0, 4.0, 6), (2.0, 4.0, 6), (0.0, 0.0, 0), (2.0, 4.0, 6),
+             (2.0, 4.0, 6)]
+    got = _fly(fixes, EstimatorConfig(kind="mcc_kf", relock_after=3))
+    assert len(got) == 6
+    assert all(abs(e.state[6]) + abs(e.state[8]) > 4.0 for e in got)  # never at (0, 0)
+    # Re-initialised at the second of the two agreeing real fixes after the failed one.
+    assert (got[-1].state[6], got[-1].state[8]) == (2.0, 4.0)
+    assert (got[-2].state[6], got[-2].state[8]) != (2.0, 4.0)
