@@ -45,6 +45,19 @@ MIN_TILT_COSINE = 0.17
 _TIME_SLACK = 1e-6
 
 
+_LEVEL = np.zeros(3)  # the failsafe's input: level attitude, zero yaw rate
+_LEVEL.flags.writeable = False
+
+
+def _checked_input(where: str, u: object) -> np.ndarray:
+    u = np.asarray(u, dtype=float)
+    if u.shape != (3,):
+        raise ValueError(f"{where}: u must have shape (3,), got {u.shape}")
+    if not (math.isfinite(u[0]) and math.isfinite(u[1]) and math.isfinite(u[2])):
+        raise ValueError(f"{where}: u must be finite, got {u.tolist()}")
+    return u
+
+
 @dataclass(frozen=True, slots=True)
 class TruthOut:
     """True state. position m ENU; velocity m/s ENU; attitude rad [roll, pitch, yaw] (ZYX Euler,
@@ -161,10 +174,15 @@ def _chunk(vehicle: VehicleParams, dt: float, attitude_noise_std: float, accel_n
 
 
 class PlantCore:
-    """Truth dynamics and IMU of one vehicle.
+    """Truth dynamics and IMU of one vehicle, and the autopilot's command failsafe.
 
     cfg: plant configuration; rng: process noise; imu_rng: IMU noise (default: a child spawned
     from rng, so the IMU never shifts the process-noise stream); t0: start time (s, bus clock).
+
+    step(t, u) advances under a given u. command(t, u) and advance(t) are the autopilot's view: it
+    holds the latest command (zero-order hold) and, like the DJI SDK when its control stream stops,
+    applies level attitude and zero yaw rate (u = 0) once no command has come for cfg.cmd_timeout
+    (s), until commands resume. The hold starts at t0 with u = 0.
     """
 
     def __init__(self, cfg: PlantConfig, rng: np.random.Generator,
@@ -194,6 +212,9 @@ class PlantCore:
         self._state = np.zeros(N_INNER + 4)
         self._z = 0.0
         self._k = 0  # whole substeps since t0
+        self._held = _LEVEL
+        self._cmd_time = t0
+        self._failsafe = False
         self.reset()
 
     def reset(self, t0: float | None = None) -> None:
@@ -210,6 +231,42 @@ class PlantCore:
         self._state[6:8] = x, y
         self._z = float(z)
         self._k = 0
+        self._held = _LEVEL
+        self._cmd_time = self._t0
+        self._failsafe = False
+
+    @property
+    def failsafe(self) -> bool:
+        """The last advance() applied the failsafe (no command for more than cfg.cmd_timeout)."""
+        return self._failsafe
+
+    @property
+    def held_command(self) -> np.ndarray:
+        """The latest command [u_phi rad, u_theta rad, u_psidot rad/s] (zeros before the first)."""
+        return self._held.copy()
+
+    def command(self, t: float, u: np.ndarray) -> None:
+        """A command u = [u_phi rad, u_theta rad, u_psidot rad/s] received at time t (s); held by
+        advance() until the next one."""
+        t = float(t)
+        if not math.isfinite(t):
+            raise ValueError(f"plant.command: t must be finite, got {t!r}")
+        self._held = _checked_input("plant.command", u)
+        self._cmd_time = t
+        if self._failsafe:
+            log.info("commands resumed at t = %.2f s", t)
+            self._failsafe = False
+
+    def advance(self, t_next: float) -> np.ndarray:
+        """step() to t_next (s) under the held command, or under u = 0 when the last command is more
+        than cfg.cmd_timeout old at t_next; returns the u applied."""
+        age = float(t_next) - self._cmd_time
+        if not self._failsafe and age > self._cfg.cmd_timeout:
+            log.warning("no command for %.1f s: levelling off", age)
+            self._failsafe = True
+        u = _LEVEL if self._failsafe else self._held
+        self.step(t_next, u)
+        return u.copy()
 
     @property
     def t(self) -> float:
@@ -232,11 +289,7 @@ class PlantCore:
         t_next = float(t_next)
         if not math.isfinite(t_next):
             raise ValueError(f"plant.step: t_next must be finite, got {t_next!r}")
-        u = np.asarray(u, dtype=float)
-        if u.shape != (3,):
-            raise ValueError(f"plant.step: u must have shape (3,), got {u.shape}")
-        if not (math.isfinite(u[0]) and math.isfinite(u[1]) and math.isfinite(u[2])):
-            raise ValueError(f"plant.step: u must be finite, got {u.tolist()}")
+        u = _checked_input("plant.step", u)
         if (abs(u[0]) > AUTOPILOT_MAX_TILT or abs(u[1]) > AUTOPILOT_MAX_TILT
                 or abs(u[2]) > AUTOPILOT_MAX_YAW_RATE):
             u = np.minimum(np.maximum(u, -_AUTOPILOT_LIMITS), _AUTOPILOT_LIMITS)

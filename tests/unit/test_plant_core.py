@@ -345,3 +345,66 @@ def test_bad_generators_raise_config_error_naming_them() -> None:
         PlantCore(PlantConfig(), np.random.default_rng(0), 3)  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="PlantConfig"):
         PlantCore({"rate_hz": 100.0}, np.random.default_rng(0))  # type: ignore[arg-type]
+
+
+def tick(plant: PlantCore, until: float, period: float = 0.01) -> list[np.ndarray]:
+    """advance() at every period up to `until` (s): the u applied at each tick."""
+    applied = []
+    k = round(plant.t / period)
+    while (k + 1) * period <= until + 1e-9:
+        k += 1
+        applied.append(plant.advance(k * period))
+    return applied
+
+
+def test_advance_holds_the_latest_command() -> None:
+    held, stepped = PlantCore(QUIET, np.random.default_rng(0)), PlantCore(QUIET, np.random.default_rng(0))
+    u = np.array([0.05, -0.03, 0.5])
+    held.command(0.0, u)
+    applied = tick(held, 0.5)
+    fly(stepped, u, 0.5)
+    assert all(np.array_equal(a, u) for a in applied) and not held.failsafe
+    np.testing.assert_array_equal(held.model_state(), stepped.model_state())
+
+
+def test_without_commands_for_cmd_timeout_the_autopilot_levels_off_until_they_resume() -> None:
+    plant = PlantCore(replace(QUIET, cmd_timeout=0.2), np.random.default_rng(0))
+    u = np.array([0.05, 0.05, 0.5])
+    plant.command(0.0, u)
+    applied = tick(plant, 0.2)  # the command is exactly cmd_timeout old at 0.2 s: still held
+    assert all(np.array_equal(a, u) for a in applied) and not plant.failsafe
+    applied = tick(plant, 1.0)
+    assert plant.failsafe and all(np.array_equal(a, np.zeros(3)) for a in applied)
+    np.testing.assert_array_equal(plant.held_command, u)  # held, not applied
+    # Levelled off: the roll and pitch loops settle back to 0 (eq. 6 under u = 0).
+    assert abs(plant.truth().attitude[0]) < 0.01 and abs(plant.truth().rates[2]) < 0.2
+    plant.command(1.0, -u)
+    assert not plant.failsafe
+    assert all(np.array_equal(a, -u) for a in tick(plant, 1.1))
+
+
+def test_the_failsafe_also_acts_when_no_command_ever_came() -> None:
+    plant = PlantCore(replace(QUIET, cmd_timeout=0.1), np.random.default_rng(0), t0=5.0)
+    tick(plant, 5.05)
+    assert not plant.failsafe
+    tick(plant, 5.2)
+    assert plant.failsafe
+
+
+def test_reset_clears_the_held_command_and_the_failsafe() -> None:
+    plant = PlantCore(replace(QUIET, cmd_timeout=0.1), np.random.default_rng(0))
+    plant.command(0.0, np.array([0.05, 0.0, 0.0]))
+    tick(plant, 0.5)
+    assert plant.failsafe
+    plant.reset()
+    assert not plant.failsafe and not plant.held_command.any()
+
+
+@pytest.mark.parametrize(("t", "u", "word"), [(math.nan, [0.0, 0.0, 0.0], "t"), (0.0, [0.0, 0.0], "shape"),
+                                              (0.0, [0.0, math.inf, 0.0], "finite")])
+def test_a_bad_command_raises_value_error_and_keeps_the_held_one(t: float, u: list[float], word: str) -> None:
+    plant = PlantCore(QUIET, np.random.default_rng(0))
+    plant.command(0.0, np.array([0.01, 0.0, 0.0]))
+    with pytest.raises(ValueError, match=word):
+        plant.command(t, np.array(u))
+    np.testing.assert_array_equal(plant.held_command, [0.01, 0.0, 0.0])
