@@ -165,6 +165,8 @@ class PlantConfig:
 
 
 PAPER_PROCESS_NOISE = (1.0, 1.0, 1.0, 1.0, 5.0, 2.0, 5.0, 2.0, 5.0, 2.0)
+# The gated KF's own Q: 1e-4 x the paper's, by the rule of docs/FIDELITY.md (gated KF).
+GATED_PROCESS_NOISE = (1e-4, 1e-4, 1e-4, 1e-4, 5e-4, 2e-4, 5e-4, 2e-4, 5e-4, 2e-4)
 
 
 @dataclass(frozen=True)
@@ -179,7 +181,7 @@ class EstimatorConfig:
     p0: float = 4.0                        # P0 = p0 I
     initial_state: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 3.0, 0.0, 3.0, 0.0)
     gate_probability: float = 0.997        # chi-square gate of the gated KF
-    gated_process_noise: tuple[float, ...] = PAPER_PROCESS_NOISE  # diag Q of the gated KF (docs/FIDELITY.md)
+    gated_process_noise: tuple[float, ...] = GATED_PROCESS_NOISE  # diag Q of the gated KF, SI, per step
     mcc_product_norm: bool = False         # eq. 13's ||v||_A read as ||A v|| (the paper's notation), not sqrt(v'Av)
     init_from_first_fix: bool = True       # start (and restart after reset) at two agreeing real fixes
     relock_after: int = 40                 # MCC-KF steps with L_k < 1e-3, then re-initialise at a validated fix; 0 off
