@@ -229,6 +229,7 @@ class ControllerConfig:
     u_max: tuple[float, float, float] = (0.1, 0.1, 2.0)       # rad, rad, rad/s
     anti_windup: bool = True                                  # off reproduces the paper (bench paper sets it)
     form: ControllerForm = ControllerForm.DEVIATION           # how eq. 17 is read
+    prior_estimate: bool = False                              # eq. 17 on x_{k|k-1} (eq. 11), not x_{k|k}
     reference: tuple[float, float, float] = (2.0, 4.0, 0.0)   # x m, y m, psi rad
 
     def __post_init__(self) -> None:

@@ -12,6 +12,11 @@ Two forms of the control law, same gain and closed-loop poles:
   the origin until the integrator has wound up to -L_i^-1 L_x x_ref.
 The integrator is fed with the estimate E x_hat (not a raw fix), so a failed UWB fix published as
 zeros does not wind it up any more than it moves the estimate.
+
+x_hat is the estimator's posterior x_{k|k} (eq. 15) by default. With cfg.prior_estimate the law
+runs on the a-priori estimate x_{k|k-1} = Phi x_{k-1|k-1} + Gamma u_{k-1} (eq. 11), formed here from
+the previous estimate and the previous (saturated) command; the first step after construction or
+reset() has no previous one and uses the posterior.
 """
 
 from __future__ import annotations
@@ -128,6 +133,9 @@ class LqrController:
                 raise ConfigError(
                     f"controller.q_integral[{i}] must be > 0: an unweighted integrator is a marginal mode, got {q!r}")
         self._K, self._P = dlqr_gain(A, B, Q, R)
+        self._Phi, self._Gamma = Phi, Gamma
+        self._prior = cfg.prior_estimate
+        self._previous: tuple[np.ndarray, np.ndarray] | None = None  # (x_{k-1|k-1}, u_{k-1})
         self._A_bar, self._B_bar = A, B
         self._Lx = self._K[:, :N_STATE].copy()
         self._Li = self._K[:, N_STATE:].copy()
@@ -192,8 +200,9 @@ class LqrController:
         self._x_ref[X], self._x_ref[Y], self._x_ref[PSI] = r
 
     def reset(self) -> None:
-        """Zero the integrator (the reference is kept)."""
+        """Zero the integrator and forget the previous estimate (the reference is kept)."""
         self._integral = np.zeros(N_TRACKED)
+        self._previous = None
 
     def step(self, t: float, x_hat: np.ndarray) -> ControlOutput:
         """One control period from the state estimate x_hat (10, model units) stamped t (s).
@@ -207,6 +216,10 @@ class LqrController:
             raise ValueError(f"controller.step: x_hat must have shape ({N_STATE},), got {x_hat.shape}")
         if not np.isfinite(x_hat).all():
             raise ValueError(f"controller.step: x_hat must be finite, got {x_hat.tolist()}")
+        if self._prior:
+            posterior, previous = x_hat, self._previous
+            if previous is not None:
+                x_hat = self._Phi @ previous[0] + self._Gamma @ previous[1]  # (11)
         i = self._integral
         if self._form == "deviation":
             u = -self._Lx @ (x_hat - self._x_ref) - self._Li @ i
@@ -217,4 +230,6 @@ class LqrController:
         if not (saturated and self._anti_windup):
             # (17) i_{k+1} = i_k + r_k - E x_hat_k; conditional integration holds i while saturated.
             self._integral = i + self._reference - x_hat[self._tracked]
+        if self._prior:
+            self._previous = (posterior.copy(), clipped)
         return ControlOutput(u=clipped, saturated=saturated, integral=self._integral.copy())

@@ -249,3 +249,25 @@ def test_bad_step_inputs_raise_value_error_naming_them() -> None:
 def test_bad_configs_raise_config_error_naming_the_field(build: Callable[[], object], field: str) -> None:
     with pytest.raises(ConfigError, match=field):
         build()
+
+
+def test_prior_estimate_runs_the_law_on_the_prediction_of_eq_11() -> None:
+    prior = LqrController.from_config(paper_config(prior_estimate=True))
+    posterior = LqrController.from_config(paper_config())
+    Phi, Gamma = discrete_model(H)
+    rng = np.random.default_rng(3)
+    estimates = [START + rng.normal(0.0, 0.05, N_STATE) for _ in range(5)]
+    # The first step has no previous estimate: the posterior is used.
+    first = prior.step(0.0, estimates[0])
+    np.testing.assert_array_equal(first.u, posterior.step(0.0, estimates[0]).u)
+    previous, u_previous = estimates[0], first.u
+    for k, x_hat in enumerate(estimates[1:], start=1):
+        out = prior.step(k * H, x_hat)
+        expected = posterior.step(k * H, Phi @ previous + Gamma @ u_previous)
+        np.testing.assert_allclose(out.u, expected.u, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(out.integral, expected.integral, rtol=1e-12, atol=1e-15)
+        previous, u_previous = x_hat, out.u
+    # After a reset the next step is on the posterior again.
+    prior.reset()
+    posterior.reset()
+    np.testing.assert_array_equal(prior.step(9.0, estimates[2]).u, posterior.step(9.0, estimates[2]).u)
