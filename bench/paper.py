@@ -117,9 +117,46 @@ def paper_row(base: StackConfig) -> Row:
 
 def extra_rows(base: StackConfig) -> list[Row]:
     """The other reading of R (mm² vs as typed), the other eq. 13 denominator, the fix delayed by
-    1-3 UWB samples (with and without the median), and anti-windup toggled."""
+    1-3 UWB samples (with and without the median), anti-windup toggled, and the readings of
+    docs/FIDELITY.md that can change a result: the paper's start at x0 without re-lock, eq. 17 on the
+    a-priori estimate, eq. 13's norm as ||A v|| (at the default sigma and at the sigma that keeps the
+    kernel's width on the position channels), and the attitude entry "1" read in the other unit.
+    The yaw loop's order and the augmented system of the gain have no row (FIDELITY.md says why)."""
+    from uwbquad.common.config import EstimatorConfig
+
     e, c = base.estimator, base.controller
     rows: list[Row] = []
+    start_x0 = not e.init_from_first_fix and e.relock_after == 0  # the base already starts as the paper
+    relock = EstimatorConfig().relock_after if start_x0 else 0
+    rows.append(Row("start_first_fix" if start_x0 else "start_x0",
+                    f"start at two agreeing fixes, re-lock after {relock} steps" if start_x0
+                    else "start at x0 (3, 3) as the paper, no re-lock",
+                    lambda cfg: replace(cfg, estimator=replace(
+                        cfg.estimator, init_from_first_fix=start_x0, relock_after=relock)),
+                    {"estimator.init_from_first_fix": start_x0, "estimator.relock_after": relock}))
+    prior = not c.prior_estimate
+    rows.append(Row(f"eq17_{'prior' if prior else 'posterior'}",
+                    f"eq. 17 on the {'a-priori estimate x_k|k-1' if prior else 'posterior x_k|k'}",
+                    lambda cfg: replace(cfg, controller=replace(cfg.controller, prior_estimate=prior)),
+                    {"controller.prior_estimate": prior}))
+    product = not e.mcc_product_norm
+    norm = "||R^-1 v|| (the paper's notation)" if product else "sqrt(v' R^-1 v)"
+    # ||R^-1 v|| = |v| / r_xy on a position channel where sqrt(v' R^-1 v) = |v| / sqrt(r_xy).
+    width = 1.0 / math.sqrt(e.r_xy) if product else math.sqrt(e.r_xy)
+    def with_norm(sig: float) -> Callable[[StackConfig], StackConfig]:
+        return lambda cfg: replace(cfg, estimator=replace(cfg.estimator, mcc_product_norm=product, sigma=sig))
+
+    for name, sig in (("", e.sigma), ("_sigma_scaled", e.sigma * width)):
+        rows.append(Row(f"eq13_norm_{'product' if product else 'mahalanobis'}{name}",
+                        f"eq. 13 norm {norm}, sigma {sig:.4g}", with_norm(sig),
+                        {"estimator.mcc_product_norm": product, "estimator.sigma": sig}, estimators=("mcc_kf",)))
+    deg2, rad2 = (math.pi / 180.0) ** 2, 1.0
+    other_att = rad2 if math.isclose(e.r_attitude, deg2) else deg2
+    unit = "rad2" if other_att == rad2 else "deg2"
+    rows.append(Row(f"r_attitude_{unit}",
+                    f"r_attitude = {other_att:.3g} rad² (the paper's 1 read as {unit.replace('2', '²')})",
+                    lambda cfg: replace(cfg, estimator=replace(cfg.estimator, r_attitude=other_att)),
+                    {"estimator.r_attitude": other_att}))
     mm2, typed = 500e-6, 500.0
     other_r = typed if math.isclose(e.r_xy, mm2) else mm2
     rows.append(Row(f"r_xy_{other_r:g}",
