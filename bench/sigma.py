@@ -1,5 +1,5 @@
 """`uwbquad bench sigma`: choose the MCC kernel size sigma and the controller's integral weights
-q_integral (neither is given by the paper, PAPER ambiguity 5) by a documented sweep, on seeds
+q_integral (neither is given by the paper; docs/FIDELITY.md item 5) by a documented sweep, on seeds
 disjoint from those of the evaluation (`bench paper` uses 0..N-1; this uses SWEEP_SEED0 and up),
 on the evaluation's configuration (bench.paper.paper_config: no anti-windup, as in the paper).
 

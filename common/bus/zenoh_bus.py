@@ -7,9 +7,9 @@ and does all decoding, callbacks and publishing, so service code is single-threa
 `stop` are also safe from other threads; use `call_soon` to run anything else in the service thread.
 
 Publishers use CongestionControl.BLOCK: all message loss is meant to come from the link emulation,
-where it is drawn, counted and reproducible. DROP silently lost about half of a flood (STACK-FACTS);
-BLOCK only waits when zenoh's transmit queue is full, which our subscribers (that only enqueue)
-never cause.
+where it is drawn, counted and reproducible. DROP silently lost about half of a flood when we
+measured it, BLOCK none; BLOCK only waits when zenoh's transmit queue is full, which our subscribers
+(that only enqueue) never cause.
 """
 
 from __future__ import annotations
