@@ -44,7 +44,8 @@ class SecondOrderLoop:
 
 @dataclass(frozen=True)
 class FirstOrderLoop:
-    """The yaw-rate inner loop: rate_dot = -a0 rate + b0 u (eq. 6)."""
+    """The yaw-rate inner loop: rate_dot = -a0 rate + b0 u (eq. 6 read as first order in the rate,
+    Table I giving yaw only a0 and b0; docs/FIDELITY.md)."""
 
     a0: float  # 1/s
     b0: float  # 1/s
