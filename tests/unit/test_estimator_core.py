@@ -15,6 +15,7 @@ from uwbquad.common.model import MEASURED, VehicleParams, discrete_model
 from uwbquad.common.model import X as XI
 from uwbquad.common.model import Y as YI
 from uwbquad.services.estimator.core import MAX_COAST_STEPS, EstimatorCore
+from uwbquad.services.estimator.filters import GatedKalmanFilter
 
 # Filtering from x0 on the first step, as the paper does, so the filter can be compared step by step.
 CFG = EstimatorConfig(init_from_first_fix=False)
@@ -162,6 +163,33 @@ def test_config_selects_denominator_and_gate() -> None:
     assert literal.step(0.0, u, y).diagnostics.mcc_weight > izanloo.step(0.0, u, y).diagnostics.mcc_weight
     gated = EstimatorCore(with_overrides(CFG, kind="gated_kf", gate_probability=0.5))
     assert gated.step(0.0, np.zeros(3), HOVER_Y + 100.0).diagnostics.accepted is False
+
+
+def test_the_gated_kf_runs_on_its_own_process_noise_and_the_others_on_the_papers() -> None:
+    q_gated = tuple(1e-3 * (k + 1) for k in range(10))
+    core = EstimatorCore(with_overrides(CFG, kind="gated_kf", gated_process_noise=q_gated))
+    np.testing.assert_array_equal(core.gated_model.Q, np.diag(q_gated))
+    np.testing.assert_array_equal(core.model.Q, Q)
+    u = np.array([0.02, -0.01, 0.3])
+    expected_x, expected_P, _ = GatedKalmanFilter(core.gated_model, CFG.gate_probability).step(X0, P0, u, HOVER_Y)
+    out = core.step(0.0, u, HOVER_Y)
+    np.testing.assert_array_equal(out.state, expected_x)
+    np.testing.assert_array_equal(out.covariance, expected_P)
+    # Switched to the KF at run time, the next step predicts with the paper's Q.
+    core.set_kind("kf")
+    P = core.covariance
+    np.testing.assert_array_equal(core.predict_only(H, u).covariance, PHI @ P @ PHI.T + Q)
+
+
+def test_config_selects_the_product_reading_of_the_eq_13_norm() -> None:
+    product = EstimatorCore(with_overrides(CFG, kind="mcc_kf", mcc_product_norm=True))
+    mahalanobis = EstimatorCore(with_overrides(CFG, kind="mcc_kf"))
+    y = C @ (PHI @ X0) + np.array([0.0, 0.0, 0.0, 0.01, 0.0])  # 1 cm off in x
+    e2 = {name: core.step(0.0, np.zeros(3), y).diagnostics.nis
+          for name, core in (("product", product), ("mahalanobis", mahalanobis))}
+    r_xy = CFG.measurement_noise[3]
+    assert e2["product"] == pytest.approx(0.01**2 / r_xy**2, rel=1e-9)
+    assert e2["mahalanobis"] == pytest.approx(0.01**2 / r_xy, rel=1e-9)
 
 
 def test_returned_arrays_are_copies() -> None:
