@@ -245,6 +245,7 @@ def test_zero_fix_outlier_moves_mcc_far_less_than_kf_and_the_gate_rejects_it() -
     assert shifts["gated_kf"] < 0.01 * shifts["kf"]
 
 
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")  # inf * 0 inside R^-1 nu
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
 @pytest.mark.parametrize("channel", [0, 2, 3])
 @pytest.mark.parametrize(
