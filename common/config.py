@@ -165,6 +165,8 @@ class PlantConfig:
 
 
 PAPER_PROCESS_NOISE = (1.0, 1.0, 1.0, 1.0, 5.0, 2.0, 5.0, 2.0, 5.0, 2.0)
+# The gated KF's own Q: 1e-4 x the paper's, by the rule of docs/FIDELITY.md (gated KF).
+GATED_PROCESS_NOISE = (1e-4, 1e-4, 1e-4, 1e-4, 5e-4, 2e-4, 5e-4, 2e-4, 5e-4, 2e-4)
 
 
 @dataclass(frozen=True)
@@ -179,8 +181,10 @@ class EstimatorConfig:
     p0: float = 4.0                        # P0 = p0 I
     initial_state: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 3.0, 0.0, 3.0, 0.0)
     gate_probability: float = 0.997        # chi-square gate of the gated KF
-    init_from_first_fix: bool = True       # start (and restart after reset) at the first real fix
-    relock_after: int = 40                 # MCC-KF steps with L_k < 1e-3 before re-initialising at the fix; 0 off
+    gated_process_noise: tuple[float, ...] = GATED_PROCESS_NOISE  # diag Q of the gated KF, SI, per step
+    mcc_product_norm: bool = False         # eq. 13's ||v||_A read as ||A v|| (the paper's notation), not sqrt(v'Av)
+    init_from_first_fix: bool = True       # start (and restart after reset) at two agreeing real fixes
+    relock_after: int = 40                 # MCC-KF steps with L_k < 1e-3, then re-initialise at a validated fix; 0 off
 
     def __post_init__(self) -> None:
         _member("estimator.kind", EstimatorKind, self.kind)
@@ -191,6 +195,11 @@ class EstimatorConfig:
             raise ConfigError(f"estimator.process_noise must have 10 entries, got {len(self.process_noise)}")
         for i, q in enumerate(self.process_noise):
             _nonneg(f"estimator.process_noise[{i}]", q)
+        if len(self.gated_process_noise) != 10:
+            raise ConfigError(
+                f"estimator.gated_process_noise must have 10 entries, got {len(self.gated_process_noise)}")
+        for i, q in enumerate(self.gated_process_noise):
+            _nonneg(f"estimator.gated_process_noise[{i}]", q)
         _positive("estimator.r_xy", self.r_xy)
         _positive("estimator.r_attitude", self.r_attitude)
         _positive("estimator.p0", self.p0)
@@ -220,6 +229,7 @@ class ControllerConfig:
     u_max: tuple[float, float, float] = (0.1, 0.1, 2.0)       # rad, rad, rad/s
     anti_windup: bool = True                                  # off reproduces the paper (bench paper sets it)
     form: ControllerForm = ControllerForm.DEVIATION           # how eq. 17 is read
+    prior_estimate: bool = False                              # eq. 17 on x_{k|k-1} (eq. 11), not x_{k|k}
     reference: tuple[float, float, float] = (2.0, 4.0, 0.0)   # x m, y m, psi rad
 
     def __post_init__(self) -> None:

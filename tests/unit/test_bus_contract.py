@@ -201,5 +201,5 @@ def test_a_plant_built_before_the_mission_starts_at_rest_at_the_mission_start() 
     loop.run_until(2.0 + 2.5 / cfg.plant.rate_hz)
     period = 1.0 / cfg.plant.rate_hz
     assert stamps == pytest.approx([2.0 + period, 2.0 + 2 * period])
-    assert not plant.failsafe  # the command timeout counts from the mission start
+    assert not plant.core.failsafe  # the command timeout counts from the mission start
     assert np.allclose(plant.core.truth().position, cfg.plant.initial_position, atol=0.05)

@@ -290,11 +290,12 @@ def test_the_gate_report_counts_what_the_gate_of_the_gated_kf_did() -> None:
     if g.above == 0:
         assert "the gate has not fired" in gate_note(g)
     # A fix far off: above the gate and gated out; an MCC-KF estimate is not the gate's statistic.
-    s.on_estimate(msgspec.structs.replace(est[-1], nis=30.0, accepted=False))
-    s.on_estimate(msgspec.structs.replace(est[-1], estimator=EstimatorKind.MCC_KF, nis=99.0))
+    far = 2.0 * max(g.largest_nis or 0.0, g.threshold)  # above the gate and above anything seen
+    s.on_estimate(msgspec.structs.replace(est[-1], nis=far, accepted=False))
+    s.on_estimate(msgspec.structs.replace(est[-1], estimator=EstimatorKind.MCC_KF, nis=2.0 * far))
     after = s.gate_report()
     assert (after.steps, after.above, after.gated_out, after.largest_nis) == (g.steps + 1, g.above + 1,
-                                                                              g.gated_out + 1, 30.0)
+                                                                              g.gated_out + 1, far)
     assert "the gate has not fired" not in gate_note(after)
 
 
