@@ -17,37 +17,31 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any, TypeVar
 
+from uwbquad.common.constraints import (
+    FINITE,
+    LINK_DELAY,
+    LINK_JITTER,
+    LINK_LOSS,
+    NLOS_BIAS,
+    NLOS_DROPOUT,
+    NLOS_SPREAD,
+    NON_NEGATIVE,
+    OPEN_PROBABILITY,
+    POSITIVE,
+    PROBABILITY,
+    SIGMA,
+)
 from uwbquad.common.errors import ConfigError
+from uwbquad.common.keys import Topic
 from uwbquad.common.model import VehicleParams
 from uwbquad.common.vocabulary import ControllerForm, Eq13Denominator, EstimatorKind, FixMode, NodeName, choices
 
 T = TypeVar("T")
 
 
-
 def _member(path: str, enum: type[StrEnum], value: object) -> None:
     if value not in set(enum):
         raise ConfigError(f"{path} must be one of {choices(enum)}, got {value!r}")
-
-
-def _positive(path: str, value: float) -> None:
-    if not math.isfinite(value) or value <= 0:
-        raise ConfigError(f"{path} must be a positive finite number, got {value!r}")
-
-
-def _nonneg(path: str, value: float) -> None:
-    if not math.isfinite(value) or value < 0:
-        raise ConfigError(f"{path} must be a finite number >= 0, got {value!r}")
-
-
-def _probability(path: str, value: float) -> None:
-    if not math.isfinite(value) or not 0.0 <= value <= 1.0:
-        raise ConfigError(f"{path} must be a probability in [0, 1], got {value!r}")
-
-
-def _finite_all(path: str, values: tuple[float, ...]) -> None:
-    if not all(math.isfinite(v) for v in values):
-        raise ConfigError(f"{path} must be finite, got {values!r}")
 
 
 @dataclass(frozen=True)
@@ -58,7 +52,7 @@ class AnchorConfig:
     position: tuple[float, float, float]
 
     def __post_init__(self) -> None:
-        _finite_all(f"anchor {self.id}.position", self.position)
+        FINITE.check_all(f"anchor {self.id}.position", self.position)
 
 
 def _default_anchors() -> tuple[AnchorConfig, ...]:
@@ -82,7 +76,7 @@ class OcclusionEvent:
     occluded: bool = True
 
     def __post_init__(self) -> None:
-        _nonneg("occlusion event t", self.t)
+        NON_NEGATIVE.check("occlusion event t", self.t)
 
 
 @dataclass(frozen=True)
@@ -110,14 +104,14 @@ class UwbConfig:
         ids = [a.id for a in self.anchors]
         if len(set(ids)) != len(ids):
             raise ConfigError(f"uwb.anchors has duplicate ids {ids}")
-        _positive("uwb.rate_hz", self.rate_hz)
-        _nonneg("uwb.range_noise_std", self.range_noise_std)
-        _probability("uwb.range_dropout", self.range_dropout)
-        _nonneg("uwb.nlos_bias", self.nlos_bias)
-        _nonneg("uwb.nlos_spread", self.nlos_spread)
-        _probability("uwb.nlos_dropout", self.nlos_dropout)
-        _probability("uwb.fix_fail_prob", self.fix_fail_prob)
-        _positive("uwb.max_residual", self.max_residual)
+        POSITIVE.check("uwb.rate_hz", self.rate_hz)
+        NON_NEGATIVE.check("uwb.range_noise_std", self.range_noise_std)
+        PROBABILITY.check("uwb.range_dropout", self.range_dropout)
+        NLOS_BIAS.check("uwb.nlos_bias", self.nlos_bias)
+        NLOS_SPREAD.check("uwb.nlos_spread", self.nlos_spread)
+        NLOS_DROPOUT.check("uwb.nlos_dropout", self.nlos_dropout)
+        PROBABILITY.check("uwb.fix_fail_prob", self.fix_fail_prob)
+        POSITIVE.check("uwb.max_residual", self.max_residual)
         _member("uwb.fix_mode", FixMode, self.fix_mode)
         if self.median_window < 0:
             raise ConfigError(f"uwb.median_window must be >= 0, got {self.median_window}")
@@ -136,9 +130,9 @@ class ImuConfig:
     attitude_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rad
 
     def __post_init__(self) -> None:
-        _nonneg("imu.attitude_noise_std", self.attitude_noise_std)
-        _nonneg("imu.rate_noise_std", self.rate_noise_std)
-        _finite_all("imu.attitude_bias", self.attitude_bias)
+        NON_NEGATIVE.check("imu.attitude_noise_std", self.attitude_noise_std)
+        NON_NEGATIVE.check("imu.rate_noise_std", self.rate_noise_std)
+        FINITE.check_all("imu.attitude_bias", self.attitude_bias)
 
 
 @dataclass(frozen=True)
@@ -154,14 +148,14 @@ class PlantConfig:
     cmd_timeout: float = 1.0               # s without a command before the autopilot levels off (u = 0)
 
     def __post_init__(self) -> None:
-        _positive("plant.cmd_timeout", self.cmd_timeout)
-        _finite_all("plant.initial_position", self.initial_position)
-        _finite_all("plant.initial_yaw", (self.initial_yaw,))
-        _positive("plant.rate_hz", self.rate_hz)
+        POSITIVE.check("plant.cmd_timeout", self.cmd_timeout)
+        FINITE.check_all("plant.initial_position", self.initial_position)
+        FINITE.check("plant.initial_yaw", self.initial_yaw)
+        POSITIVE.check("plant.rate_hz", self.rate_hz)
         if self.substeps < 1:
             raise ConfigError(f"plant.substeps must be >= 1, got {self.substeps}")
-        _nonneg("plant.accel_noise_std", self.accel_noise_std)
-        _nonneg("plant.attitude_noise_std", self.attitude_noise_std)
+        NON_NEGATIVE.check("plant.accel_noise_std", self.accel_noise_std)
+        NON_NEGATIVE.check("plant.attitude_noise_std", self.attitude_noise_std)
 
 
 PAPER_PROCESS_NOISE = (1.0, 1.0, 1.0, 1.0, 5.0, 2.0, 5.0, 2.0, 5.0, 2.0)
@@ -185,22 +179,20 @@ class EstimatorConfig:
     def __post_init__(self) -> None:
         _member("estimator.kind", EstimatorKind, self.kind)
         _member("estimator.mcc_denominator", Eq13Denominator, self.mcc_denominator)
-        _positive("estimator.sigma", self.sigma)
-        _positive("estimator.rate_hz", self.rate_hz)
+        SIGMA.check("estimator.sigma", self.sigma)
+        POSITIVE.check("estimator.rate_hz", self.rate_hz)
         if len(self.process_noise) != 10:
             raise ConfigError(f"estimator.process_noise must have 10 entries, got {len(self.process_noise)}")
-        for i, q in enumerate(self.process_noise):
-            _nonneg(f"estimator.process_noise[{i}]", q)
-        _positive("estimator.r_xy", self.r_xy)
-        _positive("estimator.r_attitude", self.r_attitude)
-        _positive("estimator.p0", self.p0)
+        NON_NEGATIVE.check_all("estimator.process_noise", self.process_noise)
+        POSITIVE.check("estimator.r_xy", self.r_xy)
+        POSITIVE.check("estimator.r_attitude", self.r_attitude)
+        POSITIVE.check("estimator.p0", self.p0)
         if len(self.initial_state) != 10:
             raise ConfigError(f"estimator.initial_state must have 10 entries, got {len(self.initial_state)}")
-        _finite_all("estimator.initial_state", self.initial_state)
+        FINITE.check_all("estimator.initial_state", self.initial_state)
         if self.relock_after < 0:
             raise ConfigError(f"estimator.relock_after must be >= 0 steps, got {self.relock_after}")
-        if not 0.0 < self.gate_probability < 1.0:
-            raise ConfigError(f"estimator.gate_probability must be in (0, 1), got {self.gate_probability}")
+        OPEN_PROBABILITY.check("estimator.gate_probability", self.gate_probability)
 
     @property
     def measurement_noise(self) -> tuple[float, float, float, float, float]:
@@ -223,19 +215,19 @@ class ControllerConfig:
     reference: tuple[float, float, float] = (2.0, 4.0, 0.0)   # x m, y m, psi rad
 
     def __post_init__(self) -> None:
-        _positive("controller.rate_hz", self.rate_hz)
+        POSITIVE.check("controller.rate_hz", self.rate_hz)
         if len(self.q_state) != 10:
             raise ConfigError(f"controller.q_state must have 10 entries, got {len(self.q_state)}")
-        for i, q in enumerate(self.q_state):
-            _nonneg(f"controller.q_state[{i}]", q)
-        for i, q in enumerate(self.q_integral):
-            _nonneg(f"controller.q_integral[{i}]", q)
-        for i, r in enumerate(self.r_input):
-            _positive(f"controller.r_input[{i}]", r)
-        for i, u in enumerate(self.u_max):
-            _positive(f"controller.u_max[{i}]", u)
-        _finite_all("controller.reference", self.reference)
+        NON_NEGATIVE.check_all("controller.q_state", self.q_state)
+        NON_NEGATIVE.check_all("controller.q_integral", self.q_integral)
+        POSITIVE.check_all("controller.r_input", self.r_input)
+        POSITIVE.check_all("controller.u_max", self.u_max)
+        FINITE.check_all("controller.reference", self.reference)
         _member("controller.form", ControllerForm, self.form)
+
+
+# Topics a link may name: every topic of messages (ALIVE holds liveliness tokens, which no link delays).
+LINK_TOPICS = frozenset(t.value for t in Topic if t is not Topic.ALIVE)
 
 
 @dataclass(frozen=True)
@@ -249,10 +241,14 @@ class LinkConfig:
     loss: float = 0.0      # probability
 
     def __post_init__(self) -> None:
-        _member("link.service", NodeName, self.service)
-        _nonneg(f"link {self.service}<-{self.topic}.delay", self.delay)
-        _nonneg(f"link {self.service}<-{self.topic}.jitter", self.jitter)
-        _probability(f"link {self.service}<-{self.topic}.loss", self.loss)
+        name = f"link {self.service}<-{self.topic}"
+        _member(f"{name}: service", NodeName, self.service)
+        # Refused here, at load, rather than by the bus of a service once the stack runs.
+        if self.topic not in LINK_TOPICS:
+            raise ConfigError(f"{name}: topic must be one of {sorted(LINK_TOPICS)}, got {self.topic!r}")
+        LINK_DELAY.check(f"{name}.delay", self.delay)
+        LINK_JITTER.check(f"{name}.jitter", self.jitter)
+        LINK_LOSS.check(f"{name}.loss", self.loss)
 
 
 @dataclass(frozen=True)
@@ -262,9 +258,9 @@ class BusConfig:
     health_period: float = 1.0  # s between ServiceHealth publications
 
     def __post_init__(self) -> None:
-        _positive("bus.max_future", self.max_future)
-        _positive("bus.max_age", self.max_age)
-        _positive("bus.health_period", self.health_period)
+        POSITIVE.check("bus.max_future", self.max_future)
+        POSITIVE.check("bus.max_age", self.max_age)
+        POSITIVE.check("bus.health_period", self.health_period)
 
 
 @dataclass(frozen=True)

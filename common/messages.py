@@ -5,35 +5,51 @@ publisher and topic, from 0) and `boot` (a random id of the publishing instance,
 publisher's sequence numbers are not mistaken for duplicates). The bus fills seq and boot.
 
 Wire layout: a msgpack map {"t": type name, "v": schema version, "stamp", "seq", "boot", fields...}.
-Vectors are msgpack arrays of floats. Units are SI; frames ENU (world) and FLU (body). Structs are
-msgspec's, so decoding and most validation (types, lengths, finiteness, unknown fields) happen in C;
-cross-field rules live in each message's check().
+Every key is required on the wire; a field that may be left out (AnchorCommand's "keep this setting")
+is sent as nil. Vectors are msgpack arrays of floats. Units are SI; frames ENU (world) and FLU (body).
+
+Structs are msgspec's, so decoding and validation (types, lengths, bounds, finiteness, unknown and
+missing fields) happen in C. The bounds are the shared rules of `common.constraints`; cross-field
+rules live in each message's check(). In Python only the envelope has defaults (seq and boot, which
+the bus fills, and v); the decoder reads each type through a twin without any default, so a missing
+key is refused.
 """
 
 from __future__ import annotations
 
-import re
-from typing import Annotated, Any, ClassVar, TypeVar
+import math
+from enum import StrEnum
+from typing import Annotated, Any, ClassVar, TypeVar, cast
 
 import msgspec
+from msgspec import inspect as mi
 
+from uwbquad.common.constraints import (
+    FINITE,
+    LINK_DELAY,
+    LINK_JITTER,
+    LINK_LOSS,
+    META_KEY,
+    NLOS_BIAS,
+    NLOS_DROPOUT,
+    NLOS_SPREAD,
+    RANGE,
+    SIGMA,
+    Constraint,
+)
 from uwbquad.common.errors import MessageError
-from uwbquad.common.vocabulary import EstimatorKind
+from uwbquad.common.vocabulary import EstimatorKind, choices
 
-SCHEMA_VERSION = 1
+# 2: every field required on the wire; AnchorLayout.heavy_tail; AnchorCommand a partial update.
+SCHEMA_VERSION = 2
 
-_FLOAT_MAX = 1.7976931348623157e308
-# A finite float: NaN and +-inf fail these bounds, so msgspec rejects them while decoding.
-Finite = Annotated[float, msgspec.Meta(ge=-_FLOAT_MAX, le=_FLOAT_MAX)]
+Finite = Annotated[float, FINITE.meta]
+Range = Annotated[float, RANGE.meta]
 Seq = Annotated[int, msgspec.Meta(ge=0)]
 Vec3 = Annotated[list[Finite], msgspec.Meta(min_length=3, max_length=3)]
 Vec5 = Annotated[list[Finite], msgspec.Meta(min_length=5, max_length=5)]
 Vec10 = Annotated[list[Finite], msgspec.Meta(min_length=10, max_length=10)]
 Vec100 = Annotated[list[Finite], msgspec.Meta(min_length=100, max_length=100)]
-
-
-def _zeros3() -> list[float]:
-    return [0.0, 0.0, 0.0]
 
 
 class Message(msgspec.Struct, kw_only=True, tag_field="t", forbid_unknown_fields=True):
@@ -45,42 +61,43 @@ class Message(msgspec.Struct, kw_only=True, tag_field="t", forbid_unknown_fields
     boot: int = 0
     v: int = SCHEMA_VERSION
 
+    def check(self) -> None:
+        """Rules across fields (raise MessageError); the bounds of single fields are in their types."""
+
 
 class TruthState(Message, tag="truth"):
     """True vehicle state from the plant. position m ENU; velocity m/s ENU; attitude rad
     [roll, pitch, yaw] (ZYX Euler, body FLU); rates rad/s [roll, pitch, yaw] Euler-angle rates."""
 
     TYPE: ClassVar[str] = "truth"
-    position: Vec3 = msgspec.field(default_factory=_zeros3)
-    velocity: Vec3 = msgspec.field(default_factory=_zeros3)
-    attitude: Vec3 = msgspec.field(default_factory=_zeros3)
-    rates: Vec3 = msgspec.field(default_factory=_zeros3)
+    position: Vec3
+    velocity: Vec3
+    attitude: Vec3
+    rates: Vec3
 
 
 class ImuSample(Message, tag="imu"):
     """Attitude estimate of the autopilot's IMU. attitude rad [roll, pitch, yaw]; rates rad/s."""
 
     TYPE: ClassVar[str] = "imu"
-    attitude: Vec3 = msgspec.field(default_factory=_zeros3)
-    rates: Vec3 = msgspec.field(default_factory=_zeros3)
+    attitude: Vec3
+    rates: Vec3
 
 
 class RangeSet(Message, tag="ranges"):
-    """One round of two-way ranges. ranges m (0.0 where not valid); valid: a range was obtained;
+    """One round of two-way ranges. ranges m (>= 0; 0.0 where not valid); valid: a range was obtained;
     nlos: the emulator's ground truth that the anchor is occluded (for display and evaluation only)."""
 
     TYPE: ClassVar[str] = "ranges"
-    anchor_ids: list[int] = msgspec.field(default_factory=list)
-    ranges: list[Finite] = msgspec.field(default_factory=list)
-    valid: list[bool] = msgspec.field(default_factory=list)
-    nlos: list[bool] = msgspec.field(default_factory=list)
+    anchor_ids: list[int]
+    ranges: list[Range]
+    valid: list[bool]
+    nlos: list[bool]
 
     def check(self) -> None:
         n = len(self.anchor_ids)
         if not (len(self.ranges) == len(self.valid) == len(self.nlos) == n):
             raise MessageError("bad_shape", "ranges: anchor_ids, ranges, valid, nlos differ in length")
-        if any(r < 0 for r in self.ranges):
-            raise MessageError("bad_value", "ranges: negative range")
 
 
 class UwbFix(Message, tag="fix"):
@@ -88,10 +105,10 @@ class UwbFix(Message, tag="fix"):
     Pozyx behaviour publishes as zeros); residual_rms m; filtered: output of the moving median."""
 
     TYPE: ClassVar[str] = "fix"
-    position: Vec3 = msgspec.field(default_factory=_zeros3)
-    n_used: int = 0
-    residual_rms: Finite = 0.0
-    filtered: bool = False
+    position: Vec3
+    n_used: int
+    residual_rms: Finite
+    filtered: bool
 
 
 class Estimate(Message, tag="estimate"):
@@ -101,103 +118,87 @@ class Estimate(Message, tag="estimate"):
     the fix in; fix_stamp: stamp of the fix this update used (for latency), -1 for none."""
 
     TYPE: ClassVar[str] = "estimate"
-    estimator: str = "kf"
-    state: Vec10 = msgspec.field(default_factory=lambda: [0.0] * 10)
-    covariance: Vec100 = msgspec.field(default_factory=lambda: [0.0] * 100)
-    innovation: Vec5 = msgspec.field(default_factory=lambda: [0.0] * 5)
-    nis: Finite = 0.0
-    mcc_weight: Finite = 1.0
-    trace_p: Finite = 0.0
-    accepted: bool = True
-    fix_stamp: Finite = -1.0
+    estimator: str
+    state: Vec10
+    covariance: Vec100
+    innovation: Vec5
+    nis: Finite
+    mcc_weight: Finite
+    trace_p: Finite
+    accepted: bool
+    fix_stamp: Finite
 
 
 class Command(Message, tag="cmd"):
     """Inner-loop set-points u = [roll rad, pitch rad, yaw rate rad/s] after saturation."""
 
     TYPE: ClassVar[str] = "cmd"
-    u: Vec3 = msgspec.field(default_factory=_zeros3)
-    saturated: bool = False
-    fix_stamp: Finite = -1.0
+    u: Vec3
+    saturated: bool
+    fix_stamp: Finite
 
 
 class Setpoint(Message, tag="setpoint"):
     """Reference r = [x m, y m, psi rad] (ENU)."""
 
     TYPE: ClassVar[str] = "setpoint"
-    reference: Vec3 = msgspec.field(default_factory=_zeros3)
+    reference: Vec3
 
 
 class AnchorCommand(Message, tag="anchor_cmd"):
-    """Set one anchor's NLOS state: occluded on/off, bias m (>= 0), spread m (>= 0), extra dropout
-    probability in [0, 1], heavy_tail: draw the NLOS excess from a Student-t instead of a Gaussian."""
+    """Change one anchor's NLOS state; a field left None keeps that setting. occluded on/off; nlos_bias
+    m (>= 0); nlos_spread m (>= 0); nlos_dropout: extra probability of a missing range, in [0, 1];
+    heavy_tail: draw the NLOS excess from a Student-t instead of a Gaussian."""
 
     TYPE: ClassVar[str] = "anchor_cmd"
-    anchor_id: int = 0
-    occluded: bool = False
-    nlos_bias: Finite = 0.5
-    nlos_spread: Finite = 0.3
-    nlos_dropout: Finite = 0.3
-    heavy_tail: bool = False
-
-    def check(self) -> None:
-        if self.nlos_bias < 0 or self.nlos_spread < 0:
-            raise MessageError("bad_value", "anchor_cmd: nlos_bias and nlos_spread must be >= 0")
-        if not 0.0 <= self.nlos_dropout <= 1.0:
-            raise MessageError("bad_value", "anchor_cmd: nlos_dropout must be in [0, 1]")
+    anchor_id: int
+    occluded: bool | None = None
+    nlos_bias: Annotated[float, NLOS_BIAS.meta] | None = None
+    nlos_spread: Annotated[float, NLOS_SPREAD.meta] | None = None
+    nlos_dropout: Annotated[float, NLOS_DROPOUT.meta] | None = None
+    heavy_tail: bool | None = None
 
 
 class EstimatorCommand(Message, tag="estimator_cmd"):
-    """Switch estimator kind ("kf", "mcc_kf", "gated_kf"), set sigma (> 0), optionally reset."""
+    """Switch estimator kind, set sigma (the MCC kernel size, > 0), optionally reset."""
 
     TYPE: ClassVar[str] = "estimator_cmd"
-    kind: str = "mcc_kf"
-    sigma: Finite = 3.0
-    reset: bool = False
-
-    def check(self) -> None:
-        if self.kind not in set(EstimatorKind):
-            raise MessageError("bad_value", f"estimator_cmd: unknown kind {self.kind!r}")
-        if self.sigma <= 0:
-            raise MessageError("bad_value", "estimator_cmd: sigma must be > 0")
+    kind: EstimatorKind
+    sigma: Annotated[float, SIGMA.meta]
+    reset: bool
 
 
 class LinkCommand(Message, tag="link_cmd"):
-    """Set the emulated link of `service`'s subscription to `topic`: delay s, jitter s (std of a
-    truncated Gaussian added to the delay), loss probability in [0, 1]."""
+    """Set the emulated link of `service`'s subscription to `topic`: delay s (>= 0), jitter s (>= 0,
+    std of a truncated Gaussian added to the delay), loss probability in [0, 1]."""
 
     TYPE: ClassVar[str] = "link_cmd"
-    service: str = ""
-    topic: str = ""
-    delay: Finite = 0.0
-    jitter: Finite = 0.0
-    loss: Finite = 0.0
-
-    def check(self) -> None:
-        if self.delay < 0 or self.jitter < 0:
-            raise MessageError("bad_value", "link_cmd: delay and jitter must be >= 0")
-        if not 0.0 <= self.loss <= 1.0:
-            raise MessageError("bad_value", "link_cmd: loss must be in [0, 1]")
+    service: str
+    topic: str
+    delay: Annotated[float, LINK_DELAY.meta]
+    jitter: Annotated[float, LINK_JITTER.meta]
+    loss: Annotated[float, LINK_LOSS.meta]
 
 
 class AnchorLayout(Message, tag="anchors"):
     """The UWB service's anchors, published about once a second: positions m ENU (3 per anchor,
-    flattened), and each anchor's NLOS settings."""
+    flattened), and each anchor's NLOS settings (as in AnchorCommand)."""
 
     TYPE: ClassVar[str] = "anchors"
-    anchor_ids: list[int] = msgspec.field(default_factory=list)
-    positions: list[Finite] = msgspec.field(default_factory=list)
-    occluded: list[bool] = msgspec.field(default_factory=list)
-    nlos_bias: list[Finite] = msgspec.field(default_factory=list)
-    nlos_spread: list[Finite] = msgspec.field(default_factory=list)
-    nlos_dropout: list[Finite] = msgspec.field(default_factory=list)
+    anchor_ids: list[int]
+    positions: list[Finite]
+    occluded: list[bool]
+    nlos_bias: list[Annotated[float, NLOS_BIAS.meta]]
+    nlos_spread: list[Annotated[float, NLOS_SPREAD.meta]]
+    nlos_dropout: list[Annotated[float, NLOS_DROPOUT.meta]]
+    heavy_tail: list[bool]
 
     def check(self) -> None:
         n = len(self.anchor_ids)
         if len(self.positions) != 3 * n:
             raise MessageError("bad_shape", "anchors: positions must hold 3 floats per anchor")
         if not (len(self.occluded) == len(self.nlos_bias) == len(self.nlos_spread)
-                == len(self.nlos_dropout) == n):
+                == len(self.nlos_dropout) == len(self.heavy_tail) == n):
             raise MessageError("bad_shape", "anchors: per-anchor lists differ in length")
 
 
@@ -206,17 +207,42 @@ class ServiceHealth(Message, tag="health"):
     "topic/reason"; plus a free-form state string (the estimator's kind, say)."""
 
     TYPE: ClassVar[str] = "health"
-    service: str = ""
-    received: int = 0
-    published: int = 0
-    dropped: dict[str, int] = msgspec.field(default_factory=dict)
-    state: str = ""
+    service: str
+    received: int
+    published: int
+    dropped: dict[str, int]
+    state: str
 
 
 M = TypeVar("M", bound=Message)
 
+
+class _Decoy(msgspec.Struct, tag_field="t", tag="", forbid_unknown_fields=True):
+    """No message: the other member of each decoder's union (see _Codec)."""
+
+
+class _Codec:
+    """How one message type is read: a decoder of its wire twin, a subclass that redeclares every
+    field without its default (same fields, same order, no new slots)."""
+
+    __slots__ = ("decoder", "fields", "names", "twin")
+
+    def __init__(self, cls: type[Message]) -> None:
+        config = msgspec.structs.fields(cls)
+        twin = msgspec.defstruct(f"Wire{cls.__name__}", [(f.name, f.type) for f in config], bases=(cls,),
+                                 kw_only=True, tag_field="t", tag=cls.TYPE, forbid_unknown_fields=True)
+        if twin.__struct_fields__ != cls.__struct_fields__:
+            raise TypeError(f"wire twin of {cls.__name__} has fields {twin.__struct_fields__}")
+        self.twin = twin
+        # msgspec requires the tag only where it must choose between types: the decoy makes it choose.
+        self.decoder: msgspec.msgpack.Decoder[Any] = msgspec.msgpack.Decoder(twin | _Decoy)
+        info = cast(mi.StructType, mi.type_info(twin))
+        self.fields = info.fields
+        self.names = frozenset(f.encode_name for f in info.fields)
+
+
 _encoder = msgspec.msgpack.Encoder()
-_decoders: dict[type[Message], msgspec.msgpack.Decoder[Any]] = {}
+_codecs: dict[type[Message], _Codec] = {}
 
 
 def encode(msg: Message) -> bytes:
@@ -224,72 +250,137 @@ def encode(msg: Message) -> bytes:
     return _encoder.encode(msg)
 
 
-def _map_length(payload: bytes) -> int:
-    """Entries in the msgpack map `payload` starts with, or -1 if it does not start with a map."""
-    if not payload:
-        return -1
-    b = payload[0]
-    if 0x80 <= b <= 0x8F:
-        return b & 0x0F
-    if b == 0xDE:
-        return int.from_bytes(payload[1:3], "big")
-    if b == 0xDF:
-        return int.from_bytes(payload[1:5], "big")
-    return -1
-
-
-def _missing_fields(payload: bytes, expected: type[Message]) -> str:
-    """Slow path for an incomplete map: which fields are missing (or that keys repeat)."""
-    body = msgspec.msgpack.decode(payload)
-    wanted = {"t", *expected.__struct_fields__}
-    missing = sorted(wanted - set(body)) if isinstance(body, dict) else []
-    return f"{expected.TYPE}: missing {missing}" if missing else f"{expected.TYPE}: repeated keys"
-
-
-def _reason(error: msgspec.ValidationError) -> str:
-    """Map msgspec's validation message to our stable reason tags."""
-    text = str(error)
-    if text.startswith("Object missing required field"):
-        return "missing_field"
-    if text.startswith("Object contains unknown field"):
-        return "unknown_field"
-    if text.startswith("Invalid value") and text.endswith("`$.t`"):
-        return "wrong_type"
-    if text.startswith("Expected `object`") and "- at" not in text:
-        return "garbage"
-    if re.match(r"Expected `float` [<>]=", text):
-        return "non_finite"
-    if re.match(r"Expected `int` [<>]=", text):
-        return "bad_value"
-    if re.match(r"Expected `(array|object)` of length", text) or "of length" in text:
-        return "bad_shape"
-    if text.startswith("Expected `"):
-        return "bad_type"
-    return "bad_value"
-
-
 def decode(payload: bytes, expected: type[M]) -> M:
     """Decode and validate `payload` as a message of type `expected`.
 
     Raises MessageError with a reason among: garbage, wrong_type, wrong_version, missing_field,
-    unknown_field, bad_type, bad_shape, non_finite, bad_value.
+    unknown_field, bad_type, bad_shape, non_finite, bad_value; with `field` and `problem` set where
+    one field was at fault.
     """
-    decoder = _decoders.get(expected)
-    if decoder is None:
-        decoder = _decoders[expected] = msgspec.msgpack.Decoder(expected)
+    codec = _codecs.get(expected)
+    if codec is None:
+        codec = _codecs[expected] = _Codec(expected)
     try:
-        msg = decoder.decode(payload)
-    except msgspec.ValidationError as exc:
-        raise MessageError(_reason(exc), f"{expected.TYPE}: {exc}") from None
-    except msgspec.DecodeError as exc:
-        raise MessageError("garbage", f"{expected.TYPE}: not msgpack ({exc})") from None
-    # Every field is required on the wire although constructors have defaults: unknown fields are
-    # refused above, so a complete message is a map of exactly one entry per field plus the tag.
-    if _map_length(payload) != len(expected.__struct_fields__) + 1:
-        raise MessageError("missing_field", _missing_fields(payload, expected))
+        wire = codec.decoder.decode(payload)
+    except msgspec.DecodeError as exc:  # ValidationError is a DecodeError
+        raise _refusal(payload, expected, codec, exc) from None
+    if not isinstance(wire, codec.twin):  # the decoy: {"t": ""}
+        raise MessageError("wrong_type", f"{expected.TYPE}: got a {''!r} message")
+    # The twin has the message's layout, so the object becomes the message itself (Python refuses
+    # the assignment if the layouts differed). Copying the fields into a new message instead took a
+    # 60 s flight from 0.5 s to 0.95 s of CPU.
+    msg = cast(M, wire)
+    msg.__class__ = expected
     if msg.v != SCHEMA_VERSION:
         raise MessageError("wrong_version", f"{expected.TYPE}: schema {msg.v}, expected {SCHEMA_VERSION}")
-    check = getattr(msg, "check", None)
-    if check is not None:
-        check()
+    msg.check()
     return msg
+
+
+def validate(msg: M) -> M:
+    """`msg` as a receiver would decode it (through the wire), or the MessageError it would raise."""
+    try:
+        payload = encode(msg)
+    except (TypeError, msgspec.EncodeError) as exc:
+        raise MessageError("bad_type", f"{msg.TYPE}: cannot be encoded ({exc})") from None
+    return decode(payload, type(msg))
+
+
+# Why a payload was refused. msgspec says so only in words, so the reason is found again from the
+# payload and the fields' declared types: the tags never depend on a library's wording.
+
+def _refusal(payload: bytes, expected: type[Message], codec: _Codec, exc: msgspec.DecodeError) -> MessageError:
+    name = expected.TYPE
+    try:
+        body = msgspec.msgpack.decode(payload)
+    except msgspec.DecodeError:
+        return MessageError("garbage", f"{name}: not msgpack")
+    if not isinstance(body, dict):
+        return MessageError("garbage", f"{name}: not a msgpack map but {type(body).__name__}")
+    if "t" not in body:
+        return MessageError("missing_field", f"{name}: missing ['t']", field="t", problem="is missing")
+    if body["t"] != name:
+        return MessageError("wrong_type", f"{name}: got a {body['t']!r} message")
+    # Before the fields: another schema may have other fields.
+    if "v" in body and body["v"] != SCHEMA_VERSION:
+        return MessageError("wrong_version", f"{name}: schema {body['v']!r}, expected {SCHEMA_VERSION}")
+    missing = [f.encode_name for f in codec.fields if f.encode_name not in body]
+    if missing:
+        return MessageError("missing_field", f"{name}: missing {missing}", field=missing[0], problem="is missing")
+    unknown = [k for k in body if k != "t" and k not in codec.names]
+    if unknown:
+        return MessageError("unknown_field", f"{name}: unknown fields {unknown}", field=str(unknown[0]),
+                            problem=f"is not a field of {name}")
+    for f in codec.fields:
+        fault = _fault(body[f.encode_name], f.type, f.name)
+        if fault is not None:
+            reason, path, problem = fault
+            return MessageError(reason, f"{name}.{path} {problem}", field=path, problem=problem)
+    # Nothing above explains it (an integer beyond 64 bits, say): msgspec's words, for the log only.
+    return MessageError("bad_value", f"{name}: {exc}")
+
+
+def _within(t: mi.FloatType | mi.IntType, value: float) -> bool:
+    return ((t.gt is None or value > t.gt) and (t.ge is None or value >= t.ge)
+            and (t.lt is None or value < t.lt) and (t.le is None or value <= t.le))
+
+
+def _bounds(t: mi.FloatType | mi.IntType) -> str:
+    parts = [f"{op} {b:g}" for op, b in ((">", t.gt), (">=", t.ge), ("<", t.lt), ("<=", t.le)) if b is not None]
+    return " and ".join(parts)
+
+
+def _fault(value: Any, t: mi.Type, path: str) -> tuple[str, str, str] | None:
+    """(reason, path, problem) of the first thing in `value` that type `t` refuses, else None."""
+    constraint: Constraint | None = None
+    if isinstance(t, mi.Metadata):
+        constraint = (t.extra or {}).get(META_KEY)
+        t = t.type
+    if isinstance(t, mi.UnionType):  # the messages' only unions are X | None
+        if value is None:
+            return None
+        inner = [m for m in t.types if not isinstance(m, mi.NoneType)]
+        return _fault(value, inner[0], path) if len(inner) == 1 else None
+    if isinstance(t, mi.FloatType):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            return "bad_type", path, f"must be a number, got {value!r}"
+        if _within(t, value):
+            return None
+        problem = constraint.problem(value) if constraint is not None else f"must be {_bounds(t)}, got {value!r}"
+        return ("non_finite" if not math.isfinite(value) else "bad_value"), path, problem
+    if isinstance(t, mi.IntType):
+        if isinstance(value, bool) or not isinstance(value, int):
+            return "bad_type", path, f"must be an integer, got {value!r}"
+        return None if _within(t, value) else ("bad_value", path, f"must be {_bounds(t)}, got {value!r}")
+    if isinstance(t, mi.BoolType):
+        return None if isinstance(value, bool) else ("bad_type", path, f"must be true or false, got {value!r}")
+    if isinstance(t, mi.StrType):
+        return None if isinstance(value, str) else ("bad_type", path, f"must be a string, got {value!r}")
+    if isinstance(t, mi.EnumType):
+        if not isinstance(value, str):
+            return "bad_type", path, f"must be a string, got {value!r}"
+        if value not in {m.value for m in t.cls}:
+            names = choices(t.cls) if issubclass(t.cls, StrEnum) else str([m.value for m in t.cls])
+            return "bad_value", path, f"must be one of {names}, got {value!r}"
+        return None
+    if isinstance(t, mi.ListType):
+        if not isinstance(value, list):
+            return "bad_type", path, f"must be a list, got {value!r}"
+        low, high = t.min_length, t.max_length
+        if (low is not None and len(value) < low) or (high is not None and len(value) > high):
+            size = f"{low}" if low == high else f"{low or 0} to {high}" if high is not None else f"at least {low}"
+            return "bad_shape", path, f"must hold {size} entries, got {len(value)}"
+        for i, item in enumerate(value):
+            fault = _fault(item, t.item_type, f"{path}[{i}]")
+            if fault is not None:
+                return fault
+        return None
+    if isinstance(t, mi.DictType):
+        if not isinstance(value, dict):
+            return "bad_type", path, f"must be a map, got {value!r}"
+        for k, item in value.items():
+            fault = _fault(k, t.key_type, f"{path} key") or _fault(item, t.value_type, f"{path}[{k!r}]")
+            if fault is not None:
+                return fault
+        return None
+    return None

@@ -32,7 +32,6 @@ from uwbquad.common.config import StackConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
 from uwbquad.common.messages import (
-    AnchorCommand,
     AnchorLayout,
     Estimate,
     Message,
@@ -137,7 +136,6 @@ class Dashboard:
         self.anchor_positions = {a.id: np.asarray(a.position, dtype=float) for a in cfg.uwb.anchors}
         self.anchor_occluded = {a.id: a.id in cfg.uwb.occluded for a in cfg.uwb.anchors}
         self.bounds: RoomBounds = room_bounds(np.array(list(self.anchor_positions.values())))
-        self._heavy_tail = {a.id: cfg.uwb.nlos_heavy_tail for a in cfg.uwb.anchors}
 
         self.server = viser.ViserServer(host=host, port=port, label=f"uwbquad {cfg.vehicle}", verbose=False)
         try:
@@ -276,10 +274,9 @@ class Dashboard:
 
     def _nlos_builder(self, anchor_id: int, bias: float, spread: float, dropout: float,
                       heavy: bool) -> Callable[[], Message]:
-        # The anchor keeps the occlusion the UWB service reports when the command is published.
-        return lambda: commands.anchor_command(
-            anchor_id, occluded=self.anchor_occluded.get(anchor_id, False), nlos_bias=bias, nlos_spread=spread,
-            nlos_dropout=dropout, heavy_tail=heavy)
+        # A partial command: the anchor keeps its occlusion.
+        return lambda: commands.anchor_command(anchor_id, nlos_bias=bias, nlos_spread=spread, nlos_dropout=dropout,
+                                               heavy_tail=heavy)
 
     def _on_apply_link(self, client: viser.ClientHandle) -> None:
         c = self.controls
@@ -297,15 +294,8 @@ class Dashboard:
     # Bus thread: commands.
 
     def _anchor_cmd(self, anchor_id: int, occluded: bool) -> Message:
-        """Toggle occlusion, keeping the NLOS settings the UWB service reports for that anchor."""
-        layout = self.layout
-        c = self.controls
-        bias, spread, dropout = c.nlos_bias.value, c.nlos_spread.value, c.nlos_dropout.value
-        if layout is not None and anchor_id in layout.anchor_ids:
-            i = layout.anchor_ids.index(anchor_id)
-            bias, spread, dropout = layout.nlos_bias[i], layout.nlos_spread[i], layout.nlos_dropout[i]
-        return commands.anchor_command(anchor_id, occluded=occluded, nlos_bias=bias, nlos_spread=spread,
-                                       nlos_dropout=dropout, heavy_tail=self._heavy_tail.get(anchor_id, False))
+        """Toggle occlusion; a partial command, so the anchor keeps its NLOS settings."""
+        return commands.anchor_command(anchor_id, occluded=occluded)
 
     def _drain_commands(self, now: float) -> None:
         while not self._closed:
@@ -325,8 +315,6 @@ class Dashboard:
                 continue
             msg.stamp = self.bus.now()
             self.bus.publish(cmd.topic, msg)
-            if isinstance(msg, AnchorCommand):
-                self._heavy_tail[msg.anchor_id] = msg.heavy_tail  # not in AnchorLayout: remember it
             self._say(f"Sent: {cmd.what}")
             log.info("dashboard sent %s", cmd.what)
 

@@ -11,13 +11,13 @@ when one of them has an anchor occluded, and their trajectories may differ freel
 from __future__ import annotations
 
 import logging
-import math
 from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from uwbquad.common.config import UwbConfig
+from uwbquad.common.constraints import NLOS_BIAS, NLOS_DROPOUT, NLOS_SPREAD
 from uwbquad.common.errors import ConfigError
 from uwbquad.services.uwb.multilateration import Fix, Multilaterator
 
@@ -108,11 +108,10 @@ class UwbCore:
         for that anchor. Unknown ids and impossible values raise ConfigError and change nothing."""
         if anchor_id not in self._index:
             raise ConfigError(f"set_anchor: unknown anchor id {anchor_id!r}; anchors are {list(self.ids)}")
-        for name, value in (("nlos_bias", nlos_bias), ("nlos_spread", nlos_spread)):
-            if value is not None and not (math.isfinite(value) and value >= 0.0):
-                raise ConfigError(f"set_anchor {anchor_id}: {name} must be a finite number >= 0, got {value!r}")
-        if nlos_dropout is not None and not (math.isfinite(nlos_dropout) and 0.0 <= nlos_dropout <= 1.0):
-            raise ConfigError(f"set_anchor {anchor_id}: nlos_dropout must be in [0, 1], got {nlos_dropout!r}")
+        for name, rule, value in (("nlos_bias", NLOS_BIAS, nlos_bias), ("nlos_spread", NLOS_SPREAD, nlos_spread),
+                                  ("nlos_dropout", NLOS_DROPOUT, nlos_dropout)):
+            if value is not None:
+                rule.check(f"set_anchor {anchor_id}: {name}", value)
         i = self._index[anchor_id]
         if occluded is not None:
             self._occluded[i] = bool(occluded)

@@ -35,6 +35,7 @@ class UwbService:
         self.tag = np.asarray(truth.position)
 
     def _on_anchor_cmd(self, cmd: AnchorCommand) -> None:
+        # A partial update: a field the command leaves None keeps the anchor's setting (set_anchor).
         try:
             self.core.set_anchor(cmd.anchor_id, occluded=cmd.occluded, nlos_bias=cmd.nlos_bias,
                                  nlos_spread=cmd.nlos_spread, nlos_dropout=cmd.nlos_dropout,
@@ -61,4 +62,5 @@ class UwbService:
         self.bus.publish(Topic.ANCHORS, AnchorLayout(
             stamp=t, anchor_ids=[int(i) for i in s.ids], positions=[float(v) for v in np.ravel(s.positions)],
             occluded=[bool(v) for v in s.occluded], nlos_bias=[float(v) for v in s.nlos_bias],
-            nlos_spread=[float(v) for v in s.nlos_spread], nlos_dropout=[float(v) for v in s.nlos_dropout]))
+            nlos_spread=[float(v) for v in s.nlos_spread], nlos_dropout=[float(v) for v in s.nlos_dropout],
+            heavy_tail=[bool(v) for v in s.heavy_tail]))

@@ -40,14 +40,15 @@ def test_paper_hover_settles_within_15_cm_of_the_setpoint() -> None:
 
 def _garbage_payloads(stamp: float) -> dict[str, bytes]:
     """One malformed payload of each class, named by the reason the bus must count."""
-    good = UwbFix(stamp=stamp, position=[2.0, 4.0, 1.0], n_used=6)
+    good = UwbFix(stamp=stamp, position=[2.0, 4.0, 1.0], n_used=6, residual_rms=0.01, filtered=False)
     body = msgpack.unpackb(encode(good))
     def variant(**changes: object) -> bytes:
         return msgpack.packb({**body, **changes})
     return {
         "garbage": b"\x00\xffnot msgpack at all",
         "wrong_version": variant(v=99),
-        "wrong_type": encode(ImuSample(stamp=stamp)),
+        "wrong_type": encode(ImuSample(stamp=stamp, attitude=[0.0, 0.0, 0.0], rates=[0.0, 0.0, 0.0])),
+        "missing_field": msgpack.packb({k: v for k, v in body.items() if k != "residual_rms"}),
         "bad_shape": variant(position=[1.0, 2.0]),
         "bad_type": variant(position="here"),
         "non_finite": variant(position=[math.nan, 4.0, 1.0]),
@@ -71,7 +72,7 @@ def test_malformed_messages_on_every_key_are_dropped_and_counted_while_the_loop_
                     for payload in _garbage_payloads(stamp).values():
                         session.put(stack.keys.key(topic), payload)
             # Duplicated and reordered sequence numbers: replay one real command twice, then an older one.
-            cmd = Command(stamp=stamp, u=[0.0, 0.0, 0.0], seq=5, boot=12345)
+            cmd = Command(stamp=stamp, u=[0.0, 0.0, 0.0], saturated=False, fix_stamp=-1.0, seq=5, boot=12345)
             for seq in (5, 5, 4):
                 cmd.seq = seq
                 session.put(stack.keys.key(Topic.CMD), encode(cmd))

@@ -24,7 +24,7 @@ from uwbquad.common.bus.zenoh_config import add_zenoh_args, config_from_args, ma
 from uwbquad.common.config import BusConfig, LinkConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Keys, Topic
-from uwbquad.common.messages import LinkCommand, ServiceHealth, UwbFix
+from uwbquad.common.messages import SCHEMA_VERSION, LinkCommand, ServiceHealth, UwbFix
 
 DEADLINE = 5.0  # s: how long any awaited event may take before the test fails
 
@@ -55,11 +55,15 @@ def spinning(*buses: ZenohBus) -> Iterator[None]:
         assert not any(t.is_alive() for t in threads), "spin did not return after stop()"
 
 
+def fix(stamp: float) -> UwbFix:
+    return UwbFix(stamp=stamp, position=[1.0, 2.0, 3.0], n_used=4, residual_rms=0.01, filtered=False)
+
+
 def fix_publisher(bus: ZenohBus, period: float = 0.05) -> float:
     """Publish a fix every `period` s until the test ends (subscriptions take a moment to route);
     returns the time of the first tick."""
     start = bus.now()
-    bus.every(period, lambda now: bus.publish(Topic.FIX, UwbFix(stamp=now, n_used=4, position=[1.0, 2.0, 3.0])),
+    bus.every(period, lambda now: bus.publish(Topic.FIX, fix(now)),
               start=start)
     return start
 
@@ -90,7 +94,7 @@ def test_publish_subscribe_round_trip_through_the_router(zenoh_router: Router, k
         first_seq = inbox.got[0][1].seq
         for i, (t, msg) in enumerate(inbox.got):
             assert msg == UwbFix(stamp=msg.stamp, seq=first_seq + i, boot=uwb.boot, n_used=4,
-                                 position=[1.0, 2.0, 3.0])
+                                 position=[1.0, 2.0, 3.0], residual_rms=0.01, filtered=False)
             assert msg.stamp <= t
         assert {k: v for k, v in est.drop_counts().items() if k.startswith("uwb/fix/")} == {}
 
@@ -146,11 +150,11 @@ def test_link_command_over_zenoh_reconfigures_the_named_service(zenoh_router: Ro
 
 
 def raw_fix(**changes: Any) -> bytes:
-    body: dict[str, Any] = {"t": "fix", "v": 1, "stamp": time.time(), "seq": 0, "boot": 99,
+    body: dict[str, Any] = {"t": "fix", "v": SCHEMA_VERSION, "stamp": time.time(), "seq": 0, "boot": 99,
                             "position": [1.0, 2.0, 3.0], "n_used": 4, "residual_rms": 0.01,
                             "filtered": False}
     body.update(changes)
-    return msgpack.packb(body, use_bin_type=True)
+    return msgpack.packb({k: v for k, v in body.items() if v is not ...}, use_bin_type=True)  # ...: left out
 
 
 def test_malformed_payloads_from_a_raw_publisher_are_dropped_and_counted(
@@ -178,7 +182,8 @@ def test_malformed_payloads_from_a_raw_publisher_are_dropped_and_counted(
             now = time.time()
             payloads = [
                 b"\xc1 not msgpack", raw_fix(v=7), raw_fix(t="cmd"), raw_fix(position=[1.0, 2.0]),
-                raw_fix(residual_rms=math.nan), raw_fix(n_used=None), raw_fix(stamp=now + 60.0),
+                raw_fix(residual_rms=math.nan), raw_fix(n_used=None), raw_fix(n_used=...),
+                raw_fix(stamp=now + 60.0),
                 raw_fix(stamp=now - 60.0), raw_fix(seq=5), raw_fix(seq=5), raw_fix(seq=4),
                 raw_fix(seq=6),  # the only good one after seq 5: last, so it marks the end
             ]
@@ -188,7 +193,7 @@ def test_malformed_payloads_from_a_raw_publisher_are_dropped_and_counted(
         pub.undeclare()
         assert {k: v for k, v in est.drop_counts().items() if k.startswith("uwb/fix/")} == {
             "uwb/fix/garbage": 1, "uwb/fix/wrong_version": 1, "uwb/fix/wrong_type": 1,
-            "uwb/fix/bad_shape": 1, "uwb/fix/non_finite": 1, "uwb/fix/bad_type": 1,
+            "uwb/fix/bad_shape": 1, "uwb/fix/non_finite": 1, "uwb/fix/bad_type": 1, "uwb/fix/missing_field": 1,
             "uwb/fix/future_stamp": 1, "uwb/fix/stale_stamp": 1, "uwb/fix/duplicate_seq": 1,
             "uwb/fix/out_of_order": 1}
         assert est.received == received_before + len(payloads)
@@ -275,7 +280,7 @@ def test_no_thread_is_left_alive_after_close(zenoh_router: Router, keys: Keys) -
     est.close()
     est.close()  # idempotent
     assert wait_until(lambda: set(threading.enumerate()) <= baseline), set(threading.enumerate()) - baseline
-    uwb.publish(Topic.FIX, UwbFix(stamp=0.0))
+    uwb.publish(Topic.FIX, fix(0.0))
     assert uwb.drop_counts()["uwb/fix/bus_closed"] == 1
 
 

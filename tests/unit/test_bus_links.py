@@ -90,9 +90,10 @@ def test_link_command_changes_the_link_subscriptions_hold() -> None:
     table = LinkTable("estimator", 0)
     link = table.link("uwb/fix")
     assert link.ideal
-    assert not table.apply(LinkCommand(stamp=0.0, service="controller", topic="uwb/fix", delay=1.0))
+    assert not table.apply(LinkCommand(stamp=0.0, service="controller", topic="uwb/fix", delay=1.0, jitter=0.0,
+                                       loss=0.0))
     assert link.ideal
-    assert table.apply(LinkCommand(stamp=0.0, service="estimator", topic="uwb/fix", delay=0.25, loss=0.0))
+    assert table.apply(LinkCommand(stamp=0.0, service="estimator", topic="uwb/fix", delay=0.25, jitter=0.0, loss=0.0))
     assert table.link("uwb/fix") is link
     assert link.draw() == 0.25
 
@@ -100,7 +101,7 @@ def test_link_command_changes_the_link_subscriptions_hold() -> None:
 def test_unknown_topic_is_refused() -> None:
     table = LinkTable("estimator", 0)
     with pytest.raises(ConfigError, match="uwb/fixx"):
-        table.apply(LinkCommand(stamp=0.0, service="estimator", topic="uwb/fixx"))
+        table.apply(LinkCommand(stamp=0.0, service="estimator", topic="uwb/fixx", delay=0.0, jitter=0.0, loss=0.0))
 
 
 @pytest.mark.parametrize(("kwargs", "field"), [

@@ -21,7 +21,7 @@ from uwbquad.common.bus import SimBus, SimLoop, key_matches
 from uwbquad.common.config import BusConfig, LinkConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Keys, Topic
-from uwbquad.common.messages import Command, LinkCommand, ServiceHealth, UwbFix
+from uwbquad.common.messages import SCHEMA_VERSION, Command, LinkCommand, ServiceHealth, UwbFix
 
 KEYS = Keys("test", "uav0")
 FIX_KEY = KEYS.key(Topic.FIX)
@@ -42,9 +42,21 @@ class Recorder:
         return [m.seq for _, m in self.got]
 
 
+def fix(stamp: float) -> UwbFix:
+    return UwbFix(stamp=stamp, position=[1.0, 2.0, 3.0], n_used=4, residual_rms=0.01, filtered=False)
+
+
+def cmd(stamp: float) -> Command:
+    return Command(stamp=stamp, u=[0.0, 0.0, 0.0], saturated=False, fix_stamp=-1.0)
+
+
+def link_cmd(stamp: float, topic: str, delay: float) -> LinkCommand:
+    return LinkCommand(stamp=stamp, service="estimator", topic=topic, delay=delay, jitter=0.0, loss=0.0)
+
+
 def fix_body(**changes: Any) -> dict[str, Any]:
     """The wire form of a valid UwbFix, written out by hand (not by our encoder)."""
-    body: dict[str, Any] = {"t": "fix", "v": 1, "stamp": 1.0, "seq": 0, "boot": 12345,
+    body: dict[str, Any] = {"t": "fix", "v": SCHEMA_VERSION, "stamp": 1.0, "seq": 0, "boot": 12345,
                             "position": [1.0, 2.0, 3.0], "n_used": 4, "residual_rms": 0.01,
                             "filtered": False}
     body.update(changes)
@@ -60,7 +72,7 @@ def fix_drops(bus: SimBus) -> dict[str, int]:
 
 
 def publish_fixes(bus: SimBus, period: float, start: float | None = None) -> None:
-    bus.every(period, lambda now: bus.publish(Topic.FIX, UwbFix(stamp=now)), start=start)
+    bus.every(period, lambda now: bus.publish(Topic.FIX, fix(now)), start=start)
 
 
 # Delivery and timers.
@@ -73,7 +85,7 @@ def test_zero_delay_delivery_runs_after_the_publishing_event_at_the_same_time() 
 
     def burst(now: float) -> None:
         for _ in range(3):
-            uwb.publish(Topic.FIX, UwbFix(stamp=now))
+            uwb.publish(Topic.FIX, fix(now))
         events.append("published")
 
     uwb.every(10.0, burst, start=0.5)
@@ -103,8 +115,8 @@ def test_publish_sets_seq_per_topic_and_the_bus_boot() -> None:
     est.subscribe(Topic.FIX, UwbFix, fixes)
     est.subscribe(Topic.CMD, Command, cmds)
     for _ in range(3):
-        uwb.publish(Topic.FIX, UwbFix(stamp=0.0))
-    uwb.publish(Topic.CMD, Command(stamp=0.0))
+        uwb.publish(Topic.FIX, fix(0.0))
+    uwb.publish(Topic.CMD, cmd(0.0))
     loop.run_until(0.0)
     assert fixes.seqs == [0, 1, 2]
     assert cmds.seqs == [0]
@@ -233,7 +245,7 @@ def test_jitter_that_reorders_drops_the_late_messages_as_out_of_order() -> None:
 
     def publish(now: float) -> None:
         if now < 20.0:
-            uwb.publish(Topic.FIX, UwbFix(stamp=now))
+            uwb.publish(Topic.FIX, fix(now))
             published.append(now)
 
     uwb.every(0.01, publish)
@@ -252,8 +264,7 @@ def test_link_command_changes_the_named_service_link_at_run_time() -> None:
     est.subscribe(Topic.FIX, UwbFix, est_rec)
     ctl.subscribe(Topic.FIX, UwbFix, ctl_rec)
     publish_fixes(uwb, 0.1, start=0.05)
-    dash.every(100.0, lambda now: dash.publish(Topic.LINK_CMD, LinkCommand(
-        stamp=now, service="estimator", topic="uwb/fix", delay=0.3)), start=1.0)
+    dash.every(100.0, lambda now: dash.publish(Topic.LINK_CMD, link_cmd(now, "uwb/fix", 0.3)), start=1.0)
     loop.run_until(3.0)
     latency = [(round(m.stamp, 6), round(t - m.stamp, 6)) for t, m in est_rec.got]
     assert all(lat == 0.0 for stamp, lat in latency if stamp < 1.0)
@@ -265,7 +276,7 @@ def test_link_command_changes_the_named_service_link_at_run_time() -> None:
 def test_link_command_for_an_unknown_topic_is_counted_not_applied() -> None:
     loop = SimLoop(0)
     dash, est = loop.bus("dashboard", KEYS), loop.bus("estimator", KEYS)
-    dash.publish(Topic.LINK_CMD, LinkCommand(stamp=0.0, service="estimator", topic="nope", delay=1.0))
+    dash.publish(Topic.LINK_CMD, link_cmd(0.0, "nope", 1.0))
     loop.run_until(0.0)
     assert est.drop_counts() == {"control/link/unknown_topic": 1}
     assert "nope" not in est.links.settings()
@@ -305,14 +316,20 @@ MALFORMED = [
     ("garbage", b"\xc1\x00\xff"),
     ("garbage", b""),
     ("garbage", pack([1, 2, 3])),
-    ("wrong_version", pack(fix_body(v=2))),
+    ("wrong_version", pack(fix_body(v=SCHEMA_VERSION + 1))),
+    ("wrong_version", pack(fix_body(v=SCHEMA_VERSION - 1))),
+    ("wrong_version", pack({k: v for k, v in fix_body(v=1, extra=1).items() if k != "n_used"})),  # other layout
     ("wrong_type", pack(fix_body(t="cmd"))),
     ("missing_field", pack({k: v for k, v in fix_body().items() if k != "n_used"})),
     ("missing_field", pack({k: v for k, v in fix_body().items() if k != "seq"})),
+    ("missing_field", pack({k: v for k, v in fix_body().items() if k != "v"})),
+    ("missing_field", pack({k: v for k, v in fix_body().items() if k != "t"})),
     ("unknown_field", pack(fix_body(extra=1))),
     ("bad_type", pack(fix_body(n_used="4"))),
     ("bad_type", pack(fix_body(position="1,2,3"))),
     ("bad_type", pack(fix_body(filtered=1))),
+    ("bad_type", pack(fix_body(residual_rms=None))),
+    ("bad_type", pack(fix_body(stamp="now"))),
     ("bad_shape", pack(fix_body(position=[1.0, 2.0]))),
     ("bad_shape", pack(fix_body(position=[1.0, 2.0, 3.0, 4.0]))),
     ("non_finite", pack(fix_body(position=[1.0, math.nan, 3.0]))),
@@ -372,8 +389,8 @@ def test_each_subscription_keeps_its_own_sequence_state() -> None:
     a, b = Recorder(est), Recorder(est)
     est.subscribe(Topic.FIX, UwbFix, a)
     est.subscribe(Topic.FIX, UwbFix, b)
-    uwb.publish(Topic.FIX, UwbFix(stamp=0.0))
-    uwb.publish(Topic.FIX, UwbFix(stamp=0.0))
+    uwb.publish(Topic.FIX, fix(0.0))
+    uwb.publish(Topic.FIX, fix(0.0))
     loop.run_until(0.0)
     assert a.seqs == b.seqs == [0, 1]
     assert fix_drops(est) == {}
@@ -509,7 +526,7 @@ def test_closed_bus_stops_its_timers_and_deliveries() -> None:
     loop.run_until(5.0)
     assert len(rec.got) == 5      # fixes 0.1 .. 0.5 arrived by 1.0; the rest were in flight or later
     assert len(ticks) == 10
-    est.publish(Topic.CMD, Command(stamp=5.0))
+    est.publish(Topic.CMD, cmd(5.0))
     assert est.drop_counts()["cmd/bus_closed"] == 1
 
 
@@ -525,8 +542,8 @@ def test_unknown_topic_and_alive_publication_are_refused() -> None:
     loop = SimLoop(0)
     bus = loop.bus("uwb", KEYS)
     with pytest.raises(ConfigError, match="topic"):
-        bus.publish("no/such", UwbFix(stamp=0.0))
+        bus.publish("no/such", fix(0.0))
     with pytest.raises(ConfigError, match="liveliness"):
-        bus.publish(Topic.ALIVE, UwbFix(stamp=0.0))
+        bus.publish(Topic.ALIVE, fix(0.0))
     with pytest.raises(ConfigError, match="liveliness"):
         bus.subscribe(Topic.ALIVE, UwbFix, lambda m: None)

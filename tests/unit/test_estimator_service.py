@@ -19,7 +19,8 @@ def _fly(fixes: list[tuple[float, float, int]]) -> list[Estimate]:
     loop.bus("probe", KEYS).subscribe(Topic.ESTIMATE, Estimate, got.append)
     for k, (x, y, n_used) in enumerate(fixes):
         t = 0.05 * (k + 1)
-        loop.schedule(t, src.publish, Topic.FIX, UwbFix(stamp=t, position=[x, y, 1.0], n_used=n_used))
+        loop.schedule(t, src.publish, Topic.FIX, UwbFix(stamp=t, position=[x, y, 1.0], n_used=n_used,
+                                                            residual_rms=0.0, filtered=False))
     loop.run_until(0.05 * (len(fixes) + 1))
     return got
 
@@ -37,7 +38,8 @@ def test_a_reset_waits_again_for_two_agreeing_fixes() -> None:
     src = loop.bus("uwb", KEYS)
     for k, (x, y) in enumerate([(3.0, 3.0), (3.0, 3.0)]):
         t = 0.05 * (k + 1)
-        loop.schedule(t, src.publish, Topic.FIX, UwbFix(stamp=t, position=[x, y, 1.0], n_used=6))
+        loop.schedule(t, src.publish, Topic.FIX, UwbFix(stamp=t, position=[x, y, 1.0], n_used=6,
+                                                            residual_rms=0.0, filtered=False))
     loop.run_until(0.2)
     assert service.core.initialised
     src.publish(Topic.ESTIMATOR_CMD, EstimatorCommand(stamp=0.2, kind="kf", sigma=3.0, reset=True))

@@ -1,0 +1,110 @@
+"""The rules on numbers that configuration and messages share, each written once.
+
+A `Constraint` is a finite number within optional bounds, with the unit it is in and the words of its
+error. Configuration calls `check` (ConfigError naming the field); a message field carries `meta` in
+its annotation, so msgspec applies the same bounds while decoding, and the decoder's refusal quotes
+the same words (`common.messages`). The dashboard's commands are refused by the message's own
+validation, so a rule here is the only copy of it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import msgspec
+
+from uwbquad.common.errors import ConfigError
+
+FLOAT_MAX = 1.7976931348623157e308  # the largest finite double: bounds at +-FLOAT_MAX refuse NaN and inf
+
+# The key under which a message field's msgspec.Meta carries its Constraint (read by the decoder's
+# refusal to word its error).
+META_KEY = "constraint"
+
+
+@dataclass(frozen=True, eq=False)
+class Constraint:
+    """A finite number with optional bounds (gt/ge below, lt/le above) in `unit` (SI; "" for none).
+
+    `noun` names what kind of number it is in errors ("a probability"); `name` names the rule itself.
+    """
+
+    name: str
+    unit: str = ""
+    gt: float | None = None
+    ge: float | None = None
+    lt: float | None = None
+    le: float | None = None
+    noun: str = ""
+
+    def holds(self, value: float) -> bool:
+        """Whether `value` is finite and within the bounds."""
+        return (math.isfinite(value)
+                and (self.gt is None or value > self.gt) and (self.ge is None or value >= self.ge)
+                and (self.lt is None or value < self.lt) and (self.le is None or value <= self.le))
+
+    @property
+    def rule(self) -> str:
+        """The bounds as a person reads them: ">= 0 s", "> 0", "a probability in [0, 1]", "a finite number"."""
+        low = (f"{self.gt:g}", "(") if self.gt is not None else (f"{self.ge:g}", "[") if self.ge is not None else None
+        high = (f"{self.lt:g}", ")") if self.lt is not None else (f"{self.le:g}", "]") if self.le is not None else None
+        unit = f" {self.unit}" if self.unit else ""
+        if low is not None and high is not None:
+            text = f"in {low[1]}{low[0]}, {high[0]}{high[1]}{unit}"
+        elif low is not None:
+            text = f"{'>' if low[1] == '(' else '>='} {low[0]}{unit}"
+        elif high is not None:
+            text = f"{'<' if high[1] == ')' else '<='} {high[0]}{unit}"
+        else:
+            return self.noun or "a finite number"
+        return f"{self.noun} {text}" if self.noun else text
+
+    def problem(self, value: object) -> str:
+        """What is wrong with `value`, to follow the field's name: "must be >= 0 s, got -0.1 s"."""
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            return f"must be a number, got {value!r}"
+        if not math.isfinite(value):
+            return f"must be a finite number, got {value!r}"
+        unit = f" {self.unit}" if self.unit else ""
+        return f"must be {self.rule}, got {value:g}{unit}"
+
+    def check(self, what: str, value: float) -> float:
+        """`value` if it holds, else ConfigError "<what> must be ..., got ..."."""
+        if isinstance(value, bool) or not isinstance(value, int | float) or not self.holds(value):
+            raise ConfigError(f"{what} {self.problem(value)}")
+        return value
+
+    def check_all(self, what: str, values: Iterable[float]) -> None:
+        """check() each of `values`, naming the bad one as what[i]."""
+        for i, v in enumerate(values):
+            self.check(f"{what}[{i}]", v)
+
+    @property
+    def meta(self) -> msgspec.Meta:
+        """The same bounds for a msgspec annotation (finite too: open sides get +-FLOAT_MAX)."""
+        bounds: dict[str, Any] = {"description": self.name, "extra": {META_KEY: self}}
+        bounds.update({"gt": self.gt} if self.gt is not None else {"ge": -FLOAT_MAX if self.ge is None else self.ge})
+        bounds.update({"lt": self.lt} if self.lt is not None else {"le": FLOAT_MAX if self.le is None else self.le})
+        return msgspec.Meta(**bounds)
+
+
+# General rules.
+FINITE = Constraint("finite")
+POSITIVE = Constraint("positive", gt=0.0)
+NON_NEGATIVE = Constraint("non-negative", ge=0.0)
+PROBABILITY = Constraint("probability", ge=0.0, le=1.0, noun="a probability")
+OPEN_PROBABILITY = Constraint("probability strictly between 0 and 1", gt=0.0, lt=1.0, noun="a probability")
+
+# Physical quantities with their unit.
+RANGE = Constraint("two-way range", unit="m", ge=0.0)
+SIGMA = Constraint("MCC kernel size sigma", gt=0.0)
+LINK_DELAY = Constraint("link delay", unit="s", ge=0.0)
+LINK_JITTER = Constraint("link jitter (std of the delay)", unit="s", ge=0.0)
+LINK_LOSS = Constraint("link loss probability", ge=0.0, le=1.0, noun="a probability")
+NLOS_BIAS = Constraint("NLOS bias (excess path when occluded)", unit="m", ge=0.0)
+NLOS_SPREAD = Constraint("NLOS spread (extra std when occluded)", unit="m", ge=0.0)
+NLOS_DROPOUT = Constraint("NLOS dropout (extra probability of a missing range)", ge=0.0, le=1.0,
+                          noun="a probability")
