@@ -8,7 +8,6 @@ publish the same messages consume the same random stream even when a link is rec
 
 from __future__ import annotations
 
-import math
 import zlib
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -16,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from uwbquad.common.config import LinkConfig
+from uwbquad.common.constraints import LINK_DELAY, LINK_JITTER, LINK_LOSS
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
 from uwbquad.common.messages import LinkCommand
@@ -44,12 +44,9 @@ class LinkSettings:
     loss: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("delay", "jitter"):
-            value = getattr(self, name)
-            if not math.isfinite(value) or value < 0:
-                raise ConfigError(f"link {name} must be a finite number >= 0, got {value!r}")
-        if not math.isfinite(self.loss) or not 0.0 <= self.loss <= 1.0:
-            raise ConfigError(f"link loss must be a probability in [0, 1], got {self.loss!r}")
+        LINK_DELAY.check("link delay", self.delay)
+        LINK_JITTER.check("link jitter", self.jitter)
+        LINK_LOSS.check("link loss", self.loss)
 
     @property
     def ideal(self) -> bool:
@@ -125,7 +122,7 @@ class LinkTable:
 
     def apply(self, cmd: LinkCommand) -> bool:
         """Apply `cmd` if it names this service; True if it did. Raises ConfigError for an unknown
-        topic (LinkCommand.check has already validated delay, jitter and loss)."""
+        topic (decoding the LinkCommand has already checked delay, jitter and loss)."""
         if cmd.service != self.service:
             return False
         self.set(cmd.topic, LinkSettings(cmd.delay, cmd.jitter, cmd.loss))

@@ -56,9 +56,8 @@ def test_occluding_an_anchor_on_the_page_makes_the_uwb_service_range_it_as_nlos(
     wait_for(lambda: any(c.anchor_id == anchor and c.occluded for c in rec.anchor_cmds), 20,
              f"the dashboard's command occluding anchor {anchor}")
     sent = next(c for c in rec.anchor_cmds if c.anchor_id == anchor and c.occluded)
-    # The command keeps the NLOS settings the UWB service holds for the anchor.
-    assert (sent.nlos_bias, sent.nlos_spread, sent.nlos_dropout) == (
-        live.cfg.uwb.nlos_bias, live.cfg.uwb.nlos_spread, live.cfg.uwb.nlos_dropout)
+    # A partial command: the anchor keeps the NLOS settings the UWB service holds for it.
+    assert (sent.nlos_bias, sent.nlos_spread, sent.nlos_dropout, sent.heavy_tail) == (None, None, None, None)
     wait_for(lambda: nlos_since(sent.stamp), 20, f"the UWB service to range anchor {anchor} as NLOS")
 
     def layout_occluded() -> bool:
@@ -66,6 +65,11 @@ def test_occluding_an_anchor_on_the_page_makes_the_uwb_service_range_it_as_nlos(
         return lay is not None and lay.occluded[lay.anchor_ids.index(anchor)]
 
     wait_for(layout_occluded, 20, f"the anchor layout to report anchor {anchor} occluded")
+    lay = rec.layout
+    assert lay is not None
+    i = lay.anchor_ids.index(anchor)
+    assert (lay.nlos_bias[i], lay.nlos_spread[i], lay.nlos_dropout[i], lay.heavy_tail[i]) == (
+        live.cfg.uwb.nlos_bias, live.cfg.uwb.nlos_spread, live.cfg.uwb.nlos_dropout, live.cfg.uwb.nlos_heavy_tail)
     # The page shows it, from the layout the UWB service publishes.
     expect(live.page.get_by_text(re.compile(rf"anchors occluded\s*{anchor}\b"))).to_be_visible(timeout=UI_TIMEOUT)
     expect(live.page.get_by_role("checkbox", name=f"occlude anchor {anchor}")).to_be_checked()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import pytest
 
@@ -74,3 +75,30 @@ def test_impossible_nlos_settings_are_refused(bias: float, spread: float, dropou
     with pytest.raises(ConfigError, match=field):
         commands.anchor_command(0, occluded=True, nlos_bias=bias, nlos_spread=spread, nlos_dropout=dropout,
                                 heavy_tail=False)
+
+
+def test_an_occlusion_toggle_is_a_partial_command_that_keeps_the_nlos_settings() -> None:
+    back = decode(encode(commands.anchor_command(3, occluded=True)), AnchorCommand)
+    assert (back.anchor_id, back.occluded) == (3, True)
+    assert (back.nlos_bias, back.nlos_spread, back.nlos_dropout, back.heavy_tail) == (None, None, None, None)
+
+
+def test_nlos_settings_alone_keep_the_occlusion() -> None:
+    cmd = commands.anchor_command(1, nlos_bias=0.8, nlos_spread=0.2, nlos_dropout=0.1, heavy_tail=True)
+    assert cmd.occluded is None and (cmd.nlos_bias, cmd.heavy_tail) == (0.8, True)
+
+
+@pytest.mark.parametrize(("build", "words"), [
+    (lambda: commands.link_command(-0.01, 0.0, 0.0), "link delay must be >= 0 s, got -0.01 s"),
+    (lambda: commands.link_command(0.0, math.nan, 0.0), "link jitter must be a finite number, got nan"),
+    (lambda: commands.estimator_command("mcc_kf", 0.0), "estimator sigma must be > 0, got 0"),
+    (lambda: commands.estimator_command("ukf", 1.0),
+     "estimator kind must be one of 'kf', 'mcc_kf' or 'gated_kf', got 'ukf'"),
+    (lambda: commands.anchor_command(0, nlos_dropout=1.2), "NLOS dropout must be a probability in [0, 1], got 1.2"),
+    (lambda: commands.anchor_command(0, occluded="yes"), "occlusion must be true or false, got 'yes'"),  # type: ignore[arg-type]
+    (lambda: commands.setpoint_command(3.0, 3.0, math.inf, BOUNDS), "setpoint psi must be a finite number, got inf"),
+])
+def test_a_refusal_reads_in_the_pages_words_and_the_shared_rules(build: Callable[[], object], words: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        build()
+    assert str(err.value) == words
