@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from uwbquad.common.constraints import (
+    COUNT,
     FINITE,
     LINK_DELAY,
     LINK_JITTER,
@@ -113,8 +114,7 @@ class UwbConfig:
         PROBABILITY.check("uwb.fix_fail_prob", self.fix_fail_prob)
         POSITIVE.check("uwb.max_residual", self.max_residual)
         _member("uwb.fix_mode", FixMode, self.fix_mode)
-        if self.median_window < 0:
-            raise ConfigError(f"uwb.median_window must be >= 0, got {self.median_window}")
+        COUNT.check("uwb.median_window", self.median_window)
         for a in self.occluded:
             if a not in ids:
                 raise ConfigError(f"uwb.occluded names anchor {a}, which is not among {ids}")
@@ -190,8 +190,7 @@ class EstimatorConfig:
         if len(self.initial_state) != 10:
             raise ConfigError(f"estimator.initial_state must have 10 entries, got {len(self.initial_state)}")
         FINITE.check_all("estimator.initial_state", self.initial_state)
-        if self.relock_after < 0:
-            raise ConfigError(f"estimator.relock_after must be >= 0 steps, got {self.relock_after}")
+        COUNT.check("estimator.relock_after", self.relock_after)
         OPEN_PROBABILITY.check("estimator.gate_probability", self.gate_probability)
 
     @property
@@ -276,8 +275,7 @@ class StackConfig:
     bus: BusConfig = field(default_factory=BusConfig)
 
     def __post_init__(self) -> None:
-        if self.seed < 0:
-            raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        COUNT.check("seed", self.seed)
 
 
 def _convert(tp: Any, value: Any, path: str) -> Any:

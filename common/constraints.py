@@ -27,7 +27,8 @@ META_KEY = "constraint"
 
 @dataclass(frozen=True, eq=False)
 class Constraint:
-    """A finite number with optional bounds (gt/ge below, lt/le above) in `unit` (SI; "" for none).
+    """A finite number with optional bounds (gt/ge below, lt/le above) in `unit` (SI; "" for none);
+    with `integer`, an integer (a count, an index).
 
     `noun` names what kind of number it is in errors ("a probability"); `name` names the rule itself.
     """
@@ -39,9 +40,12 @@ class Constraint:
     lt: float | None = None
     le: float | None = None
     noun: str = ""
+    integer: bool = False
 
     def holds(self, value: float) -> bool:
-        """Whether `value` is finite and within the bounds."""
+        """Whether `value` is finite (an integer, for an integer rule) and within the bounds."""
+        if self.integer and (isinstance(value, bool) or not isinstance(value, int)):
+            return False
         return (math.isfinite(value)
                 and (self.gt is None or value > self.gt) and (self.ge is None or value >= self.ge)
                 and (self.lt is None or value < self.lt) and (self.le is None or value <= self.le))
@@ -65,7 +69,9 @@ class Constraint:
     def problem(self, value: object) -> str:
         """What is wrong with `value`, to follow the field's name: "must be >= 0 s, got -0.1 s"."""
         if isinstance(value, bool) or not isinstance(value, int | float):
-            return f"must be a number, got {value!r}"
+            return f"must be {'an integer' if self.integer else 'a number'}, got {value!r}"
+        if self.integer and not isinstance(value, int):
+            return f"must be an integer, got {value!r}"
         if not math.isfinite(value):
             return f"must be a finite number, got {value!r}"
         unit = f" {self.unit}" if self.unit else ""
@@ -84,8 +90,11 @@ class Constraint:
 
     @property
     def meta(self) -> msgspec.Meta:
-        """The same bounds for a msgspec annotation (finite too: open sides get +-FLOAT_MAX)."""
+        """The same bounds for a msgspec annotation (a float's open sides get +-FLOAT_MAX: finite)."""
         bounds: dict[str, Any] = {"description": self.name, "extra": {META_KEY: self}}
+        if self.integer:
+            bounds.update({k: getattr(self, k) for k in ("gt", "ge", "lt", "le") if getattr(self, k) is not None})
+            return msgspec.Meta(**bounds)
         bounds.update({"gt": self.gt} if self.gt is not None else {"ge": -FLOAT_MAX if self.ge is None else self.ge})
         bounds.update({"lt": self.lt} if self.lt is not None else {"le": FLOAT_MAX if self.le is None else self.le})
         return msgspec.Meta(**bounds)
@@ -97,6 +106,8 @@ POSITIVE = Constraint("positive", gt=0.0)
 NON_NEGATIVE = Constraint("non-negative", ge=0.0)
 PROBABILITY = Constraint("probability", ge=0.0, le=1.0, noun="a probability")
 OPEN_PROBABILITY = Constraint("probability strictly between 0 and 1", gt=0.0, lt=1.0, noun="a probability")
+
+COUNT = Constraint("count", ge=0, integer=True)
 
 # Physical quantities with their unit.
 RANGE = Constraint("two-way range", unit="m", ge=0.0)

@@ -25,6 +25,7 @@ import msgspec
 from msgspec import inspect as mi
 
 from uwbquad.common.constraints import (
+    COUNT,
     FINITE,
     LINK_DELAY,
     LINK_JITTER,
@@ -45,7 +46,7 @@ SCHEMA_VERSION = 2
 
 Finite = Annotated[float, FINITE.meta]
 Range = Annotated[float, RANGE.meta]
-Seq = Annotated[int, msgspec.Meta(ge=0)]
+Seq = Annotated[int, COUNT.meta]
 Vec3 = Annotated[list[Finite], msgspec.Meta(min_length=3, max_length=3)]
 Vec5 = Annotated[list[Finite], msgspec.Meta(min_length=5, max_length=5)]
 Vec10 = Annotated[list[Finite], msgspec.Meta(min_length=10, max_length=10)]
@@ -325,9 +326,12 @@ def _within(t: mi.FloatType | mi.IntType, value: float) -> bool:
             and (t.lt is None or value < t.lt) and (t.le is None or value <= t.le))
 
 
-def _bounds(t: mi.FloatType | mi.IntType) -> str:
+def _outside(t: mi.FloatType | mi.IntType, value: float, constraint: Constraint | None) -> str:
+    """What is wrong with a number outside t's bounds: the shared rule's words where it has one."""
+    if constraint is not None:
+        return constraint.problem(value)
     parts = [f"{op} {b:g}" for op, b in ((">", t.gt), (">=", t.ge), ("<", t.lt), ("<=", t.le)) if b is not None]
-    return " and ".join(parts)
+    return f"must be {' and '.join(parts)}, got {value!r}"
 
 
 def _fault(value: Any, t: mi.Type, path: str) -> tuple[str, str, str] | None:
@@ -346,12 +350,11 @@ def _fault(value: Any, t: mi.Type, path: str) -> tuple[str, str, str] | None:
             return "bad_type", path, f"must be a number, got {value!r}"
         if _within(t, value):
             return None
-        problem = constraint.problem(value) if constraint is not None else f"must be {_bounds(t)}, got {value!r}"
-        return ("non_finite" if not math.isfinite(value) else "bad_value"), path, problem
+        return ("non_finite" if not math.isfinite(value) else "bad_value"), path, _outside(t, value, constraint)
     if isinstance(t, mi.IntType):
         if isinstance(value, bool) or not isinstance(value, int):
             return "bad_type", path, f"must be an integer, got {value!r}"
-        return None if _within(t, value) else ("bad_value", path, f"must be {_bounds(t)}, got {value!r}")
+        return None if _within(t, value) else ("bad_value", path, _outside(t, value, constraint))
     if isinstance(t, mi.BoolType):
         return None if isinstance(value, bool) else ("bad_type", path, f"must be true or false, got {value!r}")
     if isinstance(t, mi.StrType):

@@ -9,8 +9,9 @@ from typing import Any
 
 import pytest
 
-from uwbquad.common.config import EstimatorConfig, LinkConfig, PlantConfig, UwbConfig
+from uwbquad.common.config import EstimatorConfig, LinkConfig, PlantConfig, StackConfig, UwbConfig
 from uwbquad.common.constraints import (
+    COUNT,
     FINITE,
     LINK_DELAY,
     LINK_JITTER,
@@ -31,6 +32,7 @@ from uwbquad.common.messages import (
     LinkCommand,
     Message,
     Setpoint,
+    UwbFix,
     decode,
     encode,
 )
@@ -136,3 +138,16 @@ def test_the_words_carry_the_rule_and_the_unit() -> None:
     assert FINITE.problem("x") == "must be a number, got 'x'"
     with pytest.raises(ConfigError, match="must be a number"):
         POSITIVE.check("flag", True)  # a bool is no number here, as on the wire
+
+
+def test_a_count_is_a_non_negative_integer_in_configuration_and_on_the_wire() -> None:
+    for bad in (-1, 1.0, True):
+        assert not COUNT.holds(bad)
+        with pytest.raises(ConfigError, match=r"^seed must be"):
+            StackConfig(seed=bad)  # type: ignore[arg-type]
+    fix = UwbFix(stamp=0.0, seq=-1, position=[0.0, 0.0, 0.0], n_used=0, residual_rms=0.0, filtered=False)
+    with pytest.raises(MessageError) as err:
+        decode(encode(fix), UwbFix)
+    assert (err.value.reason, err.value.field, err.value.problem) == ("bad_value", "seq", COUNT.problem(-1))
+    assert COUNT.problem(-1) == "must be >= 0, got -1"
+    StackConfig(seed=0)
