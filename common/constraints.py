@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
+from numbers import Integral, Real
 from typing import Any
 
 import msgspec
@@ -44,7 +45,7 @@ class Constraint:
 
     def holds(self, value: float) -> bool:
         """Whether `value` is finite (an integer, for an integer rule) and within the bounds."""
-        if self.integer and (isinstance(value, bool) or not isinstance(value, int)):
+        if self.integer and (isinstance(value, bool) or not isinstance(value, Integral)):
             return False
         return (math.isfinite(value)
                 and (self.gt is None or value > self.gt) and (self.ge is None or value >= self.ge)
@@ -68,9 +69,9 @@ class Constraint:
 
     def problem(self, value: object) -> str:
         """What is wrong with `value`, to follow the field's name: "must be >= 0 s, got -0.1 s"."""
-        if isinstance(value, bool) or not isinstance(value, int | float):
+        if isinstance(value, bool) or not isinstance(value, Real):
             return f"must be {'an integer' if self.integer else 'a number'}, got {value!r}"
-        if self.integer and not isinstance(value, int):
+        if self.integer and not isinstance(value, Integral):
             return f"must be an integer, got {value!r}"
         if not math.isfinite(value):
             return f"must be a finite number, got {value!r}"
@@ -79,7 +80,7 @@ class Constraint:
 
     def check(self, what: str, value: float) -> float:
         """`value` if it holds, else ConfigError "<what> must be ..., got ..."."""
-        if isinstance(value, bool) or not isinstance(value, int | float) or not self.holds(value):
+        if isinstance(value, bool) or not isinstance(value, Real) or not self.holds(value):
             raise ConfigError(f"{what} {self.problem(value)}")
         return value
 
