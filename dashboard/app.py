@@ -184,8 +184,7 @@ class Dashboard:
     def _occlusion_handler(self, anchor_id: int) -> Callable[[viser.ClientHandle], None]:
         def handler(client: viser.ClientHandle) -> None:
             c = self.controls
-            self._queue(OcclusionRequest(anchor_id, bool(c.occlude[anchor_id].value), c.nlos_bias.value,
-                                         c.nlos_spread.value, c.nlos_dropout.value), client)
+            self._queue(OcclusionRequest(anchor_id, bool(c.occlude[anchor_id].value)), client)
         return handler
 
     def _on_apply_nlos(self, client: viser.ClientHandle) -> None:

@@ -29,7 +29,6 @@ from uwbquad.common.config import StackConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
 from uwbquad.common.messages import (
-    AnchorCommand,
     AnchorLayout,
     Estimate,
     Message,
@@ -101,14 +100,10 @@ class EstimatorRequest:
 
 @dataclass(frozen=True)
 class OcclusionRequest:
-    """Occlude or clear one anchor, keeping the NLOS settings the UWB service reports for it (the
-    page's NLOS values, m and probability, are used for an anchor it has not reported)."""
+    """Occlude or clear one anchor; a partial AnchorCommand, so the anchor keeps its NLOS settings."""
 
     anchor_id: int
     occluded: bool
-    nlos_bias: float
-    nlos_spread: float
-    nlos_dropout: float
 
     def describe(self) -> str:
         return f"{'occlude' if self.occluded else 'clear'} anchor {self.anchor_id}"
@@ -116,8 +111,8 @@ class OcclusionRequest:
 
 @dataclass(frozen=True)
 class NlosRequest:
-    """The same NLOS settings for every anchor, each keeping its occlusion: bias m, spread m (std),
-    extra dropout probability, heavy-tailed excess."""
+    """The same NLOS settings for every anchor, each keeping its occlusion (partial AnchorCommands):
+    bias m, spread m (std), extra dropout probability, heavy-tailed excess."""
 
     nlos_bias: float
     nlos_spread: float
@@ -243,7 +238,6 @@ class DashboardState:
             a.id: np.asarray(a.position, dtype=float) for a in cfg.uwb.anchors}
         self.anchor_occluded: dict[int, bool] = {a.id: a.id in cfg.uwb.occluded for a in cfg.uwb.anchors}
         self.bounds: RoomBounds = room_bounds(np.array(list(self.anchor_positions.values())))
-        self._heavy_tail = {a.id: cfg.uwb.nlos_heavy_tail for a in cfg.uwb.anchors}  # not in AnchorLayout
         self.layout_changed = False
         self._room_changed = False
 
@@ -318,8 +312,6 @@ class DashboardState:
             self.anchor_positions = positions
             self.bounds = room_bounds(p)
             self._room_changed = True
-        for aid in m.anchor_ids:
-            self._heavy_tail.setdefault(aid, self.cfg.uwb.nlos_heavy_tail)
         self.layout_changed = True
 
     def on_setpoint(self, m: Setpoint) -> None:
@@ -380,8 +372,6 @@ class DashboardState:
             for topic, msg in out:
                 msg.stamp = now
                 bus.publish(topic, msg)
-                if isinstance(msg, AnchorCommand):
-                    self._heavy_tail[msg.anchor_id] = msg.heavy_tail
             self.sent += 1
             self._say(now, f"Sent: {req.describe()}")
             log.info("dashboard sent %s", req.describe())
@@ -405,20 +395,11 @@ class DashboardState:
         if isinstance(req, LinkRequest):
             return [(Topic.LINK_CMD, commands.link_command(req.delay, req.jitter, req.loss))]
         if isinstance(req, OcclusionRequest):
-            bias, spread, dropout = self.anchor_nlos(req.anchor_id) or (
-                req.nlos_bias, req.nlos_spread, req.nlos_dropout)
-            return [(Topic.ANCHOR_CMD, self._anchor_command(req.anchor_id, req.occluded, bias, spread, dropout,
-                                                            self._heavy_tail.get(req.anchor_id, False)))]
-        # NlosRequest: every anchor known now, each keeping the occlusion the UWB service reports.
-        return [(Topic.ANCHOR_CMD, self._anchor_command(aid, self.anchor_occluded.get(aid, False), req.nlos_bias,
-                                                        req.nlos_spread, req.nlos_dropout, req.heavy_tail))
+            return [(Topic.ANCHOR_CMD, commands.anchor_command(req.anchor_id, occluded=req.occluded))]
+        # NlosRequest: every anchor known now; the occlusion is left out, so each keeps its own.
+        return [(Topic.ANCHOR_CMD, commands.anchor_command(aid, nlos_bias=req.nlos_bias, nlos_spread=req.nlos_spread,
+                                                           nlos_dropout=req.nlos_dropout, heavy_tail=req.heavy_tail))
                 for aid in sorted(self.anchor_occluded)]
-
-    @staticmethod
-    def _anchor_command(anchor_id: int, occluded: bool, bias: float, spread: float, dropout: float,
-                        heavy_tail: bool) -> AnchorCommand:
-        return commands.anchor_command(anchor_id, occluded=occluded, nlos_bias=bias, nlos_spread=spread,
-                                       nlos_dropout=dropout, heavy_tail=heavy_tail)
 
     def anchor_nlos(self, anchor_id: int) -> tuple[float, float, float] | None:
         """(bias m, spread m, dropout) the UWB service last reported for the anchor, if it did."""

@@ -163,14 +163,13 @@ def test_occluding_an_anchor_keeps_its_reported_nlos_and_the_layout_brings_the_p
     m.fly(1.5)
     s = m.state
     anchor = 1
-    # The page's NLOS fields say something else: the command keeps what the UWB service reports.
-    s.request(OcclusionRequest(anchor, True, 9.0, 9.0, 0.9), origin="page", now=m.now)
+    # A partial command: only the occlusion goes out, so the anchor keeps what the UWB service has.
+    s.request(OcclusionRequest(anchor, True), origin="page", now=m.now)
     assert s.drain(m.bus) == []
     m.fly(0.01)
     (sent,) = m.seen.anchor_cmds
     assert (sent.anchor_id, sent.occluded) == (anchor, True)
-    assert (sent.nlos_bias, sent.nlos_spread, sent.nlos_dropout) == (
-        cfg.uwb.nlos_bias, cfg.uwb.nlos_spread, cfg.uwb.nlos_dropout)
+    assert (sent.nlos_bias, sent.nlos_spread, sent.nlos_dropout, sent.heavy_tail) == (None, None, None, None)
     assert s.status_text().startswith(f"t {m.now - START - 0.01:.1f} s · Sent: occlude anchor {anchor}")
 
     wait_until(m, lambda: s.anchor_occluded[anchor], 2.0)
@@ -243,15 +242,17 @@ def test_nlos_settings_go_to_every_anchor_each_keeping_its_occlusion() -> None:
     s.drain(m.bus)
     m.fly(0.01)
     assert [(c.anchor_id, c.occluded, c.nlos_bias, c.heavy_tail) for c in m.seen.anchor_cmds] == [
-        (a.id, a.id == 2, 0.8, True) for a in cfg.uwb.anchors]
+        (a.id, None, 0.8, True) for a in cfg.uwb.anchors]
     wait_until(m, lambda: s.anchor_nlos(0) == (0.8, 0.2, 0.1), 2.0)
-    # Toggling an anchor afterwards keeps those settings, heavy tail included (the layout does not carry it).
-    s.request(OcclusionRequest(0, True, 0.0, 0.0, 0.0))
+    assert s.anchor_occluded == {a.id: a.id == 2 for a in cfg.uwb.anchors}
+    # Toggling an anchor afterwards keeps those settings, heavy tail included (the layout carries it).
+    s.request(OcclusionRequest(0, True))
     s.drain(m.bus)
-    m.fly(0.01)
-    last = m.seen.anchor_cmds[-1]
-    assert (last.anchor_id, last.occluded, last.nlos_bias, last.nlos_spread, last.heavy_tail) == (
-        0, True, 0.8, 0.2, True)
+    wait_until(m, lambda: s.anchor_occluded[0], 2.0)
+    layout = s.layout
+    assert layout is not None
+    i = layout.anchor_ids.index(0)
+    assert (layout.nlos_bias[i], layout.nlos_spread[i], layout.heavy_tail[i]) == (0.8, 0.2, True)
 
 
 def test_an_anchor_the_uwb_service_reports_beyond_the_configuration_joins_the_page() -> None:
@@ -357,7 +358,7 @@ def test_requests_are_safe_to_queue_from_other_threads() -> None:
     s = m.state
     def person(anchor: int) -> None:
         for _ in range(50):
-            s.request(OcclusionRequest(anchor, True, 0.5, 0.3, 0.3), now=m.now)
+            s.request(OcclusionRequest(anchor, True), now=m.now)
 
     threads = [threading.Thread(target=person, args=(i,)) for i in range(4)]
     for th in threads:
