@@ -167,7 +167,7 @@ def _cmd_up(ns: argparse.Namespace) -> int:
         machine = replace(machine, connect=ns.connect[0])
     cfg = _config(config)
     return up(cfg, Path(config).resolve() if config else None, machine, router_conf,
-              connect=ns.connect, stop=stop)
+              connect=ns.connect, mission_start=ns.mission_start, stop=stop)
 
 
 def _zenoh_conf(ns: argparse.Namespace) -> Any:
@@ -196,7 +196,8 @@ def _cmd_run(ns: argparse.Namespace) -> int:
 
     cfg = _config(ns.config)
     conf = _zenoh_conf(ns)
-    return run_service(ns.service, cfg, conf, time_scale=ns.time_scale, epoch=ns.epoch, stop=stop,
+    return run_service(ns.service, cfg, conf, time_scale=ns.time_scale, epoch=ns.epoch,
+                       mission_start=ns.mission_start, stop=stop,
                        dashboard_bind=(ns.host, ns.port), ready_fd=ns.ready_fd, parent_pid=ns.parent,
                        retry=not _cfg_sets(ns, "connect/timeout_ms"))
 
@@ -269,6 +270,12 @@ def _add_time_scale_arg(p: argparse.ArgumentParser) -> None:
                    help="bus time runs X times faster than the wall clock")
 
 
+def _add_mission_start_arg(p: argparse.ArgumentParser, default: str = "now") -> None:
+    p.add_argument("--mission-start", type=finite_float, default=None, metavar="BUS_S",
+                   help="bus time (s) at which the mission began, shared by every process of it (uwbquad up "
+                        f"passes its own); default: {default}")
+
+
 def _add_epoch_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epoch", type=finite_float, default=None, metavar="UNIX_S",
                    help="wall-clock time (s since 1970) at which bus time is 0; every process of a stack must "
@@ -312,6 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "configure the embedded router; --connect uses a router elsewhere instead.")
     _add_config_arg(p)
     _add_time_scale_arg(p)
+    _add_mission_start_arg(p, default="3 s of wall time after up starts")
     p.add_argument("--no-dashboard", action="store_true", help="run the services only")
     _add_dashboard_bind_args(p)
     p.add_argument("--machine", metavar="FILE",
@@ -328,6 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_arg(p)
     _add_time_scale_arg(p)
     _add_epoch_arg(p)
+    _add_mission_start_arg(p)
     _add_dashboard_bind_args(p, only="dashboard only: ")
     _add_supervision_args(p)
     add_zenoh_args(p, default_mode="client")
@@ -338,6 +347,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_arg(p)
     _add_time_scale_arg(p)
     _add_epoch_arg(p)
+    _add_mission_start_arg(p)
     _add_dashboard_bind_args(p)
     _add_supervision_args(p)
     add_zenoh_args(p, default_mode="client")

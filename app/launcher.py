@@ -27,17 +27,18 @@ import zenoh
 from uwbquad.app.endpoints import endpoints_of, host_port
 from uwbquad.app.manifest import MachineManifest
 from uwbquad.app.stopping import STOP_SIGNALS, StopRequest
+from uwbquad.common.bus.base import check_time
 from uwbquad.common.bus.zenoh_bus import ZenohBus
 from uwbquad.common.bus.zenoh_config import make_config
 from uwbquad.common.config import StackConfig
 from uwbquad.common.errors import ConfigError
-from uwbquad.common.keys import Keys
 from uwbquad.common.vocabulary import NodeName, ServiceName
 from uwbquad.flight.nodes import build_node, check_port_free
 
 log = logging.getLogger(__name__)
 
 STOP_GRACE = 3.0      # s a child gets to exit after SIGTERM before it is killed
+MISSION_LEAD = 3.0    # s of wall time from `up` to its mission start: the children start and build meanwhile
 FIRST_RETRY = 0.2     # s before a client's second try to reach its router; doubles up to MAX_RETRY
 MAX_RETRY = 5.0       # s
 REPORT_EVERY = 10.0   # s between two "still waiting" lines
@@ -115,6 +116,14 @@ def open_listening(conf: zenoh.Config, stop: threading.Event, what: str = "zenoh
     raise ConfigError(f"{what} did not start: {reason}")
 
 
+def _stop_request(stop: StopRequest | threading.Event | None) -> StopRequest:
+    """`stop` as a StopRequest: a plain Event (a caller's own stop) is wrapped; None installs the
+    signal handlers (main thread only)."""
+    if isinstance(stop, threading.Event):
+        return StopRequest(event=stop)
+    return stop or StopRequest().install()
+
+
 def _die_with_parent(parent_pid: int) -> None:
     """Linux: get SIGTERM when the launching process dies, however it dies (no orphans)."""
     if not sys.platform.startswith("linux"):
@@ -127,16 +136,18 @@ def _die_with_parent(parent_pid: int) -> None:
 
 
 def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, time_scale: float = 1.0,
-                epoch: float | None = None, stop: StopRequest | None = None,
+                epoch: float | None = None, mission_start: float | None = None,
+                stop: StopRequest | threading.Event | None = None,
                 dashboard_bind: tuple[str, int] = ("127.0.0.1", 8080), ready_fd: int | None = None,
                 parent_pid: int | None = None, retry: bool = True) -> int:
     """Run node `name` on a zenoh session until `stop` (default: SIGINT, SIGTERM or SIGHUP in the main
     thread). A client retries until its router answers (retry=False: zenoh's own connect timeout
-    stands). ready_fd: write "NAME URL" there once the node runs (how `up` learns it serves)."""
+    stands). `mission_start`: bus time (s) the mission began (`uwbquad up` passes its own); default now.
+    ready_fd: write "NAME URL" there once the node runs (how `up` learns it serves)."""
     node_name = NodeName(name)
     if parent_pid is not None:
         _die_with_parent(parent_pid)
-    stop = stop or StopRequest().install()
+    stop = _stop_request(stop)
     if epoch is None:
         if time_scale != 1.0:
             raise ConfigError("--epoch is required with --time-scale other than 1, so that every process "
@@ -144,7 +155,6 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
         epoch = 0.0  # bus time = Unix time: processes on NTP-synchronised machines agree
     if node_name is NodeName.DASHBOARD:  # before waiting for a router, which may take long
         check_port_free(*dashboard_bind, what="dashboard", flag="--port")
-    keys = Keys(cfg.root, cfg.vehicle)
     client = json.loads(conf.get_json("mode")) == "client"
     if client and retry:
         conf.insert_json5("connect/timeout_ms", "0")
@@ -155,14 +165,17 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
         return 0
     with contextlib.ExitStack() as running:
         running.callback(session.close)
-        bus = running.enter_context(ZenohBus(str(node_name), keys, session=session, links=cfg.links,
-                                             bus_cfg=cfg.bus, time_scale=time_scale, epoch=epoch))
+        bus = running.enter_context(ZenohBus.from_config(who, cfg, session=session, time_scale=time_scale,
+                                                         epoch=epoch, mission_start=mission_start))
+        if mission_start is None:
+            log.info("%s: the mission starts now, at bus time %r s (pass --mission-start to join another)",
+                     who, bus.mission_start)
         node = running.enter_context(build_node(node_name, bus, cfg, host=dashboard_bind[0], port=dashboard_bind[1]))
         url = ""
         if node_name is NodeName.DASHBOARD:
             url = served_url(dashboard_bind[0], int(node.port))
             log.info("dashboard serving on %s", url)
-        log.info("%s running for vehicle %s under %s", node_name, cfg.vehicle, keys.prefix)
+        log.info("%s running for vehicle %s under %s/%s", node_name, cfg.vehicle, cfg.root, cfg.vehicle)
         if ready_fd is not None:
             os.write(ready_fd, f"{node_name} {url}\n".encode())
             os.close(ready_fd)
@@ -199,9 +212,9 @@ def served_url(host: str, port: int) -> str:
     return f"http://{shown}:{port}/"
 
 
-def run_router(conf: zenoh.Config, stop: StopRequest | None = None) -> int:
+def run_router(conf: zenoh.Config, stop: StopRequest | threading.Event | None = None) -> int:
     """A zenoh router in this Python process (there is no zenohd here), until stopped."""
-    stop = stop or StopRequest().install()
+    stop = _stop_request(stop)
     session = open_listening(conf, stop.event)
     if session is None:
         return 0
@@ -213,12 +226,14 @@ def run_router(conf: zenoh.Config, stop: StopRequest | None = None) -> int:
 
 
 def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, router_conf: zenoh.Config | None = None,
-       *, connect: Sequence[str] = (), stop: StopRequest | None = None, ready_timeout: float = 60.0) -> int:
+       *, connect: Sequence[str] = (), mission_start: float | None = None, stop: StopRequest | None = None,
+       ready_timeout: float = 60.0) -> int:
     """Run what `machine` lists on this machine: a router in this process if it hosts one (router_conf,
     default: listening on machine.router_listen), and each node as its own OS process connected to
     `connect` (default: machine.endpoint). Prints the banner once every node runs; blocks until SIGINT,
     SIGTERM or SIGHUP. Exit code: 130 after Ctrl-C, 0 after SIGTERM or SIGHUP, 1 when a node exits
-    by itself, fails to start or does not stop cleanly."""
+    by itself, fails to start or does not stop cleanly. Every child gets one `mission_start` (bus time,
+    s; default: MISSION_LEAD s of wall time from now)."""
     stop = stop or StopRequest().install()
     whole_stack = set(machine.services) == set(ServiceName)
     if not whole_stack and machine.time_scale != 1.0:
@@ -226,6 +241,9 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
     # At time scale 1 bus time is Unix time, so a dashboard or service started later on any machine
     # agrees with it; a scaled stack counts from its own start (joining processes need its --epoch).
     epoch = 0.0 if machine.time_scale == 1.0 else time.time()
+    if mission_start is None:  # rounded to the ms: it is printed for people to copy
+        mission_start = round((time.time() - epoch + MISSION_LEAD) * machine.time_scale, 3)
+    check_time("--mission-start", mission_start)
     children: dict[str, subprocess.Popen[bytes]] = {}
     names = [NodeName(s) for s in machine.services] + ([NodeName.DASHBOARD] if machine.dashboard else [])
     with contextlib.ExitStack() as stack:
@@ -239,7 +257,8 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
             check_port_free(machine.dashboard_host, machine.dashboard_port, what="dashboard", flag="--port")
         read_end, write_end = os.pipe()
         stack.callback(os.close, read_end)
-        common = ["--time-scale", repr(machine.time_scale), "--epoch", repr(epoch), "--ready-fd", str(write_end),
+        common = ["--time-scale", repr(machine.time_scale), "--epoch", repr(epoch),
+                  "--mission-start", repr(mission_start), "--ready-fd", str(write_end),
                   "--parent", str(os.getpid()), "--log-level", logging.getLevelName(logging.getLogger().level)]
         for endpoint in connect or [machine.endpoint]:
             common += ["--connect", endpoint]
@@ -262,8 +281,8 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
                   f"vehicle {cfg.vehicle} under {cfg.root}/")
             if machine.dashboard:
                 print(f"dashboard: {served_url(machine.dashboard_host, machine.dashboard_port)}")
-            if epoch:
-                print(f"bus time counts from {epoch!r}: processes that join this stack need --epoch {epoch!r}")
+            joining = f"--mission-start {mission_start!r}" + (f" --epoch {epoch!r}" if epoch else "")
+            print(f"the mission starts at bus time {mission_start!r} s: processes that join it need {joining}")
             print("Ctrl-C stops everything", flush=True)
             code = _watch(children, stop)
         if not _terminate(children):

@@ -36,12 +36,12 @@ def build_node(name: NodeName | str, bus: Bus, cfg: StackConfig, *, host: str = 
 
 
 def _build_dashboard(bus: Bus, cfg: StackConfig, host: str, port: int) -> AbstractContextManager[Any]:
-    from uwbquad.dashboard.app import Dashboard
+    from uwbquad.dashboard.node import build_dashboard
 
     if not 0 <= port < 65536:
         raise ConfigError(f"dashboard port {port} is not a TCP port (0 to 65535)")
     check_port_free(host, port, what="dashboard", flag="--port")
-    dashboard = Dashboard(bus, cfg, host=host, port=port)
+    dashboard = build_dashboard(bus, cfg, host, port)
     # viser moves to the next free port when the asked one is taken; a raced port is refused all the same.
     if port and dashboard.port != port:
         dashboard.close()

@@ -31,8 +31,12 @@ def test_the_page_renders_the_scene_lists_the_live_services_and_loads_nothing_fr
     page = live.page
     for name in SERVICE_NAMES:
         expect(service_row(page, name)).to_be_visible()
-    # Estimates reach the page: the status line names the estimator the service runs.
+    # Estimates reach the page: the status line names the estimator the service runs, and its clock
+    # is mission time (seconds since the mission started, not a Unix stamp of ten digits).
     expect(page.get_by_text(f"estimator {live.cfg.estimator.kind}")).to_be_visible()
+    expect(page.get_by_text(re.compile(r"mission time \d{1,5}\.\d s"))).to_be_visible()
+    # The page says what the gated KF's gate is and what it has done.
+    expect(page.get_by_text(re.compile(r"The gated KF is the KF with a gate"))).to_be_visible()
     for i in range(len(live.cfg.uwb.anchors)):
         expect(page.get_by_role("checkbox", name=f"occlude anchor {i}")).to_be_visible()
     assert live.dashboard.frames > 0
@@ -56,9 +60,8 @@ def test_occluding_an_anchor_on_the_page_makes_the_uwb_service_range_it_as_nlos(
     wait_for(lambda: any(c.anchor_id == anchor and c.occluded for c in rec.anchor_cmds), 20,
              f"the dashboard's command occluding anchor {anchor}")
     sent = next(c for c in rec.anchor_cmds if c.anchor_id == anchor and c.occluded)
-    # The command keeps the NLOS settings the UWB service holds for the anchor.
-    assert (sent.nlos_bias, sent.nlos_spread, sent.nlos_dropout) == (
-        live.cfg.uwb.nlos_bias, live.cfg.uwb.nlos_spread, live.cfg.uwb.nlos_dropout)
+    # A partial command: the anchor keeps the NLOS settings the UWB service holds for it.
+    assert (sent.nlos_bias, sent.nlos_spread, sent.nlos_dropout, sent.heavy_tail) == (None, None, None, None)
     wait_for(lambda: nlos_since(sent.stamp), 20, f"the UWB service to range anchor {anchor} as NLOS")
 
     def layout_occluded() -> bool:
@@ -66,6 +69,11 @@ def test_occluding_an_anchor_on_the_page_makes_the_uwb_service_range_it_as_nlos(
         return lay is not None and lay.occluded[lay.anchor_ids.index(anchor)]
 
     wait_for(layout_occluded, 20, f"the anchor layout to report anchor {anchor} occluded")
+    lay = rec.layout
+    assert lay is not None
+    i = lay.anchor_ids.index(anchor)
+    assert (lay.nlos_bias[i], lay.nlos_spread[i], lay.nlos_dropout[i], lay.heavy_tail[i]) == (
+        live.cfg.uwb.nlos_bias, live.cfg.uwb.nlos_spread, live.cfg.uwb.nlos_dropout, live.cfg.uwb.nlos_heavy_tail)
     # The page shows it, from the layout the UWB service publishes.
     expect(live.page.get_by_text(re.compile(rf"anchors occluded\s*{anchor}\b"))).to_be_visible(timeout=UI_TIMEOUT)
     expect(live.page.get_by_role("checkbox", name=f"occlude anchor {anchor}")).to_be_checked()

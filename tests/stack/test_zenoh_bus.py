@@ -12,6 +12,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 from typing import Any
 
 import msgpack
@@ -19,12 +20,14 @@ import pytest
 import zenoh
 
 from tests.conftest import Router
+from uwbquad.app.launcher import run_service
+from uwbquad.common.bus.sim_bus import SimLoop
 from uwbquad.common.bus.zenoh_bus import ZenohBus
 from uwbquad.common.bus.zenoh_config import add_zenoh_args, config_from_args, make_config
-from uwbquad.common.config import BusConfig, LinkConfig
+from uwbquad.common.config import BusConfig, LinkConfig, StackConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Keys, Topic
-from uwbquad.common.messages import LinkCommand, ServiceHealth, UwbFix
+from uwbquad.common.messages import SCHEMA_VERSION, LinkCommand, ServiceHealth, UwbFix
 
 DEADLINE = 5.0  # s: how long any awaited event may take before the test fails
 
@@ -55,11 +58,15 @@ def spinning(*buses: ZenohBus) -> Iterator[None]:
         assert not any(t.is_alive() for t in threads), "spin did not return after stop()"
 
 
+def fix(stamp: float) -> UwbFix:
+    return UwbFix(stamp=stamp, position=[1.0, 2.0, 3.0], n_used=4, residual_rms=0.01, filtered=False)
+
+
 def fix_publisher(bus: ZenohBus, period: float = 0.05) -> float:
     """Publish a fix every `period` s until the test ends (subscriptions take a moment to route);
     returns the time of the first tick."""
     start = bus.now()
-    bus.every(period, lambda now: bus.publish(Topic.FIX, UwbFix(stamp=now, n_used=4, position=[1.0, 2.0, 3.0])),
+    bus.every(period, lambda now: bus.publish(Topic.FIX, fix(now)),
               start=start)
     return start
 
@@ -90,7 +97,7 @@ def test_publish_subscribe_round_trip_through_the_router(zenoh_router: Router, k
         first_seq = inbox.got[0][1].seq
         for i, (t, msg) in enumerate(inbox.got):
             assert msg == UwbFix(stamp=msg.stamp, seq=first_seq + i, boot=uwb.boot, n_used=4,
-                                 position=[1.0, 2.0, 3.0])
+                                 position=[1.0, 2.0, 3.0], residual_rms=0.01, filtered=False)
             assert msg.stamp <= t
         assert {k: v for k, v in est.drop_counts().items() if k.startswith("uwb/fix/")} == {}
 
@@ -146,11 +153,11 @@ def test_link_command_over_zenoh_reconfigures_the_named_service(zenoh_router: Ro
 
 
 def raw_fix(**changes: Any) -> bytes:
-    body: dict[str, Any] = {"t": "fix", "v": 1, "stamp": time.time(), "seq": 0, "boot": 99,
+    body: dict[str, Any] = {"t": "fix", "v": SCHEMA_VERSION, "stamp": time.time(), "seq": 0, "boot": 99,
                             "position": [1.0, 2.0, 3.0], "n_used": 4, "residual_rms": 0.01,
                             "filtered": False}
     body.update(changes)
-    return msgpack.packb(body, use_bin_type=True)
+    return msgpack.packb({k: v for k, v in body.items() if v is not ...}, use_bin_type=True)  # ...: left out
 
 
 def test_malformed_payloads_from_a_raw_publisher_are_dropped_and_counted(
@@ -178,7 +185,8 @@ def test_malformed_payloads_from_a_raw_publisher_are_dropped_and_counted(
             now = time.time()
             payloads = [
                 b"\xc1 not msgpack", raw_fix(v=7), raw_fix(t="cmd"), raw_fix(position=[1.0, 2.0]),
-                raw_fix(residual_rms=math.nan), raw_fix(n_used=None), raw_fix(stamp=now + 60.0),
+                raw_fix(residual_rms=math.nan), raw_fix(n_used=None), raw_fix(n_used=...),
+                raw_fix(stamp=now + 60.0),
                 raw_fix(stamp=now - 60.0), raw_fix(seq=5), raw_fix(seq=5), raw_fix(seq=4),
                 raw_fix(seq=6),  # the only good one after seq 5: last, so it marks the end
             ]
@@ -188,7 +196,7 @@ def test_malformed_payloads_from_a_raw_publisher_are_dropped_and_counted(
         pub.undeclare()
         assert {k: v for k, v in est.drop_counts().items() if k.startswith("uwb/fix/")} == {
             "uwb/fix/garbage": 1, "uwb/fix/wrong_version": 1, "uwb/fix/wrong_type": 1,
-            "uwb/fix/bad_shape": 1, "uwb/fix/non_finite": 1, "uwb/fix/bad_type": 1,
+            "uwb/fix/bad_shape": 1, "uwb/fix/non_finite": 1, "uwb/fix/bad_type": 1, "uwb/fix/missing_field": 1,
             "uwb/fix/future_stamp": 1, "uwb/fix/stale_stamp": 1, "uwb/fix/duplicate_seq": 1,
             "uwb/fix/out_of_order": 1}
         assert est.received == received_before + len(payloads)
@@ -275,7 +283,7 @@ def test_no_thread_is_left_alive_after_close(zenoh_router: Router, keys: Keys) -
     est.close()
     est.close()  # idempotent
     assert wait_until(lambda: set(threading.enumerate()) <= baseline), set(threading.enumerate()) - baseline
-    uwb.publish(Topic.FIX, UwbFix(stamp=0.0))
+    uwb.publish(Topic.FIX, fix(0.0))
     assert uwb.drop_counts()["uwb/fix/bus_closed"] == 1
 
 
@@ -290,6 +298,67 @@ def test_health_is_published_over_zenoh(zenoh_router: Router, keys: Keys) -> Non
         health = inbox.got[-1][1]
         assert (health.service, health.state, health.boot) == ("uwb", "ranging", uwb.boot)
         assert health.published == health.seq  # only health so far, each counted before the next
+
+
+def test_the_mission_clock_is_given_or_starts_when_the_bus_is_built(zenoh_router: Router, keys: Keys) -> None:
+    epoch = time.time() - 100.0
+    with (ZenohBus("uwb", keys, conf=zenoh_router.peer_config(), time_scale=2.0, epoch=epoch,
+                   mission_start=150.0) as given,
+          ZenohBus("estimator", keys, conf=zenoh_router.peer_config(), time_scale=2.0, epoch=epoch) as default):
+        assert (given.time_scale, given.mission_start) == (2.0, 150.0)
+        assert given.mission_time(160.0) == 10.0
+        before = given.now()
+        elapsed = given.mission_time()
+        assert before - 150.0 <= elapsed <= given.now() - 150.0
+        # Default: the bus time at construction (about 200 s here: 100 s of wall time at 2x).
+        assert 200.0 <= default.mission_start <= default.now()
+    with pytest.raises(ConfigError, match="mission_start"):
+        ZenohBus("uwb", keys, conf=zenoh_router.peer_config(), mission_start=math.inf)
+
+
+def sim_link_losses(cfg: StackConfig, n: int) -> int:
+    """How many of n fixes the estimator's configured uwb/fix link loses on SimLoop(cfg.seed)."""
+    loop = SimLoop(cfg.seed)
+    keys = Keys(cfg.root, cfg.vehicle)
+    uwb, est = loop.bus("uwb", keys), loop.bus("estimator", keys, links=cfg.links)
+    est.subscribe(Topic.FIX, UwbFix, lambda m: None)
+    for i in range(n):
+        uwb.publish(Topic.FIX, lossy_fix(float(i)))
+    loop.run_until(0.0)
+    return est.drop_counts().get("uwb/fix/link_loss", 0)
+
+
+def lossy_fix(stamp: float) -> UwbFix:
+    return UwbFix(stamp=stamp, position=[0.0, 0.0, 0.0], n_used=0, residual_rms=0.0, filtered=False)
+
+
+def test_uwbquad_run_draws_link_loss_from_the_configurations_seed(zenoh_router: Router, key_root: str) -> None:
+    n = 200
+    cfg = StackConfig(root=key_root, seed=7, links=(LinkConfig("estimator", "uwb/fix", loss=0.5),),
+                      bus=BusConfig(health_period=0.1, max_age=1e9, max_future=1e9))
+    # The seed decides which (and so how many) fixes are lost: seeds 7 and 0 lose different numbers.
+    expected = sim_link_losses(cfg, n)
+    assert expected != sim_link_losses(replace(cfg, seed=0), n)
+    stop = threading.Event()
+    service = threading.Thread(target=run_service, args=("estimator", cfg, zenoh_router.client_config()),
+                               kwargs={"stop": stop}, daemon=True)
+    keys = Keys(cfg.root, cfg.vehicle)
+    with ZenohBus("uwb", keys, conf=zenoh_router.peer_config(), bus_cfg=cfg.bus) as uwb:
+        health: list[ServiceHealth] = []
+        uwb.subscribe(Topic.HEALTH, ServiceHealth, health.append, service="estimator")
+        service.start()
+        try:
+            with spinning(uwb):
+                assert wait_until(lambda: bool(health)), "the estimator's first health message"
+                for i in range(n):
+                    uwb.publish(Topic.FIX, lossy_fix(uwb.now() - n + i))
+                assert wait_until(lambda: health[-1].received >= n), health[-1:]
+        finally:
+            stop.set()
+            service.join(DEADLINE)
+    assert not service.is_alive()
+    assert health[-1].received == n
+    assert health[-1].dropped.get("uwb/fix/link_loss", 0) == expected
 
 
 # zenoh configuration helpers.
