@@ -1,0 +1,559 @@
+"""A tightly coupled, robust range-domain filter: each two-way range is fused on its own, at its own
+stamp, with a per-anchor range bias in the state (issue 12). The paper's filters (filters.py) fuse the
+multilaterated fix; this one sees which anchor disagrees.
+
+State (SI, world ENU), dim = 2 or 3:
+    x = [p (dim, m), v (dim, m/s), b_1 .. b_n (m)]
+with p the tag position (in 2D: x, y with the tag's altitude known, as the "2.5d" fix), v its velocity,
+and b_i the range bias of anchor i (excess path: positive when the line of sight is blocked).
+
+Motion model ("generic": constant velocity, no inputs), continuous white acceleration of density
+q = accel_noise (m/s^2/sqrt(Hz)) on each axis; over dt (s), per axis:
+    F = [[1, dt], [0, 1]],   Q = q^2 [[dt^3/3, dt^2/2], [dt^2/2, dt]],
+exact for any dt, so predict(a) then predict(b) equals predict(a + b). Biases are random walks of
+density s_b = bias_walk (m/sqrt(s)): Var(b(t + dt) - b(t)) = s_b^2 dt, from a prior N(0, bias_prior_std^2).
+
+Measurement of anchor i at a_i (m):  z = h_i(x) + n,  h_i(x) = ||p - a_i|| + b_i,  n ~ N(0, R), R = range_std^2,
+    H_i = [(p - a_i)^T / ||p - a_i||, 0 (velocity), e_i^T (1 at b_i)]
+(in 2D the distance includes the known vertical offset, and H keeps the horizontal components).
+
+Robust update (one range):
+    e_j = z - h_i(x_j) - H_j (x_pred - x_j)       innovation linearised at the iterate x_j (x_0 = x_pred)
+    S_j = H_j P_pred H_j^T + R                     its variance: whitened e_j / sqrt(S_j), not e_j / sqrt(R)
+    w_j = G_sigma(e_j / sqrt(S_j)) = exp(-e_j^2 / (2 sigma^2 S_j))     correntropy (Gaussian kernel) weight
+    K_j = P_pred H_j^T / (H_j P_pred H_j^T + R / w_j),   x_{j+1} = x_pred + K_j e_j
+for j = 0 .. irls_iterations - 1: iteratively reweighted least squares with relinearisation (an
+iterated EKF whose weight is re-evaluated at each iterate). Its fixed point minimises
+    (x - x_pred)^T P_pred^-1 (x - x_pred) + w (z - h_i(x))^2 / R
+with the final weight w; the covariance is the Joseph form with the noise the gain assumed:
+    P = (I - K H) P_pred (I - K H)^T + K (R / w) K^T.
+Kernel on S, not R: S carries the state's own uncertainty, so after an outage or an inflation (S large)
+the same miss gets a large weight and the filter re-acquires instead of locking out. With weight 1
+(kernel_efficiency = 1) and one iteration this is the plain EKF update.
+
+Hard gate: before weighting, a range whose whitened innovation e_0^2 / S_0 exceeds the chi-square
+(1 dof) quantile of false-rejection probability gate_prob is rejected outright (weight 0). A range is
+counted as rejected when gated or when its weight is below reject_weight.
+
+Kernel size rule: sigma (in whitened units) is the tuning constant of the Welsch / correntropy
+M-estimator whose asymptotic efficiency at the Gaussian is kernel_efficiency. For psi(r) = r G_sigma(r)
+and r ~ N(0, 1): E psi' = (1 + 1/sigma^2)^(-3/2), E psi^2 = (1 + 2/sigma^2)^(-3/2), efficiency
+(E psi')^2 / E psi^2 = (1 + 2/sigma^2)^(3/2) / (1 + 1/sigma^2)^3. The default 95 % gives
+sigma = 2.110, i.e. c = sqrt(2) sigma = 2.985 in Holland and Welsch's form exp(-(r/c)^2): a
+line-of-sight range loses 5 % of its information, a range 4.5 sqrt(S) off gets weight < 0.1, and the
+gate (default 3.9 sqrt(S)) takes what is further. Because the innovation is whitened by S, one sigma serves
+every geometry, outage and rate: nothing else is hand-set.
+
+No lock-out (covariance inflation, never a silent freeze):
+- isolated disagreement: when one anchor's ranges have been rejected bias_inflate_after times in a row
+  while no more than max_nlos_anchors anchors are rejecting, and the rejected innovations are positive
+  on average (an excess path), that anchor's bias variance grows by max(bias_prior_std^2, mean e^2):
+  the next range of that anchor is absorbed by its bias state, not by the position;
+- general disagreement: when more than max_nlos_anchors anchors (at most n - dim - 1, the number a fix
+  can outvote) are rejecting, after every motion_inflate_after such updates the position-velocity block
+  of P is scaled by motion_inflation (correlations kept), capped at max_position_std. The filter is then
+  `lost`; the shell may re-initialise it with `reinitialise` at a least-squares fix of the recent ranges
+  that `validate_fix` accepts (it is never re-initialised otherwise).
+
+Per-anchor health (AnchorHealth): last and windowed mean weight, estimated bias and its std, and
+an NLOS flag: b_i - 2 std(b_i) > nlos_bias_threshold (an excess path significantly above what a
+line-of-sight link shows), or the mean weight over the anchor's last nlos_window updates below
+nlos_weight_threshold (once at least half the window is filled).
+
+Only the generic constant-velocity model is here; the paper's hover model with the IMU attitude and
+the applied command (common/model.py) as the motion model is not yet.
+
+Pure: no I/O, no clock, no randomness. Inputs are validated at the edge (NaN, shape, unknown anchor ->
+ConfigError naming what); outputs are frozen dataclasses holding read-only arrays.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.stats
+
+from uwbquad.common.errors import ConfigError
+
+_WEIGHT_FLOOR = 1e-12  # R / w stays finite; below reject_weight anyway
+
+
+def welsch_efficiency(sigma: float) -> float:
+    """Asymptotic efficiency at the standard Gaussian of the correntropy (Welsch) M-estimator of
+    location with kernel size sigma (in units of the noise std); 1 for sigma = inf."""
+    if sigma == math.inf:
+        return 1.0
+    a = 1.0 / (sigma * sigma)
+    return float((1.0 + 2.0 * a) ** 1.5 / (1.0 + a) ** 3)
+
+
+def kernel_size_for_efficiency(efficiency: float) -> float:
+    """The kernel size sigma (whitened units) with welsch_efficiency(sigma) = efficiency, in (0, 1];
+    inf for 1 (every weight 1). Bisection on log sigma: the efficiency increases with sigma."""
+    if not (0.0 < efficiency <= 1.0):
+        raise ConfigError(f"kernel_efficiency must be in (0, 1], got {efficiency!r}")
+    if efficiency == 1.0:
+        return math.inf
+    lo, hi = 1e-3, 1e6
+    for _ in range(200):
+        mid = math.sqrt(lo * hi)
+        if welsch_efficiency(mid) < efficiency:
+            lo = mid
+        else:
+            hi = mid
+    return math.sqrt(lo * hi)
+
+
+def _positive(name: str, value: float) -> None:
+    if not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
+
+
+def _nonneg(name: str, value: float) -> None:
+    if not (math.isfinite(value) and value >= 0):
+        raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class RangeFilterParams:
+    """Tuning of RangeFilter (module docstring for the equations). Units: m, s, ENU."""
+
+    dim: int = 2                        # 2 (x, y at a known altitude) or 3 (x, y, z)
+    altitude: float = 1.0               # m, the tag's z in 2D (unused in 3D)
+    accel_noise: float = 0.5            # m/s^2/sqrt(Hz), white acceleration density q
+    range_std: float = 0.05             # m, line-of-sight range noise, R = range_std^2
+    bias_prior_std: float = 0.02        # m, std of each anchor's bias before any range (calibrated LOS)
+    bias_walk: float = 0.001            # m/sqrt(s), random-walk density of each bias
+    velocity_prior_std: float = 1.0     # m/s, velocity std at start and at reinitialise
+    kernel_efficiency: float = 0.95     # Gaussian efficiency that sets the kernel size (1: no kernel)
+    gate_prob: float = 1e-4             # false-rejection probability of the hard gate (0: no gate)
+    irls_iterations: int = 3            # reweighting iterations per range (>= 1)
+    reject_weight: float = 0.1          # a weight below this counts as a rejection
+    bias_inflate_after: int = 5         # consecutive rejections of one anchor before its bias inflates
+    max_nlos_anchors: int = 2           # anchors that may disagree at once and still be called NLOS
+    motion_inflate_after: int = 10      # updates with too many anchors rejecting before P inflates
+    motion_inflation: float = 4.0       # factor on the position-velocity variances at each inflation
+    max_position_std: float = 20.0      # m, cap on the inflated position std
+    nlos_window: int = 20               # updates per anchor in the health window
+    nlos_bias_threshold: float = 0.2    # m, bias - 2 std above this flags NLOS
+    nlos_weight_threshold: float = 0.5  # windowed mean weight below this flags NLOS
+    fix_false_alarm: float = 1e-3       # validate_fix: probability of refusing a good fix
+
+    def __post_init__(self) -> None:
+        if self.dim not in (2, 3):
+            raise ConfigError(f"range_filter.dim must be 2 or 3, got {self.dim!r}")
+        if not math.isfinite(self.altitude):
+            raise ConfigError(f"range_filter.altitude must be finite, got {self.altitude!r}")
+        for name in ("accel_noise", "range_std", "bias_prior_std", "velocity_prior_std", "max_position_std",
+                     "nlos_bias_threshold"):
+            _positive(f"range_filter.{name}", getattr(self, name))
+        _nonneg("range_filter.bias_walk", self.bias_walk)
+        if not (0.0 < self.kernel_efficiency <= 1.0):
+            raise ConfigError(f"range_filter.kernel_efficiency must be in (0, 1], got {self.kernel_efficiency!r}")
+        for name in ("gate_prob", "fix_false_alarm"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 <= v < 1.0):
+                raise ConfigError(f"range_filter.{name} must be in [0, 1), got {v!r}")
+        for name in ("reject_weight", "nlos_weight_threshold"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 <= v <= 1.0):
+                raise ConfigError(f"range_filter.{name} must be in [0, 1], got {v!r}")
+        for name in ("irls_iterations", "bias_inflate_after", "motion_inflate_after", "nlos_window"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ConfigError(f"range_filter.{name} must be an integer >= 1, got {v!r}")
+        if not (isinstance(self.max_nlos_anchors, int) and self.max_nlos_anchors >= 0):
+            raise ConfigError(f"range_filter.max_nlos_anchors must be an integer >= 0, got {self.max_nlos_anchors!r}")
+        if not (math.isfinite(self.motion_inflation) and self.motion_inflation > 1.0):
+            raise ConfigError(
+                f"range_filter.motion_inflation must be a finite number > 1, got {self.motion_inflation!r}")
+
+    @property
+    def kernel_size(self) -> float:
+        """sigma of the Gaussian kernel, in units of sqrt(S) (inf: every weight 1)."""
+        return kernel_size_for_efficiency(self.kernel_efficiency)
+
+    @property
+    def gate(self) -> float:
+        """Threshold on e^2 / S (chi-square, 1 dof); inf without a gate."""
+        return math.inf if self.gate_prob == 0.0 else float(scipy.stats.chi2.isf(self.gate_prob, 1))
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    out = np.array(a, dtype=float)
+    out.flags.writeable = False
+    return out
+
+
+@dataclass(frozen=True)
+class RangeUpdate:
+    """What one range did. innovation m (z - h(x_pred)); whitened = innovation / sqrt(S);
+    weight in [0, 1] (0 when gated); accepted: not gated and weight >= reject_weight;
+    inflated: "none", "bias" (this anchor's bias variance grew) or "motion" (P's position block grew)."""
+
+    anchor_id: int
+    innovation: float
+    innovation_std: float
+    whitened: float
+    weight: float
+    gated: bool
+    accepted: bool
+    iterations: int
+    inflated: str
+
+
+@dataclass(frozen=True)
+class RangeEstimate:
+    """The belief: position m and velocity m/s (dim,), their covariance (2 dim, 2 dim) in that order,
+    bias m and its std per anchor (in anchor_ids order), and whether the filter is lost (inflating)."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    covariance: np.ndarray
+    anchor_ids: tuple[int, ...]
+    biases: np.ndarray
+    bias_std: np.ndarray
+    lost: bool
+
+
+@dataclass(frozen=True)
+class AnchorHealth:
+    """One anchor: last weight, mean weight over its window (nan before any range), bias m and its
+    std, NLOS flag and why ("bias", "weight", "bias+weight" or ""), ranges fused, rejection streak."""
+
+    anchor_id: int
+    weight: float
+    mean_weight: float
+    bias: float
+    bias_std: float
+    nlos: bool
+    nlos_reason: str
+    n_updates: int
+    rejection_streak: int
+
+
+@dataclass(frozen=True)
+class FixCheck:
+    """Verdict of validate_fix: ok, reason ("ok", "too_few_ranges", "inconsistent"), chi-square of the
+    whitened residuals, its threshold, ranges used, RMS residual m."""
+
+    ok: bool
+    reason: str
+    chi2: float
+    threshold: float
+    n_used: int
+    residual_rms: float
+
+
+def _as_position(value: object, dim: int, name: str) -> np.ndarray:
+    try:
+        p = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be an array of {dim} numbers, got {value!r}") from None
+    if p.shape != (dim,):
+        raise ConfigError(f"{name} must have shape ({dim},), got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ConfigError(f"{name} must be finite, got {p.tolist()}")
+    return p
+
+
+def _as_covariance(value: object, dim: int, name: str) -> np.ndarray:
+    try:
+        c = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be a ({dim}, {dim}) array of numbers") from None
+    if c.shape != (dim, dim):
+        raise ConfigError(f"{name} must have shape ({dim}, {dim}), got {c.shape}")
+    if not np.all(np.isfinite(c)):
+        raise ConfigError(f"{name} must be finite")
+    if not np.allclose(c, c.T, rtol=1e-9, atol=1e-12):
+        raise ConfigError(f"{name} must be symmetric")
+    try:
+        np.linalg.cholesky(c)
+    except np.linalg.LinAlgError:
+        raise ConfigError(f"{name} must be positive definite") from None
+    return 0.5 * (c + c.T)
+
+
+def _distance(p: np.ndarray, anchor: np.ndarray, dim: int, altitude: float) -> tuple[float, np.ndarray]:
+    """(||p - a||, d||p - a|| / dp) with the known altitude in 2D; the gradient is 0 on the anchor."""
+    diff = p - anchor if dim == 3 else np.array([p[0] - anchor[0], p[1] - anchor[1], altitude - anchor[2]])
+    d = float(np.linalg.norm(diff))
+    grad = diff[:dim] / d if d > 0.0 else np.zeros(dim)
+    return d, grad
+
+
+def range_measurement(state: np.ndarray, anchor_index: int, anchor_position: np.ndarray, dim: int,
+                      altitude: float) -> tuple[float, np.ndarray]:
+    """h_i(x) = ||p - a_i|| + b_i (m) and its Jacobian row H_i (len(state)) for the state
+    [p (dim), v (dim), b (n)] and anchor `anchor_index` (position in the filter's anchor_ids) at
+    `anchor_position` (3,) m; in 2D the tag is at z = altitude. Trusts its inputs (the filter validates)."""
+    dist, grad = _distance(state[:dim], anchor_position, dim, altitude)
+    jb = 2 * dim + anchor_index
+    H = np.zeros(len(state))
+    H[:dim] = grad
+    H[jb] = 1.0
+    return dist + float(state[jb]), H
+
+
+def validate_fix(position: object, anchor_positions: object, ranges: object, params: RangeFilterParams,
+                 biases: object | None = None, bias_var: object | None = None) -> FixCheck:
+    """Whether a least-squares fix `position` (dim,) m is consistent with the `ranges` (m,) m it came
+    from, to anchors at `anchor_positions` (m, 3) m: the residuals z_i - ||p - a_i|| - b_i, each
+    whitened by sqrt(range_std^2 + Var b_i) (biases and their variances default to 0), must pass a
+    chi-square test with m - dim degrees of freedom at false-alarm probability params.fix_false_alarm.
+    NaN ranges are left out; at least dim + 1 ranges (one redundant) are needed."""
+    dim = params.dim
+    p = _as_position(position, dim, "fix position")
+    a = np.array(anchor_positions, dtype=float)
+    z = np.array(ranges, dtype=float)
+    m = len(z)
+    if z.shape != (m,) or a.shape != (m, 3):
+        raise ConfigError(f"ranges (m,) and anchor_positions (m, 3) must agree, got {z.shape} and {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ConfigError("anchor_positions must be finite")
+    b = np.zeros(m) if biases is None else np.array(biases, dtype=float)
+    bv = np.zeros(m) if bias_var is None else np.array(bias_var, dtype=float)
+    if b.shape != (m,) or bv.shape != (m,) or not (np.all(np.isfinite(b)) and np.all(np.isfinite(bv))):
+        raise ConfigError(f"biases and bias_var must be finite arrays of shape ({m},)")
+    use = np.isfinite(z)
+    n = int(use.sum())
+    if n < dim + 1:
+        return FixCheck(False, "too_few_ranges", math.nan, math.nan, n, math.nan)
+    res = np.array([z[k] - _distance(p, a[k], dim, params.altitude)[0] - b[k] for k in np.nonzero(use)[0]])
+    chi2 = float(np.sum(res**2 / (params.range_std**2 + bv[use])))
+    threshold = float(scipy.stats.chi2.isf(params.fix_false_alarm, n - dim)) if params.fix_false_alarm > 0 else math.inf
+    ok = chi2 <= threshold
+    return FixCheck(ok, "ok" if ok else "inconsistent", chi2, threshold, n, float(np.sqrt(np.mean(res**2))))
+
+
+class _AnchorTrack:
+    """Mutable bookkeeping of one anchor (private): weights window and rejection streak."""
+
+    __slots__ = ("last_weight", "n_updates", "rejecting", "streak", "streak_sum", "weights")
+
+    def __init__(self, window: int) -> None:
+        self.weights: deque[float] = deque(maxlen=window)
+        self.last_weight = math.nan
+        self.n_updates = 0
+        self.rejecting = False
+        self.streak = 0
+        self.streak_sum = 0.0  # sum of the rejected innovations in the streak, m
+
+
+class RangeFilter:
+    """Robust range-domain EKF over `anchor_ids` (module docstring). Holds its belief; call
+    predict(dt) to each range's stamp, then update_range. Positions m ENU, velocities m/s."""
+
+    def __init__(self, anchor_ids: Sequence[int], params: RangeFilterParams, position: object,
+                 position_cov: object) -> None:
+        ids = tuple(int(i) for i in anchor_ids)
+        if len(ids) == 0:
+            raise ConfigError("anchor_ids must list at least one anchor")
+        if len(set(ids)) != len(ids):
+            raise ConfigError(f"anchor_ids has duplicates: {list(ids)}")
+        self.params = params
+        self.anchor_ids = ids
+        self._index = {a: k for k, a in enumerate(ids)}
+        d = params.dim
+        self._d = d
+        self._n = 2 * d + len(ids)
+        self._R = params.range_std**2
+        self._sigma2 = params.kernel_size**2
+        self._gate = params.gate
+        self._x = np.zeros(self._n)
+        self._P = np.zeros((self._n, self._n))
+        self._P[2 * d:, 2 * d:] = np.eye(len(ids)) * params.bias_prior_std**2
+        self._tracks = {a: _AnchorTrack(params.nlos_window) for a in ids}
+        self._motion_count = 0
+        self.reinitialise(position, position_cov)
+
+    # ---- belief -------------------------------------------------------------------------------
+    def reinitialise(self, position: object, cov: object) -> None:
+        """Restart the motion at `position` (dim,) m with covariance `cov` (dim, dim) m^2, velocity 0
+        with velocity_prior_std; the biases and their covariance are kept, decorrelated from the motion."""
+        d = self._d
+        p = _as_position(position, d, "position")
+        c = _as_covariance(cov, d, "position covariance")
+        self._x[:d] = p
+        self._x[d:2 * d] = 0.0
+        self._P[:2 * d, :] = 0.0
+        self._P[:, :2 * d] = 0.0
+        self._P[:d, :d] = c
+        self._P[d:2 * d, d:2 * d] = np.eye(d) * self.params.velocity_prior_std**2
+        self._motion_count = 0
+        for tr in self._tracks.values():
+            tr.rejecting = False
+            tr.streak = 0
+            tr.streak_sum = 0.0
+
+    @property
+    def state(self) -> np.ndarray:
+        """A copy of the full state [p, v, b] (read-only)."""
+        return _frozen(self._x)
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """A copy of the full covariance (read-only)."""
+        return _frozen(self._P)
+
+    @property
+    def lost(self) -> bool:
+        """Too many anchors have been rejecting for motion_inflate_after updates or more."""
+        return self._motion_count >= self.params.motion_inflate_after
+
+    def estimate(self) -> RangeEstimate:
+        d = self._d
+        bvar = np.clip(np.diag(self._P)[2 * d:], 0.0, None)
+        return RangeEstimate(_frozen(self._x[:d]), _frozen(self._x[d:2 * d]), _frozen(self._P[:2 * d, :2 * d]),
+                             self.anchor_ids, _frozen(self._x[2 * d:]), _frozen(np.sqrt(bvar)), self.lost)
+
+    def health(self) -> tuple[AnchorHealth, ...]:
+        """Per-anchor health in anchor_ids order (NLOS rule in the module docstring)."""
+        p = self.params
+        out = []
+        for k, a in enumerate(self.anchor_ids):
+            tr = self._tracks[a]
+            j = 2 * self._d + k
+            bias = float(self._x[j])
+            std = math.sqrt(max(self._P[j, j], 0.0))
+            mean_w = float(np.mean(tr.weights)) if tr.weights else math.nan
+            by_bias = bias - 2.0 * std > p.nlos_bias_threshold
+            by_weight = 2 * len(tr.weights) >= p.nlos_window and mean_w < p.nlos_weight_threshold
+            reason = "+".join(r for r, on in (("bias", by_bias), ("weight", by_weight)) if on)
+            out.append(AnchorHealth(a, tr.last_weight, mean_w, bias, std, bool(reason), reason, tr.n_updates,
+                                    tr.streak))
+        return tuple(out)
+
+    def check_fix(self, position: object, anchor_ids: Sequence[int], ranges: object,
+                  anchor_positions: object) -> FixCheck:
+        """validate_fix with this filter's bias estimates and variances for `anchor_ids`."""
+        idx = [self._anchor_index(a) for a in anchor_ids]
+        d = self._d
+        j = [2 * d + k for k in idx]
+        return validate_fix(position, anchor_positions, ranges, self.params, self._x[j],
+                            np.clip(np.diag(self._P)[j], 0.0, None))
+
+    def _anchor_index(self, anchor_id: int) -> int:
+        try:
+            return self._index[int(anchor_id)]
+        except (KeyError, TypeError, ValueError):
+            raise ConfigError(
+                f"unknown anchor {anchor_id!r}; this filter has anchors {list(self.anchor_ids)}") from None
+
+    # ---- time update --------------------------------------------------------------------------
+    def predict(self, dt: float) -> None:
+        """Propagate by dt >= 0 s: constant velocity with white acceleration, biases random walks."""
+        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt >= 0.0):
+            raise ConfigError(f"dt must be a finite number of seconds >= 0, got {dt!r}")
+        if dt == 0.0:
+            return
+        d, P = self._d, self._P
+        self._x[:d] += dt * self._x[d:2 * d]
+        # P <- F P F^T with F = [[I, dt I], [0, I]] on the motion block, by rows then columns.
+        P[:d, :] += dt * P[d:2 * d, :]
+        P[:, :d] += dt * P[:, d:2 * d]
+        q2 = self.params.accel_noise**2
+        i = np.arange(d)
+        P[i, i] += q2 * dt**3 / 3.0
+        P[i, i + d] += q2 * dt**2 / 2.0
+        P[i + d, i] += q2 * dt**2 / 2.0
+        P[i + d, i + d] += q2 * dt
+        nb = len(self.anchor_ids)
+        j = np.arange(2 * d, 2 * d + nb)
+        P[j, j] += self.params.bias_walk**2 * dt
+
+    # ---- measurement update -------------------------------------------------------------------
+    def update_range(self, anchor_id: int, range_m: float, anchor_position: object) -> RangeUpdate:
+        """Fuse one range (m) to anchor `anchor_id` at `anchor_position` (3,) m ENU, robustly."""
+        k = self._anchor_index(anchor_id)
+        if not (isinstance(range_m, (int, float, np.floating)) and math.isfinite(range_m) and range_m >= 0.0):
+            raise ConfigError(f"range of anchor {anchor_id} must be a finite number >= 0 m, got {range_m!r}")
+        a = _as_position(anchor_position, 3, f"position of anchor {anchor_id}")
+        p = self.params
+        d, n = self._d, self._n
+        x_pred, P = self._x.copy(), self._P
+        R = self._R
+        x_j = x_pred
+        H = np.zeros(n)
+        e = S = w = math.nan
+        K = np.zeros(n)
+        e0 = s0 = math.nan
+        iterations = 0
+        gated = False
+        for it in range(p.irls_iterations):
+            h, H = range_measurement(x_j, k, a, d, p.altitude)
+            e = float(range_m - h - H @ (x_pred - x_j))                 # linearised at x_j
+            PH = P @ H
+            HPH = float(H @ PH)
+            S = HPH + R                                                   # S = H P H^T + R
+            if it == 0:
+                e0, s0 = e, S
+                if e * e / S > self._gate:
+                    gated = True
+                    break
+            w = max(math.exp(-e * e / (2.0 * self._sigma2 * S)), _WEIGHT_FLOOR) if self._sigma2 < math.inf else 1.0
+            K = PH / (HPH + R / w)                                        # K = P H^T (H P H^T + R/w)^-1
+            x_next = x_pred + K * e
+            iterations = it + 1
+            step = float(np.linalg.norm(x_next - x_j))
+            x_j = x_next
+            if step < 1e-9:
+                break
+        weight = 0.0 if gated else w
+        accepted = (not gated) and weight >= p.reject_weight
+        if not gated:
+            self._x = x_j
+            IKH = np.eye(n) - np.outer(K, H)
+            P_new = IKH @ P @ IKH.T + np.outer(K, K) * (R / w)            # Joseph form with R / w
+            self._P = 0.5 * (P_new + P_new.T)
+        inflated = self._bookkeep(anchor_id, weight, accepted, e0)
+        return RangeUpdate(int(anchor_id), e0, math.sqrt(s0), e0 / math.sqrt(s0), weight, gated, accepted,
+                           iterations, inflated)
+
+    def _bookkeep(self, anchor_id: int, weight: float, accepted: bool, innovation: float) -> str:
+        p = self.params
+        tr = self._tracks[anchor_id]
+        tr.weights.append(weight)
+        tr.last_weight = weight
+        tr.n_updates += 1
+        if accepted:
+            tr.rejecting, tr.streak, tr.streak_sum = False, 0, 0.0
+        else:
+            tr.rejecting = True
+            tr.streak += 1
+            tr.streak_sum += innovation
+        seen = sum(1 for t in self._tracks.values() if t.n_updates > 0)
+        rejecting = sum(1 for t in self._tracks.values() if t.rejecting)
+        isolated = min(p.max_nlos_anchors, max(seen - self._d - 1, 0))
+        if rejecting <= isolated:
+            self._motion_count = 0
+            if tr.streak >= p.bias_inflate_after and tr.streak_sum > 0.0:
+                mean_e = tr.streak_sum / tr.streak
+                j = 2 * self._d + self._index[anchor_id]
+                self._P[j, j] += max(p.bias_prior_std**2, mean_e * mean_e)
+                tr.streak, tr.streak_sum = 0, 0.0
+                return "bias"
+            return "none"
+        self._motion_count += 1
+        if self._motion_count % p.motion_inflate_after == 0:
+            self._inflate_motion()
+            return "motion"
+        return "none"
+
+    def _inflate_motion(self) -> None:
+        """P <- D P D with D = sqrt(motion_inflation) on the position-velocity entries (keeps P
+        positive definite and its correlations), unless the position std would pass its cap."""
+        d = self._d
+        p = self.params
+        pos_var = float(np.max(np.diag(self._P)[:d]))
+        f = min(p.motion_inflation, p.max_position_std**2 / max(pos_var, 1e-300))
+        if f <= 1.0:
+            return
+        s = np.ones(self._n)
+        s[:2 * d] = math.sqrt(f)
+        self._P = self._P * np.outer(s, s)
