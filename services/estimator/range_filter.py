@@ -12,6 +12,12 @@ q = accel_noise (m/s^2/sqrt(Hz)) on each axis; over dt (s), per axis:
     F = [[1, dt], [0, 1]],   Q = q^2 [[dt^3/3, dt^2/2], [dt^2/2, dt]],
 exact for any dt, so predict(a) then predict(b) equals predict(a + b). Biases are random walks of
 density s_b = bias_walk (m/sqrt(s)): Var(b(t + dt) - b(t)) = s_b^2 dt, from a prior N(0, bias_prior_std^2).
+Defaults 0.02 m and 0.001 m/sqrt(s) say a line-of-sight link of a calibrated system is nearly unbiased:
+near hover the biases and the position are not separable (the geometry hardly changes), and a loose
+prior lets range noise leak into the position through them (measured on a slow circle at 6 anchors, 2D:
+0.026 m RMSE with 0.02 m, 0.034 m with 0.05 m, 0.12 m with 0.3 m). An NLOS excess is taken up by the
+inflation rule below, not by the prior. Uncalibrated hardware (antenna delays, 0.1 to 0.3 m per link)
+wants bias_prior_std 0.1 to 0.3 m; the recording test does so (tests/unit/test_range_filter_real_data.py).
 
 Measurement of anchor i at a_i (m):  z = h_i(x) + n,  h_i(x) = ||p - a_i|| + b_i,  n ~ N(0, R), R = range_std^2,
     H_i = [(p - a_i)^T / ||p - a_i||, 0 (velocity), e_i^T (1 at b_i)]
@@ -51,9 +57,9 @@ No lock-out (covariance inflation, never a silent freeze):
   the next range of that anchor is absorbed by its bias state, not by the position;
 - general disagreement: when more than max_nlos_anchors anchors (at most n - dim - 1, the number a fix
   can outvote) are rejecting, after every motion_inflate_after such updates the position-velocity block
-  of P is scaled by motion_inflation (correlations kept), capped at max_position_std. The filter is then
-  `lost`; the shell may re-initialise it with `reinitialise` at a least-squares fix of the recent ranges
-  that `validate_fix` accepts (it is never re-initialised otherwise).
+  of P is scaled by motion_inflation^k at the k-th time (correlations kept), capped at
+  max_position_std. The filter is then `lost`; the shell may re-initialise it with `reinitialise` at
+  a least-squares fix of the recent ranges that `validate_fix` accepts (never otherwise).
 
 Per-anchor health (AnchorHealth): last and windowed mean weight, estimated bias and its std, and
 an NLOS flag: b_i - 2 std(b_i) > nlos_bias_threshold (an excess path significantly above what a
@@ -126,6 +132,7 @@ class RangeFilterParams:
     altitude: float = 1.0               # m, the tag's z in 2D (unused in 3D)
     accel_noise: float = 0.5            # m/s^2/sqrt(Hz), white acceleration density q
     range_std: float = 0.05             # m, line-of-sight range noise, R = range_std^2
+    estimate_biases: bool = True        # False: biases held at 0 (no bias states; for comparison)
     bias_prior_std: float = 0.02        # m, std of each anchor's bias before any range (calibrated LOS)
     bias_walk: float = 0.001            # m/sqrt(s), random-walk density of each bias
     velocity_prior_std: float = 1.0     # m/s, velocity std at start and at reinitialise
@@ -162,6 +169,8 @@ class RangeFilterParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 <= v <= 1.0):
                 raise ConfigError(f"range_filter.{name} must be in [0, 1], got {v!r}")
+        if not isinstance(self.estimate_biases, bool):
+            raise ConfigError(f"range_filter.estimate_biases must be true or false, got {self.estimate_biases!r}")
         for name in ("irls_iterations", "bias_inflate_after", "motion_inflate_after", "nlos_window"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
@@ -367,9 +376,11 @@ class RangeFilter:
         self._gate = params.gate
         self._x = np.zeros(self._n)
         self._P = np.zeros((self._n, self._n))
-        self._P[2 * d:, 2 * d:] = np.eye(len(ids)) * params.bias_prior_std**2
+        if params.estimate_biases:
+            self._P[2 * d:, 2 * d:] = np.eye(len(ids)) * params.bias_prior_std**2
         self._tracks = {a: _AnchorTrack(params.nlos_window) for a in ids}
         self._motion_count = 0
+        self._inflations = 0
         self.reinitialise(position, position_cov)
 
     # ---- belief -------------------------------------------------------------------------------
@@ -386,6 +397,7 @@ class RangeFilter:
         self._P[:d, :d] = c
         self._P[d:2 * d, d:2 * d] = np.eye(d) * self.params.velocity_prior_std**2
         self._motion_count = 0
+        self._inflations = 0
         for tr in self._tracks.values():
             tr.rejecting = False
             tr.streak = 0
@@ -463,9 +475,9 @@ class RangeFilter:
         P[i, i + d] += q2 * dt**2 / 2.0
         P[i + d, i] += q2 * dt**2 / 2.0
         P[i + d, i + d] += q2 * dt
-        nb = len(self.anchor_ids)
-        j = np.arange(2 * d, 2 * d + nb)
-        P[j, j] += self.params.bias_walk**2 * dt
+        if self.params.estimate_biases:
+            j = np.arange(2 * d, self._n)
+            P[j, j] += self.params.bias_walk**2 * dt
 
     # ---- measurement update -------------------------------------------------------------------
     def update_range(self, anchor_id: int, range_m: float, anchor_position: object) -> RangeUpdate:
@@ -532,7 +544,8 @@ class RangeFilter:
         isolated = min(p.max_nlos_anchors, max(seen - self._d - 1, 0))
         if rejecting <= isolated:
             self._motion_count = 0
-            if tr.streak >= p.bias_inflate_after and tr.streak_sum > 0.0:
+            self._inflations = 0
+            if p.estimate_biases and tr.streak >= p.bias_inflate_after and tr.streak_sum > 0.0:
                 mean_e = tr.streak_sum / tr.streak
                 j = 2 * self._d + self._index[anchor_id]
                 self._P[j, j] += max(p.bias_prior_std**2, mean_e * mean_e)
@@ -546,12 +559,15 @@ class RangeFilter:
         return "none"
 
     def _inflate_motion(self) -> None:
-        """P <- D P D with D = sqrt(motion_inflation) on the position-velocity entries (keeps P
-        positive definite and its correlations), unless the position std would pass its cap."""
+        """P <- D P D with D = sqrt(f) on the position-velocity entries (keeps P positive definite and
+        its correlations), f = motion_inflation^k at the k-th inflation of one episode (the ranges
+        that are still accepted shrink P again, so a fixed factor can stall in a false minimum),
+        unless the position std would pass its cap."""
         d = self._d
         p = self.params
+        self._inflations += 1
         pos_var = float(np.max(np.diag(self._P)[:d]))
-        f = min(p.motion_inflation, p.max_position_std**2 / max(pos_var, 1e-300))
+        f = min(p.motion_inflation**self._inflations, p.max_position_std**2 / max(pos_var, 1e-300))
         if f <= 1.0:
             return
         s = np.ones(self._n)
