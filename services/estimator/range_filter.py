@@ -573,3 +573,62 @@ class RangeFilter:
         s = np.ones(self._n)
         s[:2 * d] = math.sqrt(f)
         self._P = self._P * np.outer(s, s)
+
+
+@dataclass(frozen=True)
+class RangeTrack:
+    """filter_ranges' output, one row per epoch (after that epoch's ranges): position m (n, dim),
+    velocity m/s (n, dim), bias and bias std m (n, anchors), weight (n, anchors; nan where no range),
+    lost (n,); `updates` ranges fused and `rejected` of them."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    bias: np.ndarray
+    bias_std: np.ndarray
+    weight: np.ndarray
+    lost: np.ndarray
+    updates: int
+    rejected: int
+
+
+def filter_ranges(stamps: object, ranges: object, anchor_positions: object, params: RangeFilterParams,
+                  position: object, position_cov: object, anchor_ids: Sequence[int] | None = None) -> RangeTrack:
+    """Run a RangeFilter over a recording: `stamps` (n,) s non-decreasing, `ranges` (n, m) m with NaN
+    where an anchor gave no range, anchors at `anchor_positions` (m, 3) m (ids 0 .. m-1 unless given),
+    started at `position` (dim,) m with covariance `position_cov` (dim, dim) m^2. The ranges of one
+    epoch share its stamp and are fused in anchor order. No re-initialisation: what the filter does
+    on its own."""
+    t = np.array(stamps, dtype=float)
+    z = np.array(ranges, dtype=float)
+    a = np.array(anchor_positions, dtype=float)
+    if t.ndim != 1 or z.ndim != 2 or z.shape[0] != t.shape[0]:
+        raise ConfigError(f"stamps (n,) and ranges (n, m) must agree, got {t.shape} and {z.shape}")
+    m = z.shape[1]
+    if a.shape != (m, 3) or not np.all(np.isfinite(a)):
+        raise ConfigError(f"anchor_positions must be a finite ({m}, 3) array, got shape {a.shape}")
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) < 0):
+        raise ConfigError("stamps must be finite and non-decreasing")
+    if np.any(z[np.isfinite(z)] < 0) or np.any(np.isinf(z)):
+        raise ConfigError("ranges must be >= 0 m, or NaN where missing")
+    ids = tuple(range(m)) if anchor_ids is None else tuple(anchor_ids)
+    if len(ids) != m:
+        raise ConfigError(f"anchor_ids must name {m} anchors, got {len(ids)}")
+    f = RangeFilter(ids, params, position, position_cov)
+    n, d = len(t), params.dim
+    pos, vel = np.empty((n, d)), np.empty((n, d))
+    bias, bstd, weight = np.empty((n, m)), np.empty((n, m)), np.full((n, m), np.nan)
+    lost = np.zeros(n, dtype=bool)
+    updates = rejected = 0
+    t_prev = float(t[0]) if n else 0.0
+    for k in range(n):
+        f.predict(float(t[k]) - t_prev)
+        t_prev = float(t[k])
+        for i in np.nonzero(np.isfinite(z[k]))[0]:
+            u = f.update_range(ids[i], float(z[k, i]), a[i])
+            weight[k, i] = u.weight
+            updates += 1
+            rejected += not u.accepted
+        est = f.estimate()
+        pos[k], vel[k], bias[k], bstd[k], lost[k] = est.position, est.velocity, est.biases, est.bias_std, est.lost
+    return RangeTrack(_frozen(pos), _frozen(vel), _frozen(bias), _frozen(bstd), _frozen(weight), lost, updates,
+                      rejected)

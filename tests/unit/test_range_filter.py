@@ -20,6 +20,7 @@ from uwbquad.services.estimator.range_filter import (
     RangeFilter,
     RangeFilterParams,
     RangeUpdate,
+    filter_ranges,
     kernel_size_for_efficiency,
     range_measurement,
     validate_fix,
@@ -377,3 +378,26 @@ def test_outputs_are_frozen() -> None:
         est.position[0] = 1.0
     with pytest.raises(AttributeError):
         est.lost = True  # type: ignore[misc]
+
+
+def test_filter_ranges_runs_a_recording_as_the_filter_does_range_by_range() -> None:
+    rng = np.random.default_rng(13)
+    t = np.arange(0.0, 3.0, 0.05)
+    z = np.array([np.linalg.norm(truth_at(s) - ANCHORS, axis=1) for s in t]) + rng.normal(0.0, NOISE, (len(t), 6))
+    z[rng.random(z.shape) < 0.1] = np.nan  # dropouts
+    track = filter_ranges(t, z, ANCHORS, params(2), truth_at(0.0)[:2], np.eye(2) * 0.01, anchor_ids=IDS)
+    f = new_filter(2)
+    t_prev = 0.0
+    for k in range(len(t)):
+        f.predict(float(t[k] - t_prev))
+        t_prev = float(t[k])
+        for i in range(6):
+            if not math.isnan(z[k, i]):
+                assert f.update_range(IDS[i], float(z[k, i]), ANCHORS[i]).weight == track.weight[k, i]
+        np.testing.assert_array_equal(f.estimate().position, track.position[k])
+    assert np.isnan(track.weight).sum() == np.isnan(z).sum()
+    assert track.updates == int(np.isfinite(z).sum())
+    with pytest.raises(ConfigError, match="non-decreasing"):
+        filter_ranges(t[::-1], z, ANCHORS, params(2), np.zeros(2), np.eye(2))
+    with pytest.raises(ConfigError, match="must agree"):
+        filter_ranges(t[:-1], z, ANCHORS, params(2), np.zeros(2), np.eye(2))
