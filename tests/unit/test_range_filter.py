@@ -385,7 +385,7 @@ def test_filter_ranges_runs_a_recording_as_the_filter_does_range_by_range() -> N
     t = np.arange(0.0, 3.0, 0.05)
     z = np.array([np.linalg.norm(truth_at(s) - ANCHORS, axis=1) for s in t]) + rng.normal(0.0, NOISE, (len(t), 6))
     z[rng.random(z.shape) < 0.1] = np.nan  # dropouts
-    track = filter_ranges(t, z, ANCHORS, params(2), truth_at(0.0)[:2], np.eye(2) * 0.01, anchor_ids=IDS)
+    track = filter_ranges(t, z, ANCHORS, params(2), truth_at(0.0)[:2], np.eye(2) * 0.1**2, anchor_ids=IDS)
     f = new_filter(2)
     t_prev = 0.0
     for k in range(len(t)):
