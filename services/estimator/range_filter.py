@@ -37,6 +37,19 @@ Kernel on S, not R: S carries the state's own uncertainty, so after an outage or
 the same miss gets a large weight and the filter re-acquires instead of locking out. With weight 1
 (kernel_efficiency = 1) and one iteration this is the plain EKF update.
 
+Per-anchor noise (adaptive_noise): an NLOS excess varies from range to range (a spread of 0.3 m
+against 0.05 m of LOS noise), which a bias state cannot follow; the kernel then still gives a fair
+weight to ranges 0.1 to 0.2 m off. So each anchor's R is re-estimated from its last nlos_window prior
+innovations e_0: with spread^2 = (1.4826 MAD(e_0))^2 (robust, centred on the median, which the bias
+takes), R_i = spread^2 - median(H P_pred H^T) when spread^2 exceeds 4 times the predicted
+median(H P_pred H^T) + R, else R. A 20-sample MAD of Gaussian innovations passes that ratio with
+probability 1.8e-4 (Monte Carlo), so in line of sight an anchor's R (and its "noise" flag) is adapted
+for a range now and then, about once a minute among 6 anchors at 10 Hz. The innovations of a lost
+filter are not recorded (they measure the filter's error).
+Measured, 2D, default room, one range per slot at 10 Hz per anchor, bias 0.6 m + N(0, 0.3 m) from
+t = 10 s, 5 seeds: horizontal RMSE 0.028 m with one such anchor and 0.033 m with two, as with those
+anchors' ranges left out (0.028, 0.032 m); 0.031 and 0.041 m without adaptive_noise; 0.024 m in LOS.
+
 Hard gate: before weighting, a range whose whitened innovation e_0^2 / S_0 exceeds the chi-square
 (1 dof) quantile of false-rejection probability gate_prob is rejected outright (weight 0). A range is
 counted as rejected when gated or when its weight is below reject_weight.
@@ -54,17 +67,19 @@ No lock-out (covariance inflation, never a silent freeze):
 - isolated disagreement: when one anchor's ranges have been rejected bias_inflate_after times in a row
   while no more than max_nlos_anchors anchors are rejecting, and the rejected innovations are positive
   on average (an excess path), that anchor's bias variance grows by max(bias_prior_std^2, mean e^2):
-  the next range of that anchor is absorbed by its bias state, not by the position;
+  the next range of that anchor is absorbed by its bias state, not by the position. An anchor whose R
+  is adapted (above) and whose last nlos_window innovations have a mean above 3 sqrt(R_i / nlos_window)
+  (it reads long on average) gets the same inflation, and its innovation window starts again;
 - general disagreement: when more than max_nlos_anchors anchors (at most n - dim - 1, the number a fix
   can outvote) are rejecting, after every motion_inflate_after such updates the position-velocity block
   of P is scaled by motion_inflation^k at the k-th time (correlations kept), capped at
   max_position_std. The filter is then `lost`; the shell may re-initialise it with `reinitialise` at
   a least-squares fix of the recent ranges that `validate_fix` accepts (never otherwise).
 
-Per-anchor health (AnchorHealth): last and windowed mean weight, estimated bias and its std, and
-an NLOS flag: b_i - 2 std(b_i) > nlos_bias_threshold (an excess path significantly above what a
-line-of-sight link shows), or the mean weight over the anchor's last nlos_window updates below
-nlos_weight_threshold (once at least half the window is filled).
+Per-anchor health (AnchorHealth): last and windowed mean weight, estimated bias and its std, the
+range noise used, and an NLOS flag, raised by any of: b_i - 2 std(b_i) > nlos_bias_threshold (an
+excess path significantly above what a line-of-sight link shows); the mean weight over the anchor's
+last nlos_window updates below nlos_weight_threshold (once half the window is filled); its R adapted.
 
 Only the generic constant-velocity model is here; the paper's hover model with the IMU attitude and
 the applied command (common/model.py) as the motion model is not yet.
@@ -133,6 +148,7 @@ class RangeFilterParams:
     accel_noise: float = 0.5            # m/s^2/sqrt(Hz), white acceleration density q
     range_std: float = 0.05             # m, line-of-sight range noise, R = range_std^2
     estimate_biases: bool = True        # False: biases held at 0 (no bias states; for comparison)
+    adaptive_noise: bool = True         # per-anchor R from its innovation spread when that is excessive
     bias_prior_std: float = 0.02        # m, std of each anchor's bias before any range (calibrated LOS)
     bias_walk: float = 0.001            # m/sqrt(s), random-walk density of each bias
     velocity_prior_std: float = 1.0     # m/s, velocity std at start and at reinitialise
@@ -232,7 +248,8 @@ class RangeEstimate:
 @dataclass(frozen=True)
 class AnchorHealth:
     """One anchor: last weight, mean weight over its window (nan before any range), bias m and its
-    std, NLOS flag and why ("bias", "weight", "bias+weight" or ""), ranges fused, rejection streak."""
+    std, NLOS flag and why ("bias", "weight", "noise" joined by "+", or ""), ranges fused, rejection
+    streak, and the range noise std (m) its last range was fused with (range_std unless adapted)."""
 
     anchor_id: int
     weight: float
@@ -243,6 +260,7 @@ class AnchorHealth:
     nlos_reason: str
     n_updates: int
     rejection_streak: int
+    noise_std: float
 
 
 @dataclass(frozen=True)
@@ -343,11 +361,15 @@ def validate_fix(position: object, anchor_positions: object, ranges: object, par
 class _AnchorTrack:
     """Mutable bookkeeping of one anchor (private): weights window and rejection streak."""
 
-    __slots__ = ("last_weight", "n_updates", "rejecting", "streak", "streak_sum", "weights")
+    __slots__ = ("innovations", "last_weight", "n_updates", "noise", "predicted", "rejecting", "streak",
+                 "streak_sum", "weights")
 
     def __init__(self, window: int) -> None:
         self.weights: deque[float] = deque(maxlen=window)
+        self.innovations: deque[float] = deque(maxlen=window)  # e_0, m
+        self.predicted: deque[float] = deque(maxlen=window)    # H P_pred H^T, m^2
         self.last_weight = math.nan
+        self.noise = math.nan  # R used for the last range, m^2
         self.n_updates = 0
         self.rejecting = False
         self.streak = 0
@@ -402,6 +424,8 @@ class RangeFilter:
             tr.rejecting = False
             tr.streak = 0
             tr.streak_sum = 0.0
+            tr.innovations.clear()
+            tr.predicted.clear()
 
     @property
     def state(self) -> np.ndarray:
@@ -436,9 +460,10 @@ class RangeFilter:
             mean_w = float(np.mean(tr.weights)) if tr.weights else math.nan
             by_bias = bias - 2.0 * std > p.nlos_bias_threshold
             by_weight = 2 * len(tr.weights) >= p.nlos_window and mean_w < p.nlos_weight_threshold
-            reason = "+".join(r for r, on in (("bias", by_bias), ("weight", by_weight)) if on)
+            by_noise = tr.noise > self._R
+            reason = "+".join(r for r, on in (("bias", by_bias), ("weight", by_weight), ("noise", by_noise)) if on)
             out.append(AnchorHealth(a, tr.last_weight, mean_w, bias, std, bool(reason), reason, tr.n_updates,
-                                    tr.streak))
+                                    tr.streak, math.sqrt(tr.noise) if tr.n_updates else math.nan))
         return tuple(out)
 
     def check_fix(self, position: object, anchor_ids: Sequence[int], ranges: object,
@@ -489,7 +514,7 @@ class RangeFilter:
         p = self.params
         d, n = self._d, self._n
         x_pred, P = self._x.copy(), self._P
-        R = self._R
+        R = self._noise(anchor_id)
         x_j = x_pred
         H = np.zeros(n)
         e = S = w = math.nan
@@ -523,9 +548,29 @@ class RangeFilter:
             IKH = np.eye(n) - np.outer(K, H)
             P_new = IKH @ P @ IKH.T + np.outer(K, K) * (R / w)            # Joseph form with R / w
             self._P = 0.5 * (P_new + P_new.T)
+        tr = self._tracks[anchor_id]
+        if not self.lost:  # a lost filter's innovations measure its own error, not the anchor's noise
+            tr.innovations.append(e0)
+            tr.predicted.append(s0 - R)
         inflated = self._bookkeep(anchor_id, weight, accepted, e0)
         return RangeUpdate(int(anchor_id), e0, math.sqrt(s0), e0 / math.sqrt(s0), weight, gated, accepted,
                            iterations, inflated)
+
+    def _noise(self, anchor_id: int) -> float:
+        """R of this anchor's next range: range_std^2, or, when the robust spread of its last
+        nlos_window innovations exceeds 4 times the variance the filter predicts (an NLOS excess that varies
+        from range to range), that spread minus the predicted part (module docstring)."""
+        p = self.params
+        tr = self._tracks[anchor_id]
+        tr.noise = self._R
+        if not p.adaptive_noise or 2 * len(tr.innovations) < p.nlos_window:
+            return tr.noise
+        e = np.fromiter(tr.innovations, float)
+        spread2 = (1.4826 * float(np.median(np.abs(e - np.median(e))))) ** 2
+        hph = float(np.median(np.fromiter(tr.predicted, float)))
+        if spread2 > 4.0 * (hph + self._R):
+            tr.noise = max(self._R, spread2 - hph)
+        return tr.noise
 
     def _bookkeep(self, anchor_id: int, weight: float, accepted: bool, innovation: float) -> str:
         p = self.params
@@ -545,12 +590,22 @@ class RangeFilter:
         if rejecting <= isolated:
             self._motion_count = 0
             self._inflations = 0
-            if p.estimate_biases and tr.streak >= p.bias_inflate_after and tr.streak_sum > 0.0:
+            if not p.estimate_biases:
+                return "none"
+            j = 2 * self._d + self._index[anchor_id]
+            if tr.streak >= p.bias_inflate_after and tr.streak_sum > 0.0:
                 mean_e = tr.streak_sum / tr.streak
-                j = 2 * self._d + self._index[anchor_id]
                 self._P[j, j] += max(p.bias_prior_std**2, mean_e * mean_e)
                 tr.streak, tr.streak_sum = 0, 0.0
                 return "bias"
+            if tr.noise > self._R and len(tr.innovations) == p.nlos_window:
+                e = np.fromiter(tr.innovations, float)
+                mean_e = float(np.mean(e))
+                if mean_e > 3.0 * math.sqrt(tr.noise / len(e)):  # a noisy anchor whose ranges read long
+                    self._P[j, j] += max(p.bias_prior_std**2, mean_e * mean_e)
+                    tr.innovations.clear()
+                    tr.predicted.clear()
+                    return "bias"
             return "none"
         self._motion_count += 1
         if self._motion_count % p.motion_inflate_after == 0:
@@ -566,6 +621,9 @@ class RangeFilter:
         d = self._d
         p = self.params
         self._inflations += 1
+        for tr in self._tracks.values():
+            tr.innovations.clear()
+            tr.predicted.clear()
         pos_var = float(np.max(np.diag(self._P)[:d]))
         f = min(p.motion_inflation**self._inflations, p.max_position_std**2 / max(pos_var, 1e-300))
         if f <= 1.0:

@@ -67,17 +67,19 @@ def no_excess(t: float, i: int) -> float:
 
 
 def fly(f: RangeFilter, rng: np.random.Generator, stamps: np.ndarray, anchors: np.ndarray,
-        excess: Excess = no_excess, t_prev: float = 0.0) -> Flight:
+        excess: Excess = no_excess, t_prev: float = 0.0, skip: Callable[[float, int], bool] | None = None) -> Flight:
     """Ranges (truth + N(0, NOISE) + excess) at `stamps` to anchor indices `anchors`, each predicted
     to and fused. Horizontal and vertical errors are checked apart: the default room's anchors give a
-    horizontal DOP of 0.87 at the hover point but a 3D DOP of 2.3, nearly all of it vertical."""
+    horizontal DOP of 0.87 at the hover point but a 3D DOP of 2.3, nearly all of it vertical.
+    `skip(t, i)` True leaves that range out (its random draws are still made, so runs stay paired)."""
     errors, vertical, updates = [], [], []
     for t, i in zip(stamps.tolist(), anchors.tolist(), strict=True):
         p = truth_at(t)
         z = float(np.linalg.norm(p - ANCHORS[i])) + rng.normal(0.0, NOISE) + excess(t, i)
         f.predict(t - t_prev)
         t_prev = t
-        updates.append(f.update_range(IDS[i], z, ANCHORS[i]))
+        if skip is None or not skip(t, i):
+            updates.append(f.update_range(IDS[i], z, ANCHORS[i]))
         est = f.estimate().position
         errors.append(float(np.hypot(est[0] - p[0], est[1] - p[1])))
         vertical.append(abs(float(est[2] - p[2])) if f.params.dim == 3 else 0.0)
@@ -223,6 +225,46 @@ def test_persistent_nlos_bias_on_one_anchor_is_absorbed_by_its_bias_state(dim: i
     assert not any(u.inflated == "motion" for u in fl.updates)
 
 
+@pytest.mark.parametrize("occluded", [(2,), (2, 0)], ids=["one", "two"])
+def test_nlos_with_a_varying_excess_costs_what_leaving_those_anchors_out_costs(occluded: tuple[int, ...]) -> None:
+    """The UWB service's NLOS model (UwbConfig: +0.6 m, spread 0.3 m per range) on one or two anchors
+    from t = 10 s: their bias states take the mean, their noise is adapted to the spread, they alone
+    are flagged, and the horizontal RMSE is that of a filter that never sees those anchors (measured
+    over 5 seeds, 2D: 0.028 against 0.028 m for one, 0.033 against 0.032 m for two; LOS 0.024 m; here,
+    seeds 0-2, ratios 1.00 to 1.04 for one and 1.01 to 1.09 for two; noise adapted in 23 to 27 of the
+    30 one-second samples)."""
+    cfg = UwbConfig()
+    ratios = []
+    for seed in range(3):
+        runs = []
+        for leave_out in (False, True):
+            excess_rng = np.random.default_rng(200 + seed)
+
+            def excess(t: float, i: int, g: np.random.Generator = excess_rng) -> float:
+                draw = cfg.nlos_bias + cfg.nlos_spread * g.normal()  # drawn for every range: paired runs
+                return max(draw, -0.5) if (t >= 10.0 and i in occluded) else 0.0
+
+            f = new_filter(2)
+            noise_rng = np.random.default_rng(100 + seed)
+            errors, adapted, t_prev = [], 0, 0.0
+            for second in range(40):  # 1 s at a time, to sample the health
+                t, a = slots(float(second), second + 1.0)
+                fl = fly(f, noise_rng, t, a, excess, t_prev=t_prev,
+                         skip=(lambda t, i: t >= 10.0 and i in occluded) if leave_out else None)
+                t_prev = float(t[-1])
+                if second >= 10:
+                    errors.append(fl.horizontal)
+                    adapted += all(f.health()[i].noise_std > 3 * NOISE for i in occluded)
+            runs.append(math.sqrt(float(np.mean(np.concatenate(errors) ** 2))))
+            if not leave_out:
+                health = f.health()
+                assert [h.anchor_id for h in health if h.nlos] == sorted(IDS[i] for i in occluded)
+                assert all(abs(health[i].bias - cfg.nlos_bias) < 0.15 for i in occluded)
+                assert adapted > 15  # of 30 samples: the spread is seen most of the time
+        ratios.append(runs[0] / runs[1])
+    assert np.mean(ratios) < 1.15
+
+
 def test_without_bias_states_or_robust_weights_the_same_nlos_bias_moves_the_position() -> None:
     """The scenario above has teeth: a plain EKF on the same ranges is pulled off by the biased anchor."""
     rng = np.random.default_rng(0)
@@ -333,6 +375,7 @@ def test_health_reports_each_anchor_with_weight_bias_and_flag() -> None:
     fly(f, np.random.default_rng(2), *slots(0.0, 3.0))
     h = f.health()
     assert all(x.n_updates == 30 and 0.0 < x.mean_weight <= 1.0 and x.bias_std > 0 and not x.nlos for x in h)
+    assert all(x.noise_std == NOISE for x in h)
 
 
 # ---- validation at the edge -------------------------------------------------------------------------
