@@ -29,7 +29,10 @@ Robust update (one range):
     w_j = G_sigma(e_j / sqrt(S_j)) = exp(-e_j^2 / (2 sigma^2 S_j))     correntropy (Gaussian kernel) weight
     K_j = P_pred H_j^T / (H_j P_pred H_j^T + R / w_j),   x_{j+1} = x_pred + K_j e_j
 for j = 0 .. irls_iterations - 1: iteratively reweighted least squares with relinearisation (an
-iterated EKF whose weight is re-evaluated at each iterate). Its fixed point minimises
+iterated EKF whose weight is re-evaluated at each iterate), stopped once a step's second-order range
+term |dp|^2 / (2 ||p - a_i||) is below range_std / 10 (in ordinary tracking after one pass: a
+relinearisation there gains nothing and, at an estimate that jitters, adds spurious information along
+the unobservable bias-position directions). Its fixed point minimises
     (x - x_pred)^T P_pred^-1 (x - x_pred) + w (z - h_i(x))^2 / R
 with the final weight w; the covariance is the Joseph form with the noise the gain assumed:
     P = (I - K H) P_pred (I - K H)^T + K (R / w) K^T.
@@ -91,6 +94,7 @@ ConfigError naming what); outputs are frozen dataclasses holding read-only array
 from __future__ import annotations
 
 import math
+import statistics
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -448,6 +452,16 @@ class RangeFilter:
         return RangeEstimate(_frozen(self._x[:d]), _frozen(self._x[d:2 * d]), _frozen(self._P[:2 * d, :2 * d]),
                              self.anchor_ids, _frozen(self._x[2 * d:]), _frozen(np.sqrt(bvar)), self.lost)
 
+    def estimate_ahead(self, dt: float) -> RangeEstimate:
+        """The estimate predicted dt >= 0 s ahead, the belief unchanged: for a consumer that needs the
+        state at its own time when the ranges arrive late (the filter runs at the ranges' stamps)."""
+        x, P, motion = self._x.copy(), self._P.copy(), self._motion_count
+        try:
+            self.predict(dt)
+            return self.estimate()
+        finally:
+            self._x, self._P, self._motion_count = x, P, motion
+
     def health(self) -> tuple[AnchorHealth, ...]:
         """Per-anchor health in anchor_ids order (NLOS rule in the module docstring)."""
         p = self.params
@@ -538,8 +552,11 @@ class RangeFilter:
             x_next = x_pred + K * e
             iterations = it + 1
             step = float(np.linalg.norm(x_next - x_j))
+            curvature = float(np.sum((x_next[:d] - x_j[:d]) ** 2)) / (2.0 * max(h - float(x_j[2 * d + k]), 1e-9))
             x_j = x_next
-            if step < 1e-9:
+            # Relinearise only where it matters: the second-order term of h over the step,
+            # |dp|^2 / (2 ||p - a||), against a tenth of the range noise.
+            if step < 1e-9 or curvature < 0.1 * p.range_std:
                 break
         weight = 0.0 if gated else w
         accepted = (not gated) and weight >= p.reject_weight
@@ -565,9 +582,10 @@ class RangeFilter:
         tr.noise = self._R
         if not p.adaptive_noise or 2 * len(tr.innovations) < p.nlos_window:
             return tr.noise
-        e = np.fromiter(tr.innovations, float)
-        spread2 = (1.4826 * float(np.median(np.abs(e - np.median(e))))) ** 2
-        hph = float(np.median(np.fromiter(tr.predicted, float)))
+        # statistics.median on 10 to 20 floats costs a few us, np.median several times that
+        centre = statistics.median(tr.innovations)
+        spread2 = (1.4826 * statistics.median([abs(x - centre) for x in tr.innovations])) ** 2
+        hph = statistics.median(tr.predicted)
         if spread2 > 4.0 * (hph + self._R):
             tr.noise = max(self._R, spread2 - hph)
         return tr.noise
@@ -599,9 +617,8 @@ class RangeFilter:
                 tr.streak, tr.streak_sum = 0, 0.0
                 return "bias"
             if tr.noise > self._R and len(tr.innovations) == p.nlos_window:
-                e = np.fromiter(tr.innovations, float)
-                mean_e = float(np.mean(e))
-                if mean_e > 3.0 * math.sqrt(tr.noise / len(e)):  # a noisy anchor whose ranges read long
+                mean_e = math.fsum(tr.innovations) / p.nlos_window
+                if mean_e > 3.0 * math.sqrt(tr.noise / p.nlos_window):  # a noisy anchor whose ranges read long
                     self._P[j, j] += max(p.bias_prior_std**2, mean_e * mean_e)
                     tr.innovations.clear()
                     tr.predicted.clear()

@@ -67,14 +67,15 @@ def no_excess(t: float, i: int) -> float:
 
 
 def fly(f: RangeFilter, rng: np.random.Generator, stamps: np.ndarray, anchors: np.ndarray,
-        excess: Excess = no_excess, t_prev: float = 0.0, skip: Callable[[float, int], bool] | None = None) -> Flight:
+        excess: Excess = no_excess, t_prev: float = 0.0, skip: Callable[[float, int], bool] | None = None,
+        truth: Callable[[float], np.ndarray] = truth_at) -> Flight:
     """Ranges (truth + N(0, NOISE) + excess) at `stamps` to anchor indices `anchors`, each predicted
     to and fused. Horizontal and vertical errors are checked apart: the default room's anchors give a
     horizontal DOP of 0.87 at the hover point but a 3D DOP of 2.3, nearly all of it vertical.
     `skip(t, i)` True leaves that range out (its random draws are still made, so runs stay paired)."""
     errors, vertical, updates = [], [], []
     for t, i in zip(stamps.tolist(), anchors.tolist(), strict=True):
-        p = truth_at(t)
+        p = truth(t)
         z = float(np.linalg.norm(p - ANCHORS[i])) + rng.normal(0.0, NOISE) + excess(t, i)
         f.predict(t - t_prev)
         t_prev = t
@@ -164,7 +165,8 @@ def test_with_unit_weights_and_no_gate_the_update_is_the_plain_ekf_update(dim: i
 
 def test_irls_fixed_point_solves_the_weighted_least_squares_of_one_update() -> None:
     """Converged IRLS = argmin (x - x_pred)^T P^-1 (x - x_pred) + w (z - h(x))^2 / R with its own final
-    weight w, solved here by scipy.optimize.least_squares from the prediction."""
+    weight w, solved here by scipy.optimize.least_squares from the prediction (a 1.2 m miss with a 1 m
+    prior std: the linearisation matters, so the filter iterates)."""
     rng = np.random.default_rng(5)
     for dim in (2, 3):
         f = new_filter(dim, std=1.0, irls_iterations=50, gate_prob=0.0, bias_prior_std=0.3)
@@ -183,7 +185,8 @@ def test_irls_fixed_point_solves_the_weighted_least_squares_of_one_update() -> N
             return np.append(np.linalg.solve(L, x - x_pred), sw * (z - h))
 
         ref = scipy.optimize.least_squares(residuals, x_pred, xtol=1e-15, ftol=1e-15, gtol=1e-15)
-        np.testing.assert_allclose(f.state, ref.x, atol=1e-8)
+        # The iterations stop once a step's second-order range term is below range_std / 10.
+        np.testing.assert_allclose(f.state, ref.x, atol=1e-6)
 
 
 # ---- robustness on simulated flights ---------------------------------------------------------------
@@ -263,6 +266,66 @@ def test_nlos_with_a_varying_excess_costs_what_leaving_those_anchors_out_costs(o
                 assert adapted > 15  # of 30 samples: the spread is seen most of the time
         ratios.append(runs[0] / runs[1])
     assert np.mean(ratios) < 1.15
+
+
+def test_bias_states_are_observable_only_when_the_geometry_changes() -> None:
+    """Known geometry, 2D, constant biases U(0, 0.3) m on all six anchors, bias prior 0.3 m. At rest the
+    ranges fix the 6 sums ||p - a_i|| + b_i but not the 2 directions (dp, -H_p dp) of the
+    8-dimensional [p, b] (H_p the unit lines of sight): the two largest eigenvectors of the posterior
+    covariance span that null space and keep most of their prior size. On a 1.5 m circle every
+    direction is learnt and the biases come out within 0.05 m.
+    Measured at rest: null-space variances 0.068 and 0.092 m^2 against 0.104 and 0.116 for a linear KF
+    with the same Jacobians throughout (the EKF gains a little spurious information from linearising at
+    an estimate that jitters; with relinearisation at every update it was 0.026 and 0.069)."""
+    rng = np.random.default_rng(31)
+    b_true = rng.uniform(0.0, 0.3, len(IDS))
+    rest = np.array([3.0, 3.0, HOVER[2]])
+
+    def still(t: float) -> np.ndarray:
+        return rest
+
+    def circling(t: float) -> np.ndarray:
+        return rest + np.array([1.5 * math.cos(0.3 * t) - 1.5, 1.5 * math.sin(0.3 * t), 0.0])
+
+    def with_bias(t: float, i: int) -> float:
+        return float(b_true[i])
+
+    kw = {"bias_prior_std": 0.3, "bias_walk": 0.0}
+    f = new_filter(2, start=rest[:2], std=0.5, **kw)
+    fly(f, rng, *slots(0.0, 30.0), with_bias, truth=still)
+    keep = [0, 1, *range(4, 4 + len(IDS))]  # [p, b]
+    C = f.covariance[np.ix_(keep, keep)]
+    diff = np.column_stack([rest[:2] - ANCHORS[:, :2], rest[2] - ANCHORS[:, 2]])
+    Hp = (diff / np.linalg.norm(diff, axis=1)[:, None])[:, :2]
+    null = np.vstack([np.eye(2), -Hp])  # [H_p | I] @ null = 0
+    q_null = np.linalg.qr(null)[0]
+    vals, vecs = np.linalg.eigh(C)
+    top = vecs[:, -2:]
+    cosines = np.linalg.svd(q_null.T @ top, compute_uv=False)  # of the principal angles
+    assert np.min(cosines) > 0.99
+    # Linear oracle: the data fix x up to N alpha, N = null; priors alone inform alpha.
+    info = np.linalg.inv(np.diag(np.r_[0.5**2, 0.5**2, np.full(len(IDS), 0.3**2)]))
+    reference = np.linalg.eigvalsh(null @ np.linalg.inv(null.T @ info @ null) @ null.T)[-2:]
+    assert np.all(vals[-2:] > 0.5 * reference) and np.all(vals[-2:] < 1.05 * reference)
+    assert vals[-3] < 0.01 * vals[-2]  # the observable directions are learnt
+
+    f = new_filter(2, start=circling(0.0)[:2], std=0.5, **kw)
+    fly(f, rng, *slots(0.0, 60.0), with_bias, truth=circling)
+    est = f.estimate()
+    np.testing.assert_allclose(est.biases, b_true, atol=0.05)
+    assert np.max(est.bias_std) < 0.03
+
+
+def test_estimate_ahead_predicts_without_touching_the_belief() -> None:
+    f = new_filter(2)
+    fly(f, np.random.default_rng(6), *slots(0.0, 2.0))
+    x, P = f.state, f.covariance
+    ahead = f.estimate_ahead(0.1)
+    np.testing.assert_array_equal(f.state, x)
+    np.testing.assert_array_equal(f.covariance, P)
+    np.testing.assert_allclose(ahead.position, x[:2] + 0.1 * x[2:4], rtol=1e-12)
+    f.predict(0.1)
+    np.testing.assert_array_equal(f.estimate().covariance, ahead.covariance)
 
 
 def test_without_bias_states_or_robust_weights_the_same_nlos_bias_moves_the_position() -> None:

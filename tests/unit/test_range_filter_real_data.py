@@ -5,25 +5,26 @@ least-squares fix (services/uwb/multilateration.py). Truth and clock offset as i
 tests/unit/test_uwb_real_data.py: tag 0's lever arm rotated by the heading, motion-capture time = UWB
 time + d with d from the ranges alone, z held at the tag's median height.
 
-Tuning, set before looking at the errors: range_std 0.06 m (the links' robust noise, 0.054 to 0.072 m),
+Tuning: range_std 0.06 m (the links' robust noise against motion capture, 0.054 to 0.072 m),
 accel_noise 1.0 m/s^2/sqrt(Hz) (a pushed trolley), bias_prior_std 0.3 m (uncalibrated radios: antenna
-delays give 0.1 to 0.3 m per link), everything else the defaults. Started at the first epoch's fix,
+delays give 0.1 to 0.3 m per link), everything else the defaults; none was tuned on these errors
+(sensitivity below). Started at the first epoch's fix,
 validated by validate_fix. No re-initialisation. Horizontal error over all 1200 epochs (m), measured:
 
 | estimator                                     | RMSE  | median | p95   |
 |-----------------------------------------------|-------|--------|-------|
 | least-squares fix per epoch                   | 0.201 | 0.158  | 0.314 |
-| range filter (bias states, robust)            | 0.079 | 0.063  | 0.123 |
-| range filter, no bias states                  | 0.301 | 0.274  | 0.416 |
-| plain range EKF (weights 1, no gate, R fixed) | 0.092 | 0.063  | 0.124 |
-| plain range EKF, no bias states               | 0.190 | 0.156  | 0.312 |
+| range filter (bias states, robust)            | 0.081 | 0.063  | 0.123 |
+| range filter, no bias states                  | 0.300 | 0.278  | 0.416 |
+| plain range EKF (weights 1, no gate, R fixed) | 0.095 | 0.062  | 0.130 |
+| plain range EKF, no bias states               | 0.190 | 0.156  | 0.313 |
 
 The bias states are what buys the accuracy: every link reads +0.16 to +0.31 m long (medians against
 the truth), and without bias states the robust filter is worse than the fix (it rejects 28 % of the
-ranges, choosing among mutually inconsistent links, and is lost in 22 % of the epochs). With them it
+ranges, choosing among mutually inconsistent links, and is lost in 20 % of the epochs). With them it
 learns each link's bias to within 0.025 m by the end and rejects 0.3 % of the ranges. Sensitivity
-(RMSE): bias_prior_std 0.1 m 0.076, 0.02 m 0.100; accel_noise 0.5 or 2.0: 0.080; range_std 0.05 or
-0.1: 0.080, 0.076; bias_walk 0.01 m/sqrt(s): 0.072; adaptive_noise off: 0.079 (no link is that noisy).
+(RMSE): bias_prior_std 0.1 m 0.077, 0.02 m 0.103; accel_noise 0.5 or 2.0: 0.081; range_std 0.05 or
+0.1: 0.082, 0.077; bias_walk 0.01 m/sqrt(s): 0.073; adaptive_noise off: 0.081 (no link is that noisy).
 Bounds below leave about 25 % margin over these measurements.
 """
 
@@ -107,11 +108,11 @@ def test_range_filter_beats_the_per_epoch_fix_on_the_recording(recording: dict[s
     rec = recording
     err = horizontal_error(track.position, rec["truth"])
     fix_err = horizontal_error(rec["fixes"], rec["truth"])
-    assert rmse(err) < 0.10                      # measured 0.079 m
+    assert rmse(err) < 0.10                      # measured 0.081 m
     assert np.median(err) < 0.08                 # measured 0.063 m
     assert np.percentile(err, 95) < 0.155        # measured 0.123 m
-    assert rmse(err) < 0.5 * rmse(fix_err)       # measured 0.39 x (fix RMSE 0.201 m); issue 12's goal is 0.6 x
-    assert track.rejected < 0.01 * track.updates  # measured 25 of 9598
+    assert rmse(err) < 0.5 * rmse(fix_err)       # measured 0.40 x (fix RMSE 0.201 m); issue 12's goal is 0.6 x
+    assert track.rejected < 0.01 * track.updates  # measured 26 of 9598
     assert not track.lost.any()
 
 
@@ -129,5 +130,5 @@ def test_without_bias_states_the_range_filter_loses_its_advantage(recording: dic
     without = rmse(horizontal_error(run(rec, estimate_biases=False).position, rec["truth"]))
     plain = rmse(horizontal_error(run(rec, kernel_efficiency=1.0, gate_prob=0.0, adaptive_noise=False,
                                       estimate_biases=False).position, rec["truth"]))
-    assert without > 2.5 * with_bias   # measured 0.301 against 0.079 m
+    assert without > 2.5 * with_bias   # measured 0.300 against 0.081 m
     assert plain > 2.0 * with_bias     # measured 0.190 m, about the fix's 0.201 m
