@@ -94,10 +94,12 @@ ConfigError naming what); outputs are frozen dataclasses holding read-only array
 from __future__ import annotations
 
 import math
+import numbers
 import statistics
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 import scipy.stats
@@ -105,6 +107,32 @@ import scipy.stats
 from uwbquad.common.errors import ConfigError
 
 _WEIGHT_FLOOR = 1e-12  # R / w stays finite; below reject_weight anyway
+
+
+# The filter's name lists. They belong in common/vocabulary.py, which issue 11's helpers are rewriting
+# at the same time; they move there at merge (written once here meanwhile).
+class Inflation(StrEnum):
+    """What a range update inflated (module docstring, "No lock-out")."""
+
+    NONE = "none"
+    BIAS = "bias"      # this anchor's bias variance
+    MOTION = "motion"  # the position-velocity block of P
+
+
+class NlosCause(StrEnum):
+    """Why an anchor is flagged NLOS (module docstring, "Per-anchor health")."""
+
+    BIAS = "bias"      # b - 2 std(b) > nlos_bias_threshold
+    WEIGHT = "weight"  # windowed mean weight < nlos_weight_threshold
+    NOISE = "noise"    # its range noise is adapted
+
+
+class FixVerdict(StrEnum):
+    """validate_fix's verdict."""
+
+    OK = "ok"
+    TOO_FEW_RANGES = "too_few_ranges"
+    INCONSISTENT = "inconsistent"
 
 
 def welsch_efficiency(sigma: float) -> float:
@@ -222,7 +250,7 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 class RangeUpdate:
     """What one range did. innovation m (z - h(x_pred)); whitened = innovation / sqrt(S);
     weight in [0, 1] (0 when gated); accepted: not gated and weight >= reject_weight;
-    inflated: "none", "bias" (this anchor's bias variance grew) or "motion" (P's position block grew)."""
+    inflated: what this update inflated."""
 
     anchor_id: int
     innovation: float
@@ -232,7 +260,7 @@ class RangeUpdate:
     gated: bool
     accepted: bool
     iterations: int
-    inflated: str
+    inflated: Inflation
 
 
 @dataclass(frozen=True)
@@ -252,7 +280,7 @@ class RangeEstimate:
 @dataclass(frozen=True)
 class AnchorHealth:
     """One anchor: last weight, mean weight over its window (nan before any range), bias m and its
-    std, NLOS flag and why ("bias", "weight", "noise" joined by "+", or ""), ranges fused, rejection
+    std, NLOS flag and its causes (empty when not flagged), ranges fused, rejection
     streak, and the range noise std (m) its last range was fused with (range_std unless adapted)."""
 
     anchor_id: int
@@ -261,7 +289,7 @@ class AnchorHealth:
     bias: float
     bias_std: float
     nlos: bool
-    nlos_reason: str
+    nlos_causes: tuple[NlosCause, ...]
     n_updates: int
     rejection_streak: int
     noise_std: float
@@ -269,11 +297,11 @@ class AnchorHealth:
 
 @dataclass(frozen=True)
 class FixCheck:
-    """Verdict of validate_fix: ok, reason ("ok", "too_few_ranges", "inconsistent"), chi-square of the
+    """Verdict of validate_fix: ok, reason, chi-square of the
     whitened residuals, its threshold, ranges used, RMS residual m."""
 
     ok: bool
-    reason: str
+    reason: FixVerdict
     chi2: float
     threshold: float
     n_used: int
@@ -354,12 +382,13 @@ def validate_fix(position: object, anchor_positions: object, ranges: object, par
     use = np.isfinite(z)
     n = int(use.sum())
     if n < dim + 1:
-        return FixCheck(False, "too_few_ranges", math.nan, math.nan, n, math.nan)
+        return FixCheck(False, FixVerdict.TOO_FEW_RANGES, math.nan, math.nan, n, math.nan)
     res = np.array([z[k] - _distance(p, a[k], dim, params.altitude)[0] - b[k] for k in np.nonzero(use)[0]])
     chi2 = float(np.sum(res**2 / (params.range_std**2 + bv[use])))
     threshold = float(scipy.stats.chi2.isf(params.fix_false_alarm, n - dim)) if params.fix_false_alarm > 0 else math.inf
     ok = chi2 <= threshold
-    return FixCheck(ok, "ok" if ok else "inconsistent", chi2, threshold, n, float(np.sqrt(np.mean(res**2))))
+    return FixCheck(ok, FixVerdict.OK if ok else FixVerdict.INCONSISTENT, chi2, threshold, n,
+                    float(np.sqrt(np.mean(res**2))))
 
 
 class _AnchorTrack:
@@ -475,8 +504,9 @@ class RangeFilter:
             by_bias = bias - 2.0 * std > p.nlos_bias_threshold
             by_weight = 2 * len(tr.weights) >= p.nlos_window and mean_w < p.nlos_weight_threshold
             by_noise = tr.noise > self._R
-            reason = "+".join(r for r, on in (("bias", by_bias), ("weight", by_weight), ("noise", by_noise)) if on)
-            out.append(AnchorHealth(a, tr.last_weight, mean_w, bias, std, bool(reason), reason, tr.n_updates,
+            causes = tuple(c for c, on in ((NlosCause.BIAS, by_bias), (NlosCause.WEIGHT, by_weight),
+                                           (NlosCause.NOISE, by_noise)) if on)
+            out.append(AnchorHealth(a, tr.last_weight, mean_w, bias, std, bool(causes), causes, tr.n_updates,
                                     tr.streak, math.sqrt(tr.noise) if tr.n_updates else math.nan))
         return tuple(out)
 
@@ -499,8 +529,9 @@ class RangeFilter:
     # ---- time update --------------------------------------------------------------------------
     def predict(self, dt: float) -> None:
         """Propagate by dt >= 0 s: constant velocity with white acceleration, biases random walks."""
-        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt >= 0.0):
+        if isinstance(dt, bool) or not (isinstance(dt, numbers.Real) and math.isfinite(dt) and dt >= 0.0):
             raise ConfigError(f"dt must be a finite number of seconds >= 0, got {dt!r}")
+        dt = float(dt)
         if dt == 0.0:
             return
         d, P = self._d, self._P
@@ -522,8 +553,10 @@ class RangeFilter:
     def update_range(self, anchor_id: int, range_m: float, anchor_position: object) -> RangeUpdate:
         """Fuse one range (m) to anchor `anchor_id` at `anchor_position` (3,) m ENU, robustly."""
         k = self._anchor_index(anchor_id)
-        if not (isinstance(range_m, (int, float, np.floating)) and math.isfinite(range_m) and range_m >= 0.0):
+        if isinstance(range_m, bool) or not (isinstance(range_m, numbers.Real) and math.isfinite(range_m)
+                                             and range_m >= 0.0):
             raise ConfigError(f"range of anchor {anchor_id} must be a finite number >= 0 m, got {range_m!r}")
+        range_m = float(range_m)
         a = _as_position(anchor_position, 3, f"position of anchor {anchor_id}")
         p = self.params
         d, n = self._d, self._n
@@ -590,7 +623,7 @@ class RangeFilter:
             tr.noise = max(self._R, spread2 - hph)
         return tr.noise
 
-    def _bookkeep(self, anchor_id: int, weight: float, accepted: bool, innovation: float) -> str:
+    def _bookkeep(self, anchor_id: int, weight: float, accepted: bool, innovation: float) -> Inflation:
         p = self.params
         tr = self._tracks[anchor_id]
         tr.weights.append(weight)
@@ -609,26 +642,26 @@ class RangeFilter:
             self._motion_count = 0
             self._inflations = 0
             if not p.estimate_biases:
-                return "none"
+                return Inflation.NONE
             j = 2 * self._d + self._index[anchor_id]
             if tr.streak >= p.bias_inflate_after and tr.streak_sum > 0.0:
                 mean_e = tr.streak_sum / tr.streak
                 self._P[j, j] += max(p.bias_prior_std**2, mean_e * mean_e)
                 tr.streak, tr.streak_sum = 0, 0.0
-                return "bias"
+                return Inflation.BIAS
             if tr.noise > self._R and len(tr.innovations) == p.nlos_window:
                 mean_e = math.fsum(tr.innovations) / p.nlos_window
                 if mean_e > 3.0 * math.sqrt(tr.noise / p.nlos_window):  # a noisy anchor whose ranges read long
                     self._P[j, j] += max(p.bias_prior_std**2, mean_e * mean_e)
                     tr.innovations.clear()
                     tr.predicted.clear()
-                    return "bias"
-            return "none"
+                    return Inflation.BIAS
+            return Inflation.NONE
         self._motion_count += 1
         if self._motion_count % p.motion_inflate_after == 0:
             self._inflate_motion()
-            return "motion"
-        return "none"
+            return Inflation.MOTION
+        return Inflation.NONE
 
     def _inflate_motion(self) -> None:
         """P <- D P D with D = sqrt(f) on the position-velocity entries (keeps P positive definite and

@@ -17,6 +17,8 @@ import scipy.optimize
 from uwbquad.common.config import UwbConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.services.estimator.range_filter import (
+    FixVerdict,
+    Inflation,
     RangeFilter,
     RangeFilterParams,
     RangeUpdate,
@@ -224,8 +226,8 @@ def test_persistent_nlos_bias_on_one_anchor_is_absorbed_by_its_bias_state(dim: i
     assert np.sqrt(np.mean(fl.horizontal[nlos] ** 2)) < 0.035
     assert np.max(fl.vertical[nlos]) < 0.25
     assert [h.anchor_id for h in f.health() if h.nlos] == [IDS[2]]
-    assert any(u.inflated == "bias" and u.anchor_id == IDS[2] for u in fl.updates)
-    assert not any(u.inflated == "motion" for u in fl.updates)
+    assert any(u.inflated == Inflation.BIAS and u.anchor_id == IDS[2] for u in fl.updates)
+    assert not any(u.inflated == Inflation.MOTION for u in fl.updates)
 
 
 @pytest.mark.parametrize("occluded", [(2,), (2, 0)], ids=["one", "two"])
@@ -364,7 +366,7 @@ def test_recovers_by_itself_from_a_confident_wrong_start_2m_away(dim: int) -> No
     assert not f.lost
     t, a = slots(0.0, 20.0)
     fl = fly(f, rng, t, a)
-    assert any(u.inflated == "motion" for u in fl.updates)
+    assert any(u.inflated == Inflation.MOTION for u in fl.updates)
     assert np.max(fl.horizontal[t >= 3.0]) < 0.1 and np.max(fl.vertical[t >= 3.0]) < 0.25
     assert not f.lost
     assert np.max(np.abs(f.estimate().biases)) < 0.1
@@ -395,7 +397,7 @@ def test_validate_fix_needs_a_redundant_range() -> None:
     p = truth_at(0.0)
     z = np.linalg.norm(p - ANCHORS[:3], axis=1)
     check = validate_fix(p, ANCHORS[:3], z, params(3))
-    assert not check.ok and check.reason == "too_few_ranges"
+    assert not check.ok and check.reason == FixVerdict.TOO_FEW_RANGES
     assert validate_fix(p, ANCHORS[:4], np.linalg.norm(p - ANCHORS[:4], axis=1), params(3)).ok
 
 
@@ -507,3 +509,14 @@ def test_filter_ranges_runs_a_recording_as_the_filter_does_range_by_range() -> N
         filter_ranges(t[::-1], z, ANCHORS, params(2), np.zeros(2), np.eye(2))
     with pytest.raises(ConfigError, match="must agree"):
         filter_ranges(t[:-1], z, ANCHORS, params(2), np.zeros(2), np.eye(2))
+
+
+def test_numpy_scalars_are_accepted_and_booleans_refused() -> None:
+    f = new_filter(2)
+    f.predict(np.float32(0.02))
+    u = f.update_range(np.int64(1), np.float32(np.linalg.norm(truth_at(0.0) - ANCHORS[1])), ANCHORS[1])
+    assert u.accepted
+    with pytest.raises(ConfigError, match="range of anchor 1"):
+        f.update_range(1, True, ANCHORS[1])
+    with pytest.raises(ConfigError, match="dt"):
+        f.predict(True)
