@@ -14,8 +14,9 @@ exact for any dt, so predict(a) then predict(b) equals predict(a + b). Biases ar
 density s_b = bias_walk (m/sqrt(s)): Var(b(t + dt) - b(t)) = s_b^2 dt, from a prior N(0, bias_prior_std^2).
 Defaults 0.02 m and 0.001 m/sqrt(s) say a line-of-sight link of a calibrated system is nearly unbiased:
 near hover the biases and the position are not separable (the geometry hardly changes), and a loose
-prior lets range noise leak into the position through them (measured on a slow circle at 6 anchors, 2D:
-0.026 m RMSE with 0.02 m, 0.034 m with 0.05 m, 0.12 m with 0.3 m). An NLOS excess is taken up by the
+prior lets range noise leak into the position through them (measured, 2D, the default room's six
+anchors, a 0.2 m circle in 30 s, one range per slot at 10 Hz per anchor, 5 seeds, RMSE after 10 s:
+0.024 m with 0.02 m, 0.027 m with 0.05 m, 0.036 m with 0.1 m, 0.053 m with 0.3 m). An NLOS excess is taken up by the
 inflation rule below, not by the prior. Uncalibrated hardware (antenna delays, 0.1 to 0.3 m per link)
 wants bias_prior_std 0.1 to 0.3 m; the recording test does so (tests/unit/test_range_filter_real_data.py).
 
@@ -49,9 +50,9 @@ median(H P_pred H^T) + R, else R. A 20-sample MAD of Gaussian innovations passes
 probability 1.8e-4 (Monte Carlo), so in line of sight an anchor's R (and its "noise" flag) is adapted
 for a range now and then, about once a minute among 6 anchors at 10 Hz. The innovations of a lost
 filter are not recorded (they measure the filter's error).
-Measured, 2D, default room, one range per slot at 10 Hz per anchor, bias 0.6 m + N(0, 0.3 m) from
-t = 10 s, 5 seeds: horizontal RMSE 0.028 m with one such anchor and 0.033 m with two, as with those
-anchors' ranges left out (0.028, 0.032 m); 0.031 and 0.041 m without adaptive_noise; 0.024 m in LOS.
+Measured as above, with bias 0.6 m + N(0, 0.3 m) on anchor 2 (and 0) from t = 10 s: horizontal RMSE
+0.028 m with one such anchor and 0.033 m with two, as with those anchors' ranges left out (0.028,
+0.032 m); 0.031 and 0.041 m without adaptive_noise; 0.024 m in LOS.
 
 Hard gate: before weighting, a range whose whitened innovation e_0^2 / S_0 exceeds the chi-square
 (1 dof) quantile of false-rejection probability gate_prob is rejected outright (weight 0). A range is
@@ -63,8 +64,8 @@ and r ~ N(0, 1): E psi' = (1 + 1/sigma^2)^(-3/2), E psi^2 = (1 + 2/sigma^2)^(-3/
 (E psi')^2 / E psi^2 = (1 + 2/sigma^2)^(3/2) / (1 + 1/sigma^2)^3. The default 95 % gives
 sigma = 2.110, i.e. c = sqrt(2) sigma = 2.985 in Holland and Welsch's form exp(-(r/c)^2): a
 line-of-sight range loses 5 % of its information, a range 4.5 sqrt(S) off gets weight < 0.1, and the
-gate (default 3.9 sqrt(S)) takes what is further. Because the innovation is whitened by S, one sigma serves
-every geometry, outage and rate: nothing else is hand-set.
+gate (default 3.9 sqrt(S)) takes what is further. Because the innovation is whitened by S, one sigma
+serves every geometry, outage and rate: nothing else is hand-set.
 
 No lock-out (covariance inflation, never a silent freeze):
 - isolated disagreement: when one anchor's ranges have been rejected bias_inflate_after times in a row
@@ -392,7 +393,8 @@ def validate_fix(position: object, anchor_positions: object, ranges: object, par
 
 
 class _AnchorTrack:
-    """Mutable bookkeeping of one anchor (private): weights window and rejection streak."""
+    """Mutable bookkeeping of one anchor (private): windows of weights and prior innovations, the
+    rejection streak, the noise used."""
 
     __slots__ = ("innovations", "last_weight", "n_updates", "noise", "predicted", "rejecting", "streak",
                  "streak_sum", "weights")
