@@ -75,7 +75,9 @@ No lock-out (covariance inflation, never a silent freeze):
   is adapted (above) and whose last nlos_window innovations have a mean above 3 sqrt(R_i / nlos_window)
   (it reads long on average) gets the same inflation, and its innovation window starts again;
 - general disagreement: when more than max_nlos_anchors anchors (at most n - dim - 1, the number a fix
-  can outvote) are rejecting, after every motion_inflate_after such updates the position-velocity block
+  can outvote) are rejecting, or an anchor's rejected ranges read short bias_inflate_after times in a
+  row (an excess path cannot shorten a range: the state is wrong, e.g. in a mirror minimum of the
+  geometry), after every motion_inflate_after such updates the position-velocity block
   of P is scaled by motion_inflation^k at the k-th time (correlations kept), capped at
   max_position_std. The filter is then `lost`; the shell may re-initialise it with `reinitialise` at
   a least-squares fix of the recent ranges that `validate_fix` accepts (never otherwise).
@@ -194,6 +196,7 @@ class RangeFilterParams:
     motion_inflate_after: int = 10      # updates with too many anchors rejecting before P inflates
     motion_inflation: float = 4.0       # factor on the position-velocity variances at each inflation
     max_position_std: float = 20.0      # m, cap on the inflated position std
+    reacquire_std: float = 1.0          # m, a position std above this asks the shell for a fix
     nlos_window: int = 20               # updates per anchor in the health window
     nlos_bias_threshold: float = 0.2    # m, bias - 2 std above this flags NLOS
     nlos_weight_threshold: float = 0.5  # windowed mean weight below this flags NLOS
@@ -205,7 +208,7 @@ class RangeFilterParams:
         if not math.isfinite(self.altitude):
             raise ConfigError(f"range_filter.altitude must be finite, got {self.altitude!r}")
         for name in ("accel_noise", "range_std", "bias_prior_std", "velocity_prior_std", "max_position_std",
-                     "nlos_bias_threshold"):
+                     "reacquire_std", "nlos_bias_threshold"):
             _positive(f"range_filter.{name}", getattr(self, name))
         _nonneg("range_filter.bias_walk", self.bias_walk)
         if not (0.0 < self.kernel_efficiency <= 1.0):
@@ -474,8 +477,17 @@ class RangeFilter:
 
     @property
     def lost(self) -> bool:
-        """Too many anchors have been rejecting for motion_inflate_after updates or more."""
+        """Too many anchors (or one reading short) have been rejecting for motion_inflate_after
+        updates or more: the filter is inflating its covariance to re-acquire."""
         return self._motion_count >= self.params.motion_inflate_after
+
+    @property
+    def wants_fix(self) -> bool:
+        """Lost, or the position std is above reacquire_std (after a long outage): the shell should
+        try a least-squares fix of the recent ranges, and `reinitialise` at it if `check_fix` accepts
+        it. Sequential single ranges from a belief metres wide can settle in a mirror minimum."""
+        pos_var = float(np.max(np.diag(self._P)[:self._d]))
+        return self.lost or pos_var > self.params.reacquire_std**2
 
     def estimate(self) -> RangeEstimate:
         d = self._d
@@ -550,6 +562,7 @@ class RangeFilter:
         if self.params.estimate_biases:
             j = np.arange(2 * d, self._n)
             P[j, j] += self.params.bias_walk**2 * dt
+        self._cap_motion(1.0)
 
     # ---- measurement update -------------------------------------------------------------------
     def update_range(self, anchor_id: int, range_m: float, anchor_position: object) -> RangeUpdate:
@@ -640,7 +653,9 @@ class RangeFilter:
         seen = sum(1 for t in self._tracks.values() if t.n_updates > 0)
         rejecting = sum(1 for t in self._tracks.values() if t.rejecting)
         isolated = min(p.max_nlos_anchors, max(seen - self._d - 1, 0))
-        if rejecting <= isolated:
+        # An anchor that keeps reading short cannot be NLOS (an excess path only adds): the state is wrong.
+        short = any(t.streak >= p.bias_inflate_after and t.streak_sum < 0.0 for t in self._tracks.values())
+        if rejecting <= isolated and not short:
             self._motion_count = 0
             self._inflations = 0
             if not p.estimate_biases:
@@ -670,15 +685,19 @@ class RangeFilter:
         its correlations), f = motion_inflation^k at the k-th inflation of one episode (the ranges
         that are still accepted shrink P again, so a fixed factor can stall in a false minimum),
         unless the position std would pass its cap."""
-        d = self._d
-        p = self.params
         self._inflations += 1
         for tr in self._tracks.values():
             tr.innovations.clear()
             tr.predicted.clear()
+        self._cap_motion(self.params.motion_inflation**self._inflations)
+
+    def _cap_motion(self, factor: float) -> None:
+        """Scale the position-velocity block of P by `factor`, or by what brings the largest position
+        variance to max_position_std^2 where that is smaller (prediction over a long outage too)."""
+        d = self._d
         pos_var = float(np.max(np.diag(self._P)[:d]))
-        f = min(p.motion_inflation**self._inflations, p.max_position_std**2 / max(pos_var, 1e-300))
-        if f <= 1.0:
+        f = min(factor, self.params.max_position_std**2 / max(pos_var, 1e-300))
+        if f == 1.0:
             return
         s = np.ones(self._n)
         s[:2 * d] = math.sqrt(f)

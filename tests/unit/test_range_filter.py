@@ -5,6 +5,7 @@ one range at a time in round-robin slots, seeded numpy Generators)."""
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable
 from typing import NamedTuple
@@ -520,3 +521,32 @@ def test_numpy_scalars_are_accepted_and_booleans_refused() -> None:
         f.update_range(1, True, ANCHORS[1])
     with pytest.raises(ConfigError, match="dt"):
         f.predict(True)
+
+
+def test_after_a_long_outage_the_filter_asks_for_a_fix_and_a_validated_one_restores_it() -> None:
+    """50 min without ranges: the estimate has coasted tens of metres off (on its last velocity),
+    beyond the 20 m cap of its position std, so it cannot re-acquire alone (every range is gated); it
+    says so (wants_fix), and a least-squares fix of
+    one round of ranges that check_fix accepts puts it back (the shell's part, done here by hand)."""
+    rng = np.random.default_rng(17)
+    f = new_filter(3)
+    t1, a1 = slots(0.0, 10.0)
+    fly(f, rng, t1, a1)
+    assert not f.wants_fix
+    f.predict(3000.0)
+    assert f.wants_fix
+    assert np.sqrt(np.max(np.diag(f.estimate().covariance)[:3])) == pytest.approx(20.0)
+    t = 3010.0
+    z = np.linalg.norm(truth_at(t) - ANCHORS, axis=1) + rng.normal(0.0, NOISE, len(IDS))
+    far = f.check_fix(f.estimate().position, IDS, z, ANCHORS)
+    assert not far.ok and far.reason == FixVerdict.INCONSISTENT
+    assert np.linalg.norm(f.estimate().position - truth_at(t)) > 40.0
+    t2, a2 = slots(t, t + 5.0)
+    alone = copy.deepcopy(f)
+    assert np.min(fly(alone, np.random.default_rng(1), t2, a2, t_prev=t).horizontal) > 40.0
+    fix = Multilaterator(ANCHORS, "3d").solve(z, np.ones(len(IDS), bool))
+    assert f.check_fix(fix.position, IDS, z, ANCHORS).ok
+    f.reinitialise(fix.position, np.eye(3) * 0.2**2)
+    assert not f.wants_fix
+    fl = fly(f, np.random.default_rng(1), t2, a2, t_prev=t)
+    assert np.max(fl.horizontal[t2 >= t + 1.0]) < 0.1
