@@ -69,15 +69,17 @@ serves every geometry, outage and rate: nothing else is hand-set.
 
 No lock-out (covariance inflation, never a silent freeze):
 - isolated disagreement: when one anchor's ranges have been rejected bias_inflate_after times in a row
-  while no more than max_nlos_anchors anchors are rejecting, and the rejected innovations are positive
-  on average (an excess path), that anchor's bias variance grows by max(bias_prior_std^2, mean e^2):
+  while no more than max_nlos_anchors anchors are rejecting, and the rejected innovations average
+  more than -max_short_bias (an excess path, or a calibration residue of either sign), that anchor's
+  bias variance grows by max(bias_prior_std^2, mean e^2):
   the next range of that anchor is absorbed by its bias state, not by the position. An anchor whose R
   is adapted (above) and whose last nlos_window innovations have a mean above 3 sqrt(R_i / nlos_window)
   (it reads long on average) gets the same inflation, and its innovation window starts again;
 - general disagreement: when more than max_nlos_anchors anchors (at most n - dim - 1, the number a fix
-  can outvote) are rejecting, or an anchor's rejected ranges read short bias_inflate_after times in a
-  row (an excess path cannot shorten a range: the state is wrong, e.g. in a mirror minimum of the
-  geometry), after every motion_inflate_after such updates the position-velocity block
+  can outvote) are rejecting, or an anchor's rejected ranges read more than max_short_bias short
+  bias_inflate_after times in a row (an excess path cannot shorten a range, a calibration residue is
+  small: the state is wrong, e.g. in a mirror minimum of the geometry after an outage), after every
+  motion_inflate_after such updates the position-velocity block
   of P is scaled by motion_inflation^k at the k-th time (correlations kept), capped at
   max_position_std. The filter is then `lost`; the shell may re-initialise it with `reinitialise` at
   a least-squares fix of the recent ranges that `validate_fix` accepts (never otherwise).
@@ -86,6 +88,13 @@ Per-anchor health (AnchorHealth): last and windowed mean weight, estimated bias 
 range noise used, and an NLOS flag, raised by any of: b_i - 2 std(b_i) > nlos_bias_threshold (an
 excess path significantly above what a line-of-sight link shows); the mean weight over the anchor's
 last nlos_window updates below nlos_weight_threshold (once half the window is filled); its R adapted.
+
+Known weak spots (measured, 2D and 3D, the setting of the adaptive-noise numbers above): a constant
+offset on one anchor too small for the gate (+0.1 m, -0.2 m) is not isolated and pulls the position
+(horizontal RMSE 0.05 and 0.085 m against 0.024 m); from +0.2 m (2D) or +0.3 m (3D) up, and at -0.5 m,
+it is absorbed. After an outage long enough for the position std to pass reacquire_std the filter
+alone may settle with biases absorbing a wrong position (3D, 300 s: 0.06 to 0.65 m after 10 s, 3
+seeds); `wants_fix` is up when the ranges return, and a validated fix then restores it at once.
 
 Only the generic constant-velocity model is here; the paper's hover model with the IMU attitude and
 the applied command (common/model.py) as the motion model is not yet.
@@ -197,6 +206,7 @@ class RangeFilterParams:
     motion_inflation: float = 4.0       # factor on the position-velocity variances at each inflation
     max_position_std: float = 20.0      # m, cap on the inflated position std
     reacquire_std: float = 1.0          # m, a position std above this asks the shell for a fix
+    max_short_bias: float = 1.0         # m, a persistent shortfall beyond this is a state error, not a bias
     nlos_window: int = 20               # updates per anchor in the health window
     nlos_bias_threshold: float = 0.2    # m, bias - 2 std above this flags NLOS
     nlos_weight_threshold: float = 0.5  # windowed mean weight below this flags NLOS
@@ -208,7 +218,7 @@ class RangeFilterParams:
         if not math.isfinite(self.altitude):
             raise ConfigError(f"range_filter.altitude must be finite, got {self.altitude!r}")
         for name in ("accel_noise", "range_std", "bias_prior_std", "velocity_prior_std", "max_position_std",
-                     "reacquire_std", "nlos_bias_threshold"):
+                     "reacquire_std", "max_short_bias", "nlos_bias_threshold"):
             _positive(f"range_filter.{name}", getattr(self, name))
         _nonneg("range_filter.bias_walk", self.bias_walk)
         if not (0.0 < self.kernel_efficiency <= 1.0):
@@ -653,15 +663,17 @@ class RangeFilter:
         seen = sum(1 for t in self._tracks.values() if t.n_updates > 0)
         rejecting = sum(1 for t in self._tracks.values() if t.rejecting)
         isolated = min(p.max_nlos_anchors, max(seen - self._d - 1, 0))
-        # An anchor that keeps reading short cannot be NLOS (an excess path only adds): the state is wrong.
-        short = any(t.streak >= p.bias_inflate_after and t.streak_sum < 0.0 for t in self._tracks.values())
+        # An anchor that keeps reading far short is no bias (an excess path only adds, a calibration
+        # residue is small): the state is wrong.
+        short = any(t.streak >= p.bias_inflate_after and t.streak_sum < -p.max_short_bias * t.streak
+                    for t in self._tracks.values())
         if rejecting <= isolated and not short:
             self._motion_count = 0
             self._inflations = 0
             if not p.estimate_biases:
                 return Inflation.NONE
             j = 2 * self._d + self._index[anchor_id]
-            if tr.streak >= p.bias_inflate_after and tr.streak_sum > 0.0:
+            if tr.streak >= p.bias_inflate_after:
                 mean_e = tr.streak_sum / tr.streak
                 self._P[j, j] += max(p.bias_prior_std**2, mean_e * mean_e)
                 tr.streak, tr.streak_sum = 0, 0.0

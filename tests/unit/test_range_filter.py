@@ -331,6 +331,19 @@ def test_estimate_ahead_predicts_without_touching_the_belief() -> None:
     np.testing.assert_array_equal(f.estimate().covariance, ahead.covariance)
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_an_anchor_reading_half_a_metre_short_is_absorbed_by_its_bias_too(dim: int) -> None:
+    """-0.5 m on anchor 2 from t = 5 s (a calibration error, not an excess path, but within
+    max_short_bias): absorbed by its bias, horizontal RMSE as in line of sight (measured 0.023 to
+    0.027 m), no motion inflation."""
+    f = new_filter(dim)
+    t, a = slots(0.0, 30.0)
+    fl = fly(f, np.random.default_rng(0), t, a, lambda t, i: -0.5 if (i == 2 and t >= 5.0) else 0.0)
+    assert abs(f.estimate().biases[2] + 0.5) < 0.1
+    assert np.sqrt(np.mean(fl.horizontal[t >= 10.0] ** 2)) < 0.035
+    assert not any(u.inflated == Inflation.MOTION for u in fl.updates)
+
+
 def test_without_bias_states_or_robust_weights_the_same_nlos_bias_moves_the_position() -> None:
     """The scenario above has teeth: a plain EKF on the same ranges is pulled off by the biased anchor."""
     rng = np.random.default_rng(0)
