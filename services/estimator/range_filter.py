@@ -51,7 +51,7 @@ probability 1.8e-4 (Monte Carlo), so in line of sight an anchor's R (and its "no
 for a range now and then, about once a minute among 6 anchors at 10 Hz. The innovations of a lost
 filter are not recorded (they measure the filter's error).
 Measured as above, with bias 0.6 m + N(0, 0.3 m) on anchor 2 (and 0) from t = 10 s: horizontal RMSE
-0.028 m with one such anchor and 0.033 m with two, as with those anchors' ranges left out (0.028,
+0.028 m with one such anchor and 0.032 m with two, as with those anchors' ranges left out (0.028,
 0.032 m); 0.031 and 0.041 m without adaptive_noise; 0.024 m in LOS.
 
 Hard gate: before weighting, a range whose whitened innovation e_0^2 / S_0 exceeds the chi-square
@@ -71,7 +71,8 @@ No lock-out (covariance inflation, never a silent freeze):
 - isolated disagreement: when one anchor's ranges have been rejected bias_inflate_after times in a row
   while no more than max_nlos_anchors anchors are rejecting, and the rejected innovations average
   more than -max_short_bias (an excess path, or a calibration residue of either sign), that anchor's
-  bias variance grows by max(bias_prior_std^2, mean e^2):
+  bias variance grows by max(bias_prior_std^2, mean e^2), unless the filter was lost or its position
+  std above reacquire_std within the last settle_time (its misses would then be its own error):
   the next range of that anchor is absorbed by its bias state, not by the position. An anchor whose R
   is adapted (above) and whose last nlos_window innovations have a mean above 3 sqrt(R_i / nlos_window)
   (it reads long on average) gets the same inflation, and its innovation window starts again;
@@ -92,9 +93,9 @@ last nlos_window updates below nlos_weight_threshold (once half the window is fi
 Known weak spots (measured, 2D and 3D, the setting of the adaptive-noise numbers above): a constant
 offset on one anchor too small for the gate (+0.1 m, -0.2 m) is not isolated and pulls the position
 (horizontal RMSE 0.05 and 0.085 m against 0.024 m); from +0.2 m (2D) or +0.3 m (3D) up, and at -0.5 m,
-it is absorbed. After an outage long enough for the position std to pass reacquire_std the filter
-alone may settle with biases absorbing a wrong position (3D, 300 s: 0.06 to 0.65 m after 10 s, 3
-seeds); `wants_fix` is up when the ranges return, and a validated fix then restores it at once.
+it is absorbed. After an outage of minutes the filter alone re-acquires in seconds (3D, 300 s: 1.8
+to 5.7 s, 3 seeds; a validated fix at once), but once its error passes the 20 m cap of its position
+std (an outage of tens of minutes) it cannot: `wants_fix` is up, and a validated fix restores it.
 
 Only the generic constant-velocity model is here; the paper's hover model with the IMU attitude and
 the applied command (common/model.py) as the motion model is not yet.
@@ -207,6 +208,7 @@ class RangeFilterParams:
     max_position_std: float = 20.0      # m, cap on the inflated position std
     reacquire_std: float = 1.0          # m, a position std above this asks the shell for a fix
     max_short_bias: float = 1.0         # m, a persistent shortfall beyond this is a state error, not a bias
+    settle_time: float = 2.0            # s after being lost or wide before a bias may be re-opened
     nlos_window: int = 20               # updates per anchor in the health window
     nlos_bias_threshold: float = 0.2    # m, bias - 2 std above this flags NLOS
     nlos_weight_threshold: float = 0.5  # windowed mean weight below this flags NLOS
@@ -218,7 +220,7 @@ class RangeFilterParams:
         if not math.isfinite(self.altitude):
             raise ConfigError(f"range_filter.altitude must be finite, got {self.altitude!r}")
         for name in ("accel_noise", "range_std", "bias_prior_std", "velocity_prior_std", "max_position_std",
-                     "reacquire_std", "max_short_bias", "nlos_bias_threshold"):
+                     "reacquire_std", "max_short_bias", "settle_time", "nlos_bias_threshold"):
             _positive(f"range_filter.{name}", getattr(self, name))
         _nonneg("range_filter.bias_walk", self.bias_walk)
         if not (0.0 < self.kernel_efficiency <= 1.0):
@@ -451,6 +453,8 @@ class RangeFilter:
         self._tracks = {a: _AnchorTrack(params.nlos_window) for a in ids}
         self._motion_count = 0
         self._inflations = 0
+        self._elapsed = 0.0    # s, sum of the predicted dt (the filter's own time, no clock)
+        self._unsettled = 0.0  # s, last _elapsed at which the filter was lost or its position wide
         self.reinitialise(position, position_cov)
 
     # ---- belief -------------------------------------------------------------------------------
@@ -468,6 +472,7 @@ class RangeFilter:
         self._P[d:2 * d, d:2 * d] = np.eye(d) * self.params.velocity_prior_std**2
         self._motion_count = 0
         self._inflations = 0
+        self._unsettled = self._elapsed
         for tr in self._tracks.values():
             tr.rejecting = False
             tr.streak = 0
@@ -573,6 +578,14 @@ class RangeFilter:
             j = np.arange(2 * d, self._n)
             P[j, j] += self.params.bias_walk**2 * dt
         self._cap_motion(1.0)
+        self._elapsed += dt
+        self._mark_unsettled()
+
+    def _mark_unsettled(self) -> None:
+        """Remember when the filter was last lost or wide (position std > reacquire_std): biases may
+        not be re-opened until settle_time later, or they would take up a position error."""
+        if self.lost or float(np.max(np.diag(self._P)[:self._d])) > self.params.reacquire_std**2:
+            self._unsettled = self._elapsed
 
     # ---- measurement update -------------------------------------------------------------------
     def update_range(self, anchor_id: int, range_m: float, anchor_position: object) -> RangeUpdate:
@@ -670,7 +683,7 @@ class RangeFilter:
         if rejecting <= isolated and not short:
             self._motion_count = 0
             self._inflations = 0
-            if not p.estimate_biases:
+            if not p.estimate_biases or self._elapsed - self._unsettled < p.settle_time:
                 return Inflation.NONE
             j = 2 * self._d + self._index[anchor_id]
             if tr.streak >= p.bias_inflate_after:
@@ -689,6 +702,7 @@ class RangeFilter:
         self._motion_count += 1
         if self._motion_count % p.motion_inflate_after == 0:
             self._inflate_motion()
+            self._mark_unsettled()
             return Inflation.MOTION
         return Inflation.NONE
 

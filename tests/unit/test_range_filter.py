@@ -372,7 +372,7 @@ def test_recovers_by_itself_after_a_10s_outage(dim: int) -> None:
 def test_recovers_by_itself_from_a_confident_wrong_start_2m_away(dim: int) -> None:
     """Started 2 m off with a 0.1 m std: every range is rejected, the position covariance inflates
     (the filter reports itself lost meanwhile), and within 3 s the error is below 0.1 m horizontally
-    (0.25 m vertically) for good (measured: 0.6 to 0.7 s in 2D, 1.0 to 1.8 s in 3D); the bias states
+    (0.25 m vertically) for good (measured, seeds 0-2: 0.6 to 0.9 s in 2D, 1.0 to 2.2 s in 3D); the bias states
     do not take up the start error."""
     rng = np.random.default_rng(4)
     start = truth_at(0.0)[:dim] + np.array([1.6, -1.2, 0.0])[:dim]
