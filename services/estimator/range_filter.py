@@ -785,5 +785,6 @@ def filter_ranges(stamps: object, ranges: object, anchor_positions: object, para
             rejected += not u.accepted
         est = f.estimate()
         pos[k], vel[k], bias[k], bstd[k], lost[k] = est.position, est.velocity, est.biases, est.bias_std, est.lost
+    lost.flags.writeable = False
     return RangeTrack(_frozen(pos), _frozen(vel), _frozen(bias), _frozen(bstd), _frozen(weight), lost, updates,
                       rejected)

@@ -8,8 +8,8 @@ time + d with d from the ranges alone, z held at the tag's median height.
 Tuning: range_std 0.06 m (the links' robust noise against motion capture, 0.054 to 0.072 m),
 accel_noise 1.0 m/s^2/sqrt(Hz) (a pushed trolley), bias_prior_std 0.3 m (uncalibrated radios: antenna
 delays give 0.1 to 0.3 m per link), everything else the defaults; none was tuned on these errors
-(sensitivity below). Started at the first epoch's fix,
-validated by validate_fix. No re-initialisation. Horizontal error over all 1200 epochs (m), measured:
+(sensitivity below). Started at the first epoch's fix, validated by validate_fix; no
+re-initialisation. Horizontal error over all 1200 epochs (m), measured:
 
 | estimator                                     | RMSE  | median | p95   |
 |-----------------------------------------------|-------|--------|-------|
