@@ -179,6 +179,8 @@ class EstimatorConfig:
     mcc_product_norm: bool = False         # eq. 13's ||v||_A read as ||A v|| (the paper's notation), not sqrt(v'Av)
     init_from_first_fix: bool = True       # start (and restart after reset) at two agreeing real fixes
     relock_after: int = 40                 # MCC-KF steps with L_k < 1e-3, then re-initialise at a validated fix; 0 off
+    position_timeout: float = 0.25         # s with no real fix (failed fixes only, no anchors): position lost; 0 off
+    weight_timeout: float = 1.0            # s of real fixes all weighted or gated out: position lost; 0 off
 
     def __post_init__(self) -> None:
         _member("estimator.kind", EstimatorKind, self.kind)
@@ -199,6 +201,8 @@ class EstimatorConfig:
             raise ConfigError(f"estimator.initial_state must have 10 entries, got {len(self.initial_state)}")
         FINITE.check_all("estimator.initial_state", self.initial_state)
         COUNT.check("estimator.relock_after", self.relock_after)
+        NON_NEGATIVE.check("estimator.position_timeout", self.position_timeout)
+        NON_NEGATIVE.check("estimator.weight_timeout", self.weight_timeout)
         OPEN_PROBABILITY.check("estimator.gate_probability", self.gate_probability)
 
     @property

@@ -42,7 +42,8 @@ from uwbquad.common.errors import MessageError
 from uwbquad.common.vocabulary import EstimatorKind, choices
 
 # 2: every field required on the wire; AnchorLayout.heavy_tail; AnchorCommand a partial update.
-SCHEMA_VERSION = 2
+# 3: Estimate.position_lost.
+SCHEMA_VERSION = 3
 
 Finite = Annotated[float, FINITE.meta]
 Range = Annotated[float, RANGE.meta]
@@ -116,7 +117,10 @@ class Estimate(Message, tag="estimate"):
     """State estimate. state: the 10-state of common.model; covariance: 10x10 row-major;
     innovation: y - C x_pred over [phi, theta, psi, x, y]; nis: its R^-1-weighted squared norm for
     the MCC kernel (or S^-1 for the gate); mcc_weight: L_k (1 for the KF); accepted: the gate let
-    the fix in; fix_stamp: stamp of the fix this update used (for latency), -1 for none."""
+    the fix in; fix_stamp: stamp of the fix this update used (for latency), -1 for none;
+    position_lost: the estimator has had no usable UWB information for its configured timeout (the
+    position failsafe: the state is a prediction only and the controller holds level attitude).
+    It is required on the wire; the Python default keeps constructors that predate it valid."""
 
     TYPE: ClassVar[str] = "estimate"
     estimator: str
@@ -128,6 +132,7 @@ class Estimate(Message, tag="estimate"):
     trace_p: Finite
     accepted: bool
     fix_stamp: Finite
+    position_lost: bool = False
 
 
 class Command(Message, tag="cmd"):

@@ -75,6 +75,9 @@ def anchor_widget(anchor_id: int) -> Widget:
 # What a person asks for (read from the widgets in viser's threads, built into messages in the bus
 # thread, so every check and publish happens there).
 
+POSITION_LOST_MARK = "\N{LARGE RED CIRCLE}"  # markdown has no colour; the mark is red in every font
+
+
 @dataclass(frozen=True)
 class SetpointRequest:
     x: float    # m ENU
@@ -516,4 +519,15 @@ class DashboardState:
         if est is not None:
             lines.append(f"**L_k** {est.mcc_weight:.3f} · **nis** {est.nis:.2f} · "
                          f"{'accepted' if est.accepted else 'gated out'}")
+        alarm = self.position_alarm()
+        if alarm is not None:
+            lines.insert(0, alarm)
         return lines
+
+    def position_alarm(self) -> str | None:
+        """The red line shown while the estimator reports the position lost (its failsafe), else None."""
+        est = self.estimate
+        if est is None or not est.position_lost:
+            return None
+        return (f"{POSITION_LOST_MARK} **POSITION LOST**: no usable UWB information; the controller holds "
+                "level attitude and zero yaw rate until validated fixes return")

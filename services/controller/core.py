@@ -204,6 +204,12 @@ class LqrController:
         self._integral = np.zeros(N_TRACKED)
         self._previous = None
 
+    def hold(self) -> ControlOutput:
+        """The position failsafe's command: level attitude, zero yaw rate (u = 0). The integrator is
+        held (no estimate to integrate); the previous estimate is forgotten, as after reset()."""
+        self._previous = None
+        return ControlOutput(u=np.zeros(N_INPUT), saturated=False, integral=self._integral.copy())
+
     def step(self, t: float, x_hat: np.ndarray) -> ControlOutput:
         """One control period from the state estimate x_hat (10, model units) stamped t (s).
 

@@ -18,18 +18,21 @@ log = logging.getLogger(__name__)
 
 
 class ControllerService:
-    """Computes u from each estimate (eq. 17) and publishes it; the plant holds it until the next."""
+    """Computes u from each estimate (eq. 17) and publishes it; the plant holds it until the next.
+    An estimate flagged position_lost gets the safe command instead (LqrController.hold)."""
 
     def __init__(self, bus: Bus, cfg: ControllerConfig, vehicle: VehicleParams | None = None):
         self.bus = bus
         self.core = LqrController.from_config(cfg, vehicle)
+        self._holding = False  # the estimator's position failsafe holds the vehicle level
         bus.subscribe(Topic.ESTIMATE, Estimate, self._on_estimate)
         bus.subscribe(Topic.SETPOINT, Setpoint, self._on_setpoint)
         self._report_state()
 
     def _report_state(self) -> None:
         r = self.core.reference
-        self.bus.set_state(f"reference x={r[0]:.2f} y={r[1]:.2f} psi={r[2]:.2f}")
+        hold = " HOLDING LEVEL (position lost)" if self._holding else ""
+        self.bus.set_state(f"reference x={r[0]:.2f} y={r[1]:.2f} psi={r[2]:.2f}{hold}")
 
     def _on_setpoint(self, sp: Setpoint) -> None:
         try:
@@ -41,6 +44,11 @@ class ControllerService:
         self._report_state()
 
     def _on_estimate(self, est: Estimate) -> None:
-        out = self.core.step(est.stamp, np.asarray(est.state))
+        if est.position_lost != self._holding:
+            self._holding = est.position_lost
+            log.warning("position %s: %s", *(("lost", "holding level attitude and zero yaw rate") if self._holding
+                                              else ("back", "control resumes")))
+            self._report_state()
+        out = self.core.hold() if est.position_lost else self.core.step(est.stamp, np.asarray(est.state))
         self.bus.publish(Topic.CMD, Command(stamp=self.bus.now(), u=out.u.tolist(), saturated=bool(out.saturated),
                                             fix_stamp=est.fix_stamp))

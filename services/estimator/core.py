@@ -50,6 +50,7 @@ class EstimateOutput:
     kind: str
     coasted: int = 0
     initialised: bool = False  # this step (re-)initialised the state at the measurement
+    position_lost: bool = False  # the position failsafe is engaged (class EstimatorCore): a prediction only
 
 
 class EstimatorCore:
@@ -68,6 +69,15 @@ class EstimatorCore:
     kernel sees the innovation against R, not against P. With cfg.relock_after = n > 0, after n
     consecutive MCC steps with L_k < LOCKED_WEIGHT (the filter has locked out) the next validated
     fix re-initialises the same way (a failed fix never does); `relocks` counts them.
+
+    Position failsafe: the position is lost once the last usable step (a real fix the filter weighed
+    in: L_k >= LOCKED_WEIGHT and accepted; or an initialisation) is more than cfg.position_timeout s
+    old with only failed fixes since, or more than cfg.weight_timeout s old with real fixes all
+    weighted or gated out. While lost the core fuses nothing (a failed fix's zeros never enter the
+    state; each step is a prediction, flagged position_lost) and re-acquires only at a validated
+    fix, which re-initialises the state as the start rule does; `losses` counts the losses. Until
+    the timeout the filters see every fix as before (the KF's response to failed fixes is the
+    paper's finding, section VI).
     """
 
     def __init__(
@@ -107,11 +117,24 @@ class EstimatorCore:
         self._locked_steps = 0
         self._previous_fix: np.ndarray | None = None  # (x, y) of the last real fix, m
         self.relocks = 0
+        self._last_usable: float | None = None  # t of the last usable step (class docstring), s
+        self._real_since_usable = False          # a real fix came after it (weighted out)
+        self._lost = False
+        self.losses = 0
+        # x, P at the last usable step and the inputs of every period since: a lost position is
+        # predicted from there, so fixes filtered before the timeout (a KF's zeros) leave no trace.
+        self._usable_state: tuple[np.ndarray, np.ndarray] | None = None
+        self._since_usable: list[np.ndarray] = []
 
     @property
     def initialised(self) -> bool:
         """False until the first validated fix when cfg.init_from_first_fix (and again after reset())."""
         return self._initialised
+
+    @property
+    def position_lost(self) -> bool:
+        """The position failsafe is engaged (class docstring)."""
+        return self._lost
 
     @property
     def kind(self) -> str:
@@ -147,9 +170,20 @@ class EstimatorCore:
         validated = self._validates(y_arr, failed)
         if not self._initialised:
             return self._initialise(t, y_arr) if validated else None
+        if self._lost:
+            if validated:
+                log.warning("position re-acquired at a validated fix at t = %.2f s", t)
+                return self._initialise(t, y_arr)
+            return self._predicted(t, u_arr)
         coasted = self._coast(t, u_arr)
         self._x, self._P, diag = self._filter.step(self._x, self._P, u_arr, y_arr)
         self._t_prev = t
+        if not failed and diag.accepted and diag.mcc_weight >= LOCKED_WEIGHT:
+            self._usable(t)
+        else:
+            self._since_usable.extend([u_arr] * (coasted + 1))
+            if self._times_out(t, failed):
+                return self._predicted(t, u_arr, coasted)
         if self.cfg.relock_after and diag.mcc_weight < LOCKED_WEIGHT:
             self._locked_steps += 1
             if self._locked_steps >= self.cfg.relock_after and validated:
@@ -160,6 +194,38 @@ class EstimatorCore:
         else:
             self._locked_steps = 0
         return EstimateOutput(t, self._x.copy(), self._P.copy(), diag, self.kind, coasted)
+
+    def _times_out(self, t: float, failed: bool) -> bool:
+        """After an unusable step at t: has the position just been lost (class docstring)?"""
+        self._real_since_usable |= not failed
+        if self._last_usable is None:
+            self._last_usable = t
+        timeout = self.cfg.weight_timeout if self._real_since_usable else self.cfg.position_timeout
+        if not (timeout and t - self._last_usable > timeout):
+            return False
+        log.warning("position lost at t = %.2f s: no usable UWB information for %.2f s (%s)", t,
+                    t - self._last_usable, "fixes weighted out" if self._real_since_usable else "failed fixes")
+        self._lost = True
+        self.losses += 1
+        if self._usable_state is not None and len(self._since_usable) <= self.max_coast_steps:
+            x, P = self._usable_state
+            for u in self._since_usable:
+                x, P = self._filter.predict(x, P, u)
+            self._x, self._P = x, P
+        self._usable_state, self._since_usable = None, []
+        return True
+
+    def _usable(self, t: float) -> None:
+        self._last_usable, self._real_since_usable = t, False
+        self._usable_state, self._since_usable = (self._x.copy(), self._P.copy()), []
+
+    def _predicted(self, t: float, u: np.ndarray, coasted: int = 0) -> EstimateOutput:
+        """A step while the position is lost: the prediction to t (already made if this step's filter ran)."""
+        if self._t_prev != t:
+            coasted = self.predict_only(t, u).coasted
+        diag = StepDiagnostics(innovation=np.zeros(N_MEAS), nis=0.0, mcc_weight=0.0,
+                               trace_p=float(np.trace(self._P)), accepted=False)
+        return EstimateOutput(t, self._x.copy(), self._P.copy(), diag, self.kind, coasted, position_lost=True)
 
     def _validates(self, y: np.ndarray, failed: bool) -> bool:
         """The start rule: this fix and the one before it are real and agree within INIT_AGREEMENT."""
@@ -178,6 +244,8 @@ class EstimatorCore:
         self._t_prev = t
         self._initialised = True
         self._locked_steps = 0
+        self._lost = False
+        self._usable(t)
         diag = StepDiagnostics(innovation=np.zeros(N_MEAS), nis=0.0, mcc_weight=1.0,
                                trace_p=float(np.trace(self._P)), accepted=True)
         return EstimateOutput(t, self._x.copy(), self._P.copy(), diag, self.kind, 0, initialised=True)
@@ -213,6 +281,8 @@ class EstimatorCore:
         self._initialised = not self.cfg.init_from_first_fix
         self._locked_steps = 0
         self._previous_fix = None
+        self._lost, self._last_usable, self._real_since_usable = False, None, False
+        self._usable_state, self._since_usable = None, []
 
     def _make(self, kind: str, sigma: float) -> KalmanFilter:
         if kind not in set(EstimatorKind):

@@ -27,6 +27,7 @@ class EstimatorService:
         self.core = EstimatorCore(cfg, vehicle)
         self.attitude = np.zeros(3)
         self.u = np.zeros(3)  # the command the plant is applying (it holds the latest one)
+        self._lost_reported = False
         bus.subscribe(Topic.IMU, ImuSample, self._on_imu)
         bus.subscribe(Topic.CMD, Command, self._on_cmd)
         bus.subscribe(Topic.FIX, UwbFix, self._on_fix)
@@ -34,7 +35,8 @@ class EstimatorService:
         self._report_state()
 
     def _report_state(self) -> None:
-        self.bus.set_state(f"{self.core.kind} sigma={self.core.sigma:g}")
+        lost = " POSITION LOST" if self.core.position_lost else ""
+        self.bus.set_state(f"{self.core.kind} sigma={self.core.sigma:g}{lost}")
 
     def _on_imu(self, imu: ImuSample) -> None:
         self.attitude = np.asarray(imu.attitude)
@@ -55,9 +57,12 @@ class EstimatorService:
         out = self.core.step(fix.stamp, self.u, y, failed=fix.n_used == 0)
         if out is None:  # waiting for a validated fix to start
             return
+        if out.position_lost != self._lost_reported:  # the failsafe engaged or released: health says so
+            self._lost_reported = out.position_lost
+            self._report_state()
         d = out.diagnostics
         self.bus.publish(Topic.ESTIMATE, Estimate(
             stamp=fix.stamp, estimator=out.kind, state=out.state.tolist(),
             covariance=out.covariance.ravel().tolist(), innovation=d.innovation.tolist(), nis=float(d.nis),
             mcc_weight=float(d.mcc_weight), trace_p=float(d.trace_p), accepted=bool(d.accepted),
-            fix_stamp=fix.stamp))
+            fix_stamp=fix.stamp, position_lost=out.position_lost))

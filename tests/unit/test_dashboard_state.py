@@ -367,3 +367,18 @@ def test_requests_are_safe_to_queue_from_other_threads() -> None:
         th.join()
     assert s.drain(m.bus) == [] and s.sent == 200 and not s.pending()
     assert all(s.held(anchor_widget(i), m.now) for i in range(4))
+
+
+def test_a_lost_position_is_the_first_line_of_the_header_in_red_and_the_estimators_health_says_so() -> None:
+    from uwbquad.common.config import OcclusionEvent
+    from uwbquad.dashboard.state import POSITION_LOST_MARK
+
+    cfg = quiet_config()
+    blind = replace(cfg, uwb=replace(cfg.uwb, nlos_dropout=1.0, occlusion_schedule=tuple(
+        OcclusionEvent(t=2.0, anchor_id=a.id) for a in cfg.uwb.anchors)))
+    m = start_mission(cfg, service_cfg=blind)
+    m.fly(1.5)
+    assert m.state.position_alarm() is None
+    wait_until(m, lambda: m.state.position_alarm() is not None, 2.0)
+    assert m.state.status_lines(m.now)[0].startswith(f"{POSITION_LOST_MARK} **POSITION LOST**")
+    wait_until(m, lambda: "POSITION LOST" in getattr(m.state.health.get("estimator"), "state", ""), 3.0)

@@ -318,8 +318,9 @@ def test_a_locked_out_mcc_kf_reinitialises_at_the_fix_after_relock_after_steps()
 
 
 def test_relock_is_off_with_zero() -> None:
+    # weight_timeout 0: the position failsafe would otherwise take the locked-out filter back too.
     cfg = EstimatorConfig(kind="mcc_kf", sigma=3.0, init_from_first_fix=False, relock_after=0,
-                          process_noise=(1e-6,) * 10)
+                          process_noise=(1e-6,) * 10, weight_timeout=0.0)
     core = EstimatorCore(cfg)
     for k in range(50):
         out = core.step(k * H, np.zeros(3), np.array([0.0, 0.0, 0.0, 2.0, 4.0]))
