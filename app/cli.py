@@ -199,7 +199,7 @@ def _cmd_run(ns: argparse.Namespace) -> int:
     return run_service(ns.service, cfg, conf, time_scale=ns.time_scale, epoch=ns.epoch,
                        mission_start=ns.mission_start, stop=stop,
                        dashboard_bind=(ns.host, ns.port), ready_fd=ns.ready_fd, parent_pid=ns.parent,
-                       retry=not _cfg_sets(ns, "connect/timeout_ms"))
+                       retry=not _cfg_sets(ns, "connect/timeout_ms"), resume=ns.resume)
 
 
 def _cmd_router(ns: argparse.Namespace) -> int:
@@ -289,10 +289,18 @@ def _add_dashboard_bind_args(p: argparse.ArgumentParser, *, only: str = "") -> N
                    help=f"{only}the dashboard's HTTP port (a port another server holds is refused)")
 
 
+def _hex_bytes(text: str) -> bytes:
+    try:
+        return bytes.fromhex(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not hexadecimal bytes: {text[:20]!r}") from None
+
+
 def _add_supervision_args(p: argparse.ArgumentParser) -> None:
     # How `up` watches its children; not for people.
     p.add_argument("--ready-fd", type=nonneg_int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--parent", type=positive_int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--resume", type=_hex_bytes, default=None, help=argparse.SUPPRESS)  # a restarted node's last state
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,6 +1,13 @@
 """Running nodes on real zenoh: one node per process (`run`), a router (`router`), and the whole stack
 on one machine (`up`: a router in this process, every node as its own OS process).
 
+`up` supervises its children: a node that dies (a crash, kill -9) is started again after
+RESTART_DELAY, the delay doubling up to MAX_RESTART_DELAY while it keeps dying within STABLE_RUN of
+its start, and the others fly on; the dashboard is restarted the same way and never stops the flight.
+A restarted plant resumes from the last truth the stack published, not from its initial position,
+and a restarted estimator from the last estimate: `up` keeps the newest `truth` and `estimate`
+payloads its router session sees and hands the one a restarted node needs to it with --resume.
+
 Every blocking step listens to SIGINT, SIGTERM and SIGHUP: a client waiting for its router retries in
 the open with a line saying what it waits for, and stops at once when asked.
 """
@@ -19,7 +26,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import zenoh
@@ -31,7 +38,9 @@ from uwbquad.common.bus.base import check_time
 from uwbquad.common.bus.zenoh_bus import ZenohBus
 from uwbquad.common.bus.zenoh_config import make_config
 from uwbquad.common.config import StackConfig
-from uwbquad.common.errors import ConfigError
+from uwbquad.common.errors import ConfigError, MessageError
+from uwbquad.common.keys import Keys, Topic
+from uwbquad.common.messages import Estimate, Message, TruthState, decode
 from uwbquad.common.vocabulary import NodeName, ServiceName
 from uwbquad.flight.nodes import build_node, check_port_free
 
@@ -42,6 +51,12 @@ MISSION_LEAD = 3.0    # s of wall time from `up` to its mission start: the child
 FIRST_RETRY = 0.2     # s before a client's second try to reach its router; doubles up to MAX_RETRY
 MAX_RETRY = 5.0       # s
 REPORT_EVERY = 10.0   # s between two "still waiting" lines
+# What a restarted node continues from: the newest message of this topic the stack published.
+RESUMES_FROM = {NodeName.PLANT: Topic.TRUTH, NodeName.ESTIMATOR: Topic.ESTIMATE}
+_RESUME_TYPES: dict[Topic, type[Message]] = {Topic.TRUTH: TruthState, Topic.ESTIMATE: Estimate}
+RESTART_DELAY = 0.2      # s from a child's death to its restart: far under the drift budget (issue 9: 2 s)
+MAX_RESTART_DELAY = 5.0  # s, the backoff's ceiling for a child that keeps dying
+STABLE_RUN = 10.0        # s a restarted child must live for its backoff to start again from RESTART_DELAY
 # How a child that was asked to stop may end: cleanly, or killed by the stop signal before its
 # handlers were installed (still importing), or through KeyboardInterrupt (130).
 _STOPPED_CODES = {0, 130, *(-int(s) for s in STOP_SIGNALS)}
@@ -139,11 +154,13 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
                 epoch: float | None = None, mission_start: float | None = None,
                 stop: StopRequest | threading.Event | None = None,
                 dashboard_bind: tuple[str, int] = ("127.0.0.1", 8080), ready_fd: int | None = None,
-                parent_pid: int | None = None, retry: bool = True) -> int:
+                parent_pid: int | None = None, retry: bool = True, resume: bytes | None = None) -> int:
     """Run node `name` on a zenoh session until `stop` (default: SIGINT, SIGTERM or SIGHUP in the main
     thread). A client retries until its router answers (retry=False: zenoh's own connect timeout
     stands). `mission_start`: bus time (s) the mission began (`uwbquad up` passes its own); default now.
-    ready_fd: write "NAME URL" there once the node runs (how `up` learns it serves)."""
+    ready_fd: write "NAME URL" there once the node runs (how `up` learns it serves). resume: the
+    payload a restarted node continues from (RESUMES_FROM: a plant's last truth, an estimator's last
+    estimate) instead of starting afresh."""
     node_name = NodeName(name)
     if parent_pid is not None:
         _die_with_parent(parent_pid)
@@ -171,6 +188,14 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
             log.info("%s: the mission starts now, at bus time %r s (pass --mission-start to join another)",
                      who, bus.mission_start)
         node = running.enter_context(build_node(node_name, bus, cfg, host=dashboard_bind[0], port=dashboard_bind[1]))
+        if resume is not None:
+            topic = RESUMES_FROM.get(node_name)
+            if topic is None:
+                raise ConfigError(f"--resume is for {', '.join(RESUMES_FROM)}, not the {node_name}")
+            try:
+                node.resume(decode(resume, _RESUME_TYPES[topic]))
+            except MessageError as exc:
+                raise ConfigError(f"--resume: not a {topic} message: {exc}") from None
         url = ""
         if node_name is NodeName.DASHBOARD:
             url = served_url(dashboard_bind[0], int(node.port))
@@ -231,8 +256,9 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
     """Run what `machine` lists on this machine: a router in this process if it hosts one (router_conf,
     default: listening on machine.router_listen), and each node as its own OS process connected to
     `connect` (default: machine.endpoint). Prints the banner once every node runs; blocks until SIGINT,
-    SIGTERM or SIGHUP. Exit code: 130 after Ctrl-C, 0 after SIGTERM or SIGHUP, 1 when a node exits
-    by itself, fails to start or does not stop cleanly. Every child gets one `mission_start` (bus time,
+    SIGTERM or SIGHUP. A node that exits by itself once running is restarted (module docstring).
+    Exit code: 130 after Ctrl-C, 0 after SIGTERM or SIGHUP, 1 when a node fails to start or does not
+    stop cleanly. Every child gets one `mission_start` (bus time,
     s; default: MISSION_LEAD s of wall time from now)."""
     stop = stop or StopRequest().install()
     whole_stack = set(machine.services) == set(ServiceName)
@@ -245,6 +271,8 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
         mission_start = round((time.time() - epoch + MISSION_LEAD) * machine.time_scale, 3)
     check_time("--mission-start", mission_start)
     children: dict[str, subprocess.Popen[bytes]] = {}
+    commands: dict[str, list[str]] = {}
+    last_seen: _Latest | None = None
     names = [NodeName(s) for s in machine.services] + ([NodeName.DASHBOARD] if machine.dashboard else [])
     with contextlib.ExitStack() as stack:
         if machine.router_listen:
@@ -253,12 +281,15 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
             if router is None:
                 return _stopped_code(stop)
             stack.callback(router.close)
+            keys = Keys(cfg.root, cfg.vehicle)
+            last_seen = _Latest(router, {topic: keys.key(topic) for topic in RESUMES_FROM.values()})
+            stack.callback(last_seen.close)
         if machine.dashboard:
             check_port_free(machine.dashboard_host, machine.dashboard_port, what="dashboard", flag="--port")
         read_end, write_end = os.pipe()
         stack.callback(os.close, read_end)
         common = ["--time-scale", repr(machine.time_scale), "--epoch", repr(epoch),
-                  "--mission-start", repr(mission_start), "--ready-fd", str(write_end),
+                  "--mission-start", repr(mission_start),
                   "--parent", str(os.getpid()), "--log-level", logging.getLevelName(logging.getLogger().level)]
         for endpoint in connect or [machine.endpoint]:
             common += ["--connect", endpoint]
@@ -268,9 +299,9 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
             for name in names:
                 extra = (["--host", machine.dashboard_host, "--port", str(machine.dashboard_port)]
                          if name is NodeName.DASHBOARD else [])
-                cmd = [sys.executable, "-m", "uwbquad.app.cli", "run", str(name), *common, *extra]
-                children[name] = subprocess.Popen(cmd, env=dict(os.environ, PYTHONUNBUFFERED="1"),
-                                                  pass_fds=(write_end,))
+                commands[name] = [sys.executable, "-m", "uwbquad.app.cli", "run", str(name), *common, *extra]
+                children[name] = subprocess.Popen([*commands[name], "--ready-fd", str(write_end)],
+                                                  env=dict(os.environ, PYTHONUNBUFFERED="1"), pass_fds=(write_end,))
         finally:
             os.close(write_end)
         code = _await_ready(children, read_end, stop, ready_timeout)
@@ -284,7 +315,7 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
             joining = f"--mission-start {mission_start!r}" + (f" --epoch {epoch!r}" if epoch else "")
             print(f"the mission starts at bus time {mission_start!r} s: processes that join it need {joining}")
             print("Ctrl-C stops everything", flush=True)
-            code = _watch(children, stop)
+            code = _Supervisor(children, commands, last_seen).watch(stop)
         if not _terminate(children):
             code = 1
     print(f"uwbquad up: stopped (exit code {code})", flush=True)
@@ -328,15 +359,70 @@ def _await_ready(children: dict[str, subprocess.Popen[bytes]], read_end: int, st
     return None
 
 
-def _watch(children: dict[str, subprocess.Popen[bytes]], stop: StopRequest) -> int:
-    while not stop.event.wait(0.2):
-        dead = _exited(children)
-        # Ctrl-C reaches the children too: one may end a moment before this process hears of it.
-        if dead and not stop.event.wait(0.5):
-            log.error("uwbquad up: %s exited by itself (code %s); stopping the stack", ", ".join(dead),
-                      ", ".join(str(c) for c in dead.values()))
-            return 1
-    return _stopped_code(stop)
+class _Latest:
+    """The newest payload of each topic, seen by `up`'s own router session (kept as bytes: the zenoh
+    callback does no work), for a restarted node to resume from."""
+
+    def __init__(self, session: zenoh.Session, keys: dict[Topic, str]) -> None:
+        self.payloads: dict[Topic, bytes] = {}
+        self._subs = [session.declare_subscriber(key, self._keeper(topic)) for topic, key in keys.items()]
+
+    def _keeper(self, topic: Topic) -> Callable[[zenoh.Sample], None]:
+        def keep(sample: zenoh.Sample) -> None:
+            self.payloads[topic] = sample.payload.to_bytes()
+        return keep
+
+    def close(self) -> None:
+        for sub in self._subs:
+            with contextlib.suppress(zenoh.ZError):
+                sub.undeclare()
+
+
+class _Supervisor:
+    """Restarts a child that dies by itself, with backoff (module docstring); the rest fly on."""
+
+    def __init__(self, children: dict[str, subprocess.Popen[bytes]], commands: dict[str, list[str]],
+                 latest: _Latest | None) -> None:
+        self.children, self.commands, self.latest = children, commands, latest
+        now = time.monotonic()
+        self.started = dict.fromkeys(children, now)
+        self.delay = dict.fromkeys(children, RESTART_DELAY)
+        self.due: dict[str, float] = {}  # child -> monotonic time of its restart
+        self.restarts = dict.fromkeys(children, 0)
+
+    def watch(self, stop: StopRequest) -> int:
+        while not stop.event.wait(0.05):
+            now = time.monotonic()
+            for name, code in _exited(self.children).items():
+                if name in self.due:
+                    continue
+                # Ctrl-C reaches the children too: one may end a moment before this process hears of it.
+                if stop.event.wait(0.05):
+                    break
+                lived = now - self.started[name]
+                if lived >= STABLE_RUN:
+                    self.delay[name] = RESTART_DELAY
+                log.error("uwbquad up: %s exited by itself (code %s) after %.1f s; restarting it in %.1f s",
+                          name, code, lived, self.delay[name])
+                self.due[name] = now + self.delay[name]
+                self.delay[name] = min(2 * self.delay[name], MAX_RESTART_DELAY)
+            for name, when in list(self.due.items()):
+                if when <= now and not stop.event.is_set():
+                    self._restart(name)
+        return _stopped_code(stop)
+
+    def _restart(self, name: str) -> None:
+        del self.due[name]
+        cmd = list(self.commands[name])
+        topic = RESUMES_FROM.get(NodeName(name))
+        payload = self.latest.payloads.get(topic) if self.latest is not None and topic is not None else None
+        if payload is not None:
+            cmd += ["--resume", payload.hex()]
+        self.children[name] = subprocess.Popen(cmd, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        self.started[name] = time.monotonic()
+        self.restarts[name] += 1
+        log.warning("uwbquad up: %s restarted (restart %d)%s", name, self.restarts[name],
+                    f", resuming from the last {topic}" if payload is not None else "")
 
 
 def _terminate(children: dict[str, subprocess.Popen[bytes]]) -> bool:

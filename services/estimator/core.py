@@ -250,6 +250,19 @@ class EstimatorCore:
                                trace_p=float(np.trace(self._P)), accepted=True)
         return EstimateOutput(t, self._x.copy(), self._P.copy(), diag, self.kind, 0, initialised=True)
 
+    def resume(self, t: float, state: np.ndarray, covariance: np.ndarray) -> None:
+        """Continue from an estimate published at time t (s) by a previous instance (a restarted
+        estimator): x and P as given, started, its time base at t, so the next step predicts over the
+        periods missed since (up to max_coast_steps)."""
+        t = self._check_time(t)
+        self._x = as_vector("resumed state", state, N_STATE)
+        self._P = as_covariance("resumed covariance", covariance, N_STATE)
+        self._t_prev = t
+        self._initialised = True
+        self._locked_steps = 0
+        self._lost = False
+        self._usable(t)
+
     def predict_only(self, t: float, u: np.ndarray) -> EstimateOutput:
         """Advance to time t (s) without a measurement (no fix this period)."""
         t = self._check_time(t)

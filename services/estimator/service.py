@@ -10,7 +10,7 @@ from uwbquad.common.bus.base import Bus
 from uwbquad.common.config import EstimatorConfig
 from uwbquad.common.keys import Topic
 from uwbquad.common.messages import Command, Estimate, EstimatorCommand, ImuSample, UwbFix
-from uwbquad.common.model import VehicleParams
+from uwbquad.common.model import N_STATE, VehicleParams
 from uwbquad.services.estimator.core import EstimatorCore
 
 log = logging.getLogger(__name__)
@@ -37,6 +37,17 @@ class EstimatorService:
     def _report_state(self) -> None:
         lost = " POSITION LOST" if self.core.position_lost else ""
         self.bus.set_state(f"{self.core.kind} sigma={self.core.sigma:g}{lost}")
+
+    def resume(self, est: Estimate) -> None:
+        """Continue from `est`, the last estimate a previous instance published (`uwbquad up` hands a
+        restarted estimator its last one), instead of waiting for two agreeing fixes; an estimate
+        with the position lost is not resumed from."""
+        if est.position_lost:
+            log.warning("the last estimate had the position lost: starting afresh")
+            return
+        self.core.resume(est.stamp, np.asarray(est.state), np.asarray(est.covariance).reshape(N_STATE, N_STATE))
+        self.attitude = np.asarray(est.state)[[0, 2, 4]]
+        log.warning("resuming from the estimate of t = %.2f s at (%.2f, %.2f) m", est.stamp, est.state[6], est.state[8])
 
     def _on_imu(self, imu: ImuSample) -> None:
         self.attitude = np.asarray(imu.attitude)

@@ -235,6 +235,18 @@ class PlantCore:
         self._cmd_time = self._t0
         self._failsafe = False
 
+    def resume(self, position: np.ndarray, velocity: np.ndarray, attitude: np.ndarray, rates: np.ndarray) -> None:
+        """Continue from a published truth instead of the initial rest (a restarted plant): position m
+        ENU, velocity m/s ENU (z ignored: altitude is held), attitude rad [roll, pitch, yaw], rates
+        rad/s (Euler-angle rates), taken to hold at the current time t. The held command stays level
+        until a command comes."""
+        values = [np.asarray(v, dtype=float) for v in (position, velocity, attitude, rates)]
+        if any(v.shape != (3,) or not np.isfinite(v).all() for v in values):
+            raise ConfigError("plant.resume: position, velocity, attitude and rates must be 3 finite numbers each")
+        p, v, a, r = values
+        self._state = np.array([a[0], r[0], a[1], r[1], a[2], r[2], p[0], p[1], v[0], v[1]])
+        self._z = float(p[2])
+
     @property
     def failsafe(self) -> bool:
         """The last advance() applied the failsafe (no command for more than cfg.cmd_timeout)."""

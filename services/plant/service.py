@@ -30,6 +30,13 @@ class PlantService:
         bus.subscribe(Topic.CMD, Command, self._on_cmd)
         bus.every(period, self._tick, start=first)
 
+    def resume(self, truth: TruthState) -> None:
+        """Start from `truth` (the last one a previous instance published) instead of the initial rest;
+        call before the first tick. `uwbquad up` hands a restarted plant its last truth this way."""
+        self.core.resume(np.asarray(truth.position), np.asarray(truth.velocity), np.asarray(truth.attitude),
+                         np.asarray(truth.rates))
+        log.warning("resuming from the truth of t = %.2f s at (%.2f, %.2f) m", truth.stamp, *truth.position[:2])
+
     def _on_cmd(self, cmd: Command) -> None:
         self.core.command(self.bus.now(), np.asarray(cmd.u))
 

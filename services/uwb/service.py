@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
 
@@ -16,6 +17,9 @@ from uwbquad.services.uwb.core import UwbCore
 log = logging.getLogger(__name__)
 
 LAYOUT_PERIOD = 1.0  # s between AnchorLayout publications
+# s without a truth message (25 of the plant's 100 Hz periods) before the emulator stops ranging: the
+# plant is gone, e.g. restarting (issue 9), and fixes of a frozen tag would pin the estimate.
+TRUTH_TIMEOUT = 0.25
 
 
 class UwbService:
@@ -27,6 +31,7 @@ class UwbService:
         self.bus = bus
         self.core = UwbCore(cfg, rng)
         self.tag: np.ndarray | None = None
+        self._tag_at = -math.inf  # bus time the last truth arrived, s
         bus.subscribe(Topic.TRUTH, TruthState, self._on_truth)
         bus.subscribe(Topic.ANCHOR_CMD, AnchorCommand, self._on_anchor_cmd)
         bus.every(1.0 / cfg.rate_hz, self._tick, start=bus.mission_tick(1.0 / cfg.rate_hz))
@@ -34,6 +39,7 @@ class UwbService:
 
     def _on_truth(self, truth: TruthState) -> None:
         self.tag = np.asarray(truth.position)
+        self._tag_at = self.bus.now()
 
     def _on_anchor_cmd(self, cmd: AnchorCommand) -> None:
         # A partial update: a field the command leaves None keeps the anchor's setting (set_anchor).
@@ -49,6 +55,8 @@ class UwbService:
     def _tick(self, t: float) -> None:
         if self.tag is None:
             return  # no truth yet: nothing to range to
+        if t - self._tag_at > TRUTH_TIMEOUT:
+            return  # the plant is gone (restarting): ranging a frozen tag would tell the estimator it stopped
         out = self.core.step(self.bus.mission_time(t), self.tag)
         self.bus.publish(Topic.RANGES, RangeSet(
             stamp=t, anchor_ids=list(out.anchor_ids), ranges=[float(r) for r in out.ranges],

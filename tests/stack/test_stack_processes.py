@@ -218,22 +218,55 @@ def test_up_leaves_no_service_behind_however_it_is_stopped(stop_signal: int, cod
             os.kill(pid, signal.SIGKILL)
 
 
-def test_up_stops_the_stack_and_exits_1_when_a_service_crashes(tmp_path: Path) -> None:
+def _child_pid(children: str, node: str) -> int:
+    (pid,) = [pid for pid in _processes_mentioning(children)
+              if f"run {node} " in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()]
+    return pid
+
+
+@pytest.mark.parametrize("node, topic", [("plant", "truth"), ("estimator", "estimate")])
+def test_up_restarts_a_service_killed_with_sigkill_and_the_vehicle_stays_near_the_setpoint(
+        node: str, topic: str, tmp_path: Path) -> None:
     cfg = unique_config()
     config_file = tmp_path / "stack.json"
-    config_file.write_text(json.dumps({"root": cfg.root}))
+    # No occlusion at 27 s: the deviation measured is the restart's alone.
+    config_file.write_text(json.dumps({"root": cfg.root, "uwb": {"occlusion_schedule": []}}))
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     children = f"--connect {endpoint}"
     proc = _cli(["up", "--no-dashboard", "--config", str(config_file), "--listen", endpoint, "--log-level", "WARNING"])
     out = _Lines(proc)
+    reference = cfg.controller.reference[:2]
     try:
         wait_for(lambda: out.has("Ctrl-C stops everything") or proc.poll() is not None, 120, "the banner")
-        (plant,) = [pid for pid in _processes_mentioning(children)
-                    if "run plant" in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()]
-        os.kill(plant, signal.SIGKILL)
-        assert proc.wait(timeout=30) == 1, out.text()
-        assert out.has("plant exited by itself")
-        wait_for(lambda: _processes_mentioning(children) == [], 15, "the other services to stop")
+        assert proc.poll() is None, out.text()
+        with probe_on(endpoint, cfg, 1.0, 0.0) as probe:
+            # Past the approach from (3, 3) (20 s of truth at 100 Hz), hovering at the setpoint.
+            wait_for(lambda: probe.truth_count > 2000 and horizontal_error(probe, reference) < 0.15, 120,
+                     "the vehicle to hover at (2, 4)")
+            victim = _child_pid(children, node)
+            seen = {"truth": lambda: probe.truth, "estimate": lambda: probe.estimate}[topic]
+            before = seen()
+            os.kill(victim, signal.SIGKILL)
+            t_kill, worst = time.monotonic(), 0.0
+
+            def resumed() -> bool:
+                nonlocal worst
+                worst = max(worst, horizontal_error(probe, reference))
+                latest = seen()
+                return latest is not None and before is not None and latest.boot != before.boot
+
+            wait_for(resumed, 30, f"{topic} from a restarted {node}", poll=0.01)
+            gap = time.monotonic() - t_kill
+            wait_for(lambda: out.has(f"{node} restarted"), 5, "up to say it restarted the service")
+            settle = time.monotonic() + 5.0  # keep watching the vehicle after the restart
+            while time.monotonic() < settle:
+                worst = max(worst, horizontal_error(probe, reference))
+                time.sleep(0.01)
+            print(f"kill -9 {node}: {topic} back after {gap:.2f} s; worst deviation {worst:.3f} m")
+            assert worst < 0.5, out.text()
+            assert proc.poll() is None and victim not in _processes_mentioning(children)
+            assert len(_processes_mentioning(children)) == len(SERVICE_NAMES)
+            assert out.has(f"resuming from the last {topic}")
     finally:
         _stop(proc)
         for pid in _processes_mentioning(children):
