@@ -167,7 +167,7 @@ def _cmd_up(ns: argparse.Namespace) -> int:
         machine = replace(machine, connect=ns.connect[0])
     cfg = _config(config)
     return up(cfg, Path(config).resolve() if config else None, machine, router_conf,
-              connect=ns.connect, mission_start=ns.mission_start, stop=stop)
+              connect=ns.connect, mission_start=ns.mission_start, stop=stop, allow_remote=ns.allow_remote)
 
 
 def _zenoh_conf(ns: argparse.Namespace) -> Any:
@@ -199,7 +199,8 @@ def _cmd_run(ns: argparse.Namespace) -> int:
     return run_service(ns.service, cfg, conf, time_scale=ns.time_scale, epoch=ns.epoch,
                        mission_start=ns.mission_start, stop=stop,
                        dashboard_bind=(ns.host, ns.port), ready_fd=ns.ready_fd, parent_pid=ns.parent,
-                       retry=not _cfg_sets(ns, "connect/timeout_ms"), resume=ns.resume)
+                       retry=not _cfg_sets(ns, "connect/timeout_ms"), resume=ns.resume,
+                       allow_remote=ns.allow_remote)
 
 
 def _cmd_router(ns: argparse.Namespace) -> int:
@@ -284,7 +285,11 @@ def _add_epoch_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _add_dashboard_bind_args(p: argparse.ArgumentParser, *, only: str = "") -> None:
-    p.add_argument("--host", default="127.0.0.1", help=f"{only}interface the dashboard binds (0.0.0.0: all)")
+    p.add_argument("--host", default="127.0.0.1", help=f"{only}interface the dashboard binds (0.0.0.0: all; "
+                   "another than loopback needs --allow-remote)")
+    p.add_argument("--allow-remote", action="store_true",
+                   help=f"{only}let the dashboard, which has no login, bind a host other machines reach "
+                        "(a trusted network only; otherwise use an SSH tunnel to 127.0.0.1)")
     p.add_argument("--port", type=tcp_port, default=DEFAULT_DASHBOARD_PORT,
                    help=f"{only}the dashboard's HTTP port (a port another server holds is refused)")
 

@@ -154,7 +154,8 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
                 epoch: float | None = None, mission_start: float | None = None,
                 stop: StopRequest | threading.Event | None = None,
                 dashboard_bind: tuple[str, int] = ("127.0.0.1", 8080), ready_fd: int | None = None,
-                parent_pid: int | None = None, retry: bool = True, resume: bytes | None = None) -> int:
+                parent_pid: int | None = None, retry: bool = True, resume: bytes | None = None,
+                allow_remote: bool = False) -> int:
     """Run node `name` on a zenoh session until `stop` (default: SIGINT, SIGTERM or SIGHUP in the main
     thread). A client retries until its router answers (retry=False: zenoh's own connect timeout
     stands). `mission_start`: bus time (s) the mission began (`uwbquad up` passes its own); default now.
@@ -171,6 +172,7 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
                               "shares one bus clock")
         epoch = 0.0  # bus time = Unix time: processes on NTP-synchronised machines agree
     if node_name is NodeName.DASHBOARD:  # before waiting for a router, which may take long
+        _check_dashboard_host(dashboard_bind[0], allow_remote)
         check_port_free(*dashboard_bind, what="dashboard", flag="--port")
     client = json.loads(conf.get_json("mode")) == "client"
     if client and retry:
@@ -187,7 +189,8 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
         if mission_start is None:
             log.info("%s: the mission starts now, at bus time %r s (pass --mission-start to join another)",
                      who, bus.mission_start)
-        node = running.enter_context(build_node(node_name, bus, cfg, host=dashboard_bind[0], port=dashboard_bind[1]))
+        node = running.enter_context(build_node(node_name, bus, cfg, host=dashboard_bind[0], port=dashboard_bind[1],
+                                                allow_remote=allow_remote))
         if resume is not None:
             topic = RESUMES_FROM.get(node_name)
             if topic is None:
@@ -207,6 +210,14 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
         _spin_off_main_thread(bus, stop, who)
     log.info("%s stopped", node_name)
     return 0
+
+
+def _check_dashboard_host(host: str, allow_remote: bool) -> None:
+    """The dashboard's own refusal of a non-loopback host (dashboard.node.build_dashboard), made
+    before anything waits or starts."""
+    from uwbquad.dashboard.node import check_dashboard_host
+
+    check_dashboard_host(host, allow_remote)
 
 
 def _spin_off_main_thread(bus: ZenohBus, stop: StopRequest, who: str) -> None:
@@ -252,7 +263,7 @@ def run_router(conf: zenoh.Config, stop: StopRequest | threading.Event | None = 
 
 def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, router_conf: zenoh.Config | None = None,
        *, connect: Sequence[str] = (), mission_start: float | None = None, stop: StopRequest | None = None,
-       ready_timeout: float = 60.0) -> int:
+       ready_timeout: float = 60.0, allow_remote: bool = False) -> int:
     """Run what `machine` lists on this machine: a router in this process if it hosts one (router_conf,
     default: listening on machine.router_listen), and each node as its own OS process connected to
     `connect` (default: machine.endpoint). Prints the banner once every node runs; blocks until SIGINT,
@@ -270,6 +281,8 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
     if mission_start is None:  # rounded to the ms: it is printed for people to copy
         mission_start = round((time.time() - epoch + MISSION_LEAD) * machine.time_scale, 3)
     check_time("--mission-start", mission_start)
+    if machine.dashboard:  # before the router opens
+        _check_dashboard_host(machine.dashboard_host, allow_remote)
     children: dict[str, subprocess.Popen[bytes]] = {}
     commands: dict[str, list[str]] = {}
     last_seen: _Latest | None = None
@@ -298,7 +311,7 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
         try:
             for name in names:
                 extra = (["--host", machine.dashboard_host, "--port", str(machine.dashboard_port)]
-                         if name is NodeName.DASHBOARD else [])
+                         + (["--allow-remote"] if allow_remote else []) if name is NodeName.DASHBOARD else [])
                 commands[name] = [sys.executable, "-m", "uwbquad.app.cli", "run", str(name), *common, *extra]
                 children[name] = subprocess.Popen([*commands[name], "--ready-fd", str(write_end)],
                                                   env=dict(os.environ, PYTHONUNBUFFERED="1"), pass_fds=(write_end,))

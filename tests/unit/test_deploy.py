@@ -83,3 +83,28 @@ def test_systemd_units_restart_well_under_the_drift_budget(unit: str) -> None:
 
 def test_the_service_unit_passes_the_mission_start() -> None:
     assert "--mission-start ${UWBQUAD_MISSION_START}" in (DEPLOY / "uwbquad@.service").read_text()
+
+
+@pytest.mark.parametrize("argv", [["run", "dashboard", "--host", "0.0.0.0", "--connect", "tcp/127.0.0.1:9"],
+                                  ["dashboard", "--host", "192.168.1.10", "--connect", "tcp/127.0.0.1:9"],
+                                  ["up", "--host", "0.0.0.0", "--listen", "tcp/127.0.0.1:9"]])
+def test_the_dashboard_refuses_a_host_other_machines_reach_without_allow_remote(
+        argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "--allow-remote" in err and "no login" in err
+
+
+@pytest.mark.parametrize("host, loopback", [("127.0.0.1", True), ("127.0.0.5", True), ("::1", True),
+                                            ("[::1]", True), ("localhost", True), ("0.0.0.0", False),
+                                            ("::", False), ("192.168.1.10", False), ("ground.local", False)])
+def test_only_loopback_hosts_pass_without_allow_remote(host: str, loopback: bool) -> None:
+    from uwbquad.common.errors import ConfigError
+    from uwbquad.dashboard.node import check_dashboard_host
+
+    check_dashboard_host(host, allow_remote=True)
+    if loopback:
+        check_dashboard_host(host, allow_remote=False)
+    else:
+        with pytest.raises(ConfigError, match="--allow-remote"):
+            check_dashboard_host(host, allow_remote=False)
