@@ -402,23 +402,22 @@ class _Supervisor:
         self.delay = dict.fromkeys(children, RESTART_DELAY)
         self.due: dict[str, float] = {}  # child -> monotonic time of its restart
         self.restarts = dict.fromkeys(children, 0)
+        self.lived: dict[str, float] = {}  # child -> s it ran before its last death
+        self.deaths = dict.fromkeys(children, 0)
 
     def watch(self, stop: StopRequest) -> int:
         while not stop.event.wait(0.05):
             now = time.monotonic()
-            for name, code in _exited(self.children).items():
-                if name in self.due:
-                    continue
-                # Ctrl-C reaches the children too: one may end a moment before this process hears of it.
-                if stop.event.wait(0.05):
-                    break
-                lived = now - self.started[name]
-                if lived >= STABLE_RUN:
-                    self.delay[name] = RESTART_DELAY
-                log.error("uwbquad up: %s exited by itself (code %s) after %.1f s; restarting it in %.1f s",
-                          name, code, lived, self.delay[name])
-                self.due[name] = now + self.delay[name]
-                self.delay[name] = min(2 * self.delay[name], MAX_RESTART_DELAY)
+            for name in _exited(self.children):
+                if name not in self.due:
+                    if now - self.started[name] >= STABLE_RUN:
+                        self.delay[name] = RESTART_DELAY
+                    self.due[name] = now + self.delay[name]
+                    self.lived[name] = now - self.started[name]
+                    self.deaths[name] += 1
+                    self.delay[name] = min(2 * self.delay[name], MAX_RESTART_DELAY)
+            # Ctrl-C reaches the children too: one may end a moment before this process hears of it, so
+            # a death counts only if no stop has come by its restart time.
             for name, when in list(self.due.items()):
                 if when <= now and not stop.event.is_set():
                     self._restart(name)
@@ -426,6 +425,9 @@ class _Supervisor:
 
     def _restart(self, name: str) -> None:
         del self.due[name]
+        old = self.children[name]
+        log.error("uwbquad up: %s exited by itself (code %s) after %.1f s; restarting it", name, old.returncode,
+                  self.lived[name])
         cmd = list(self.commands[name])
         topic = RESUMES_FROM.get(NodeName(name))
         payload = self.latest.payloads.get(topic) if self.latest is not None and topic is not None else None

@@ -182,6 +182,8 @@ class EstimatorCore:
             self._usable(t)
         else:
             self._since_usable.extend([u_arr] * (coasted + 1))
+            if len(self._since_usable) > self.max_coast_steps:  # too old to predict from (or the failsafe is off)
+                self._usable_state, self._since_usable = None, []
             if self._times_out(t, failed):
                 return self._predicted(t, u_arr, coasted)
         if self.cfg.relock_after and diag.mcc_weight < LOCKED_WEIGHT:
@@ -207,7 +209,7 @@ class EstimatorCore:
                     t - self._last_usable, "fixes weighted out" if self._real_since_usable else "failed fixes")
         self._lost = True
         self.losses += 1
-        if self._usable_state is not None and len(self._since_usable) <= self.max_coast_steps:
+        if self._usable_state is not None:
             x, P = self._usable_state
             for u in self._since_usable:
                 x, P = self._filter.predict(x, P, u)

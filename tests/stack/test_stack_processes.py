@@ -224,7 +224,9 @@ def _child_pid(children: str, node: str) -> int:
     return pid
 
 
-@pytest.mark.parametrize("node, topic", [("plant", "truth"), ("estimator", "estimate")])
+# The restarted node's own output shows it is back: truth, the estimate, or (for the others) its health.
+@pytest.mark.parametrize("node, topic", [("plant", "truth"), ("estimator", "estimate"), ("controller", "health"),
+                                         ("uwb", "health"), ("dashboard", "health")])
 def test_up_restarts_a_service_killed_with_sigkill_and_the_vehicle_stays_near_the_setpoint(
         node: str, topic: str, tmp_path: Path) -> None:
     cfg = unique_config()
@@ -233,7 +235,8 @@ def test_up_restarts_a_service_killed_with_sigkill_and_the_vehicle_stays_near_th
     config_file.write_text(json.dumps({"root": cfg.root, "uwb": {"occlusion_schedule": []}}))
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     children = f"--connect {endpoint}"
-    proc = _cli(["up", "--no-dashboard", "--config", str(config_file), "--listen", endpoint, "--log-level", "WARNING"])
+    dashboard = ["--port", str(free_tcp_port())] if node == "dashboard" else ["--no-dashboard"]
+    proc = _cli(["up", *dashboard, "--config", str(config_file), "--listen", endpoint, "--log-level", "WARNING"])
     out = _Lines(proc)
     reference = cfg.controller.reference[:2]
     try:
@@ -244,7 +247,8 @@ def test_up_restarts_a_service_killed_with_sigkill_and_the_vehicle_stays_near_th
             wait_for(lambda: probe.truth_count > 2000 and horizontal_error(probe, reference) < 0.15, 120,
                      "the vehicle to hover at (2, 4)")
             victim = _child_pid(children, node)
-            seen = {"truth": lambda: probe.truth, "estimate": lambda: probe.estimate}[topic]
+            seen = {"truth": lambda: probe.truth, "estimate": lambda: probe.estimate,
+                    "health": lambda: probe.health.get(node)}[topic]
             before = seen()
             os.kill(victim, signal.SIGKILL)
             t_kill, worst = time.monotonic(), 0.0
@@ -265,8 +269,9 @@ def test_up_restarts_a_service_killed_with_sigkill_and_the_vehicle_stays_near_th
             print(f"kill -9 {node}: {topic} back after {gap:.2f} s; worst deviation {worst:.3f} m")
             assert worst < 0.5, out.text()
             assert proc.poll() is None and victim not in _processes_mentioning(children)
-            assert len(_processes_mentioning(children)) == len(SERVICE_NAMES)
-            assert out.has(f"resuming from the last {topic}")
+            assert len(_processes_mentioning(children)) == len(SERVICE_NAMES) + (node == "dashboard")
+            if node in ("plant", "estimator"):
+                assert out.has(f"resuming from the last {topic}")
     finally:
         _stop(proc)
         for pid in _processes_mentioning(children):

@@ -105,3 +105,13 @@ def test_the_estimate_carries_the_failsafe_on_the_wire() -> None:
     msg = Estimate(stamp=1.0, estimator="kf", state=[0.0] * 10, covariance=[0.0] * 100, innovation=[0.0] * 5,
                    nis=0.0, mcc_weight=0.0, trace_p=0.0, accepted=False, fix_stamp=1.0, position_lost=True)
     assert validate(msg).position_lost is True
+
+
+def test_with_the_failsafe_off_the_inputs_kept_for_a_lost_position_stay_bounded() -> None:
+    core = EstimatorCore(replace(StackConfig().estimator, position_timeout=0.0, weight_timeout=0.0, kind="kf"))
+    h, u = core.period, np.zeros(3)
+    for k in range(2):
+        core.step(k * h, u, np.array([0.0, 0.0, 0.0, 2.0, 4.0]))
+    for k in range(2, 2000):
+        core.step(k * h, u, np.zeros(5), failed=True)
+    assert len(core._since_usable) <= core.max_coast_steps
