@@ -10,7 +10,7 @@ from uwbquad.common.bus.base import Bus
 from uwbquad.common.config import EstimatorConfig
 from uwbquad.common.keys import Topic
 from uwbquad.common.messages import Command, Estimate, EstimatorCommand, ImuSample, UwbFix
-from uwbquad.common.model import VehicleParams
+from uwbquad.common.model import N_STATE, VehicleParams
 from uwbquad.services.estimator.core import EstimatorCore
 
 log = logging.getLogger(__name__)
@@ -27,6 +27,7 @@ class EstimatorService:
         self.core = EstimatorCore(cfg, vehicle)
         self.attitude = np.zeros(3)
         self.u = np.zeros(3)  # the command the plant is applying (it holds the latest one)
+        self._lost_reported = False
         bus.subscribe(Topic.IMU, ImuSample, self._on_imu)
         bus.subscribe(Topic.CMD, Command, self._on_cmd)
         bus.subscribe(Topic.FIX, UwbFix, self._on_fix)
@@ -34,7 +35,19 @@ class EstimatorService:
         self._report_state()
 
     def _report_state(self) -> None:
-        self.bus.set_state(f"{self.core.kind} sigma={self.core.sigma:g}")
+        lost = " POSITION LOST" if self.core.position_lost else ""
+        self.bus.set_state(f"{self.core.kind} sigma={self.core.sigma:g}{lost}")
+
+    def resume(self, est: Estimate) -> None:
+        """Continue from `est`, the last estimate a previous instance published (`uwbquad up` hands a
+        restarted estimator its last one), instead of waiting for two agreeing fixes; an estimate
+        with the position lost is not resumed from."""
+        if est.position_lost:
+            log.warning("the last estimate had the position lost: starting afresh")
+            return
+        self.core.resume(est.stamp, np.asarray(est.state), np.asarray(est.covariance).reshape(N_STATE, N_STATE))
+        self.attitude = np.asarray(est.state)[[0, 2, 4]]
+        log.warning("resuming from the estimate of t = %.2f s at (%.2f, %.2f) m", est.stamp, est.state[6], est.state[8])
 
     def _on_imu(self, imu: ImuSample) -> None:
         self.attitude = np.asarray(imu.attitude)
@@ -55,9 +68,12 @@ class EstimatorService:
         out = self.core.step(fix.stamp, self.u, y, failed=fix.n_used == 0)
         if out is None:  # waiting for a validated fix to start
             return
+        if out.position_lost != self._lost_reported:  # the failsafe engaged or released: health says so
+            self._lost_reported = out.position_lost
+            self._report_state()
         d = out.diagnostics
         self.bus.publish(Topic.ESTIMATE, Estimate(
             stamp=fix.stamp, estimator=out.kind, state=out.state.tolist(),
             covariance=out.covariance.ravel().tolist(), innovation=d.innovation.tolist(), nis=float(d.nis),
             mcc_weight=float(d.mcc_weight), trace_p=float(d.trace_p), accepted=bool(d.accepted),
-            fix_stamp=fix.stamp))
+            fix_stamp=fix.stamp, position_lost=out.position_lost))
