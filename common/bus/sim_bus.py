@@ -159,10 +159,27 @@ class SimLoop:
         now = self._now
         heap = self._heap
         counter = self._counter
+        due: list[tuple[SimBus, Subscription]] = []  # zero delay: delivered now, in route order
         for bus, sub in self._route(key):
             delay = bus._arrive(sub)
-            if delay is not None:
+            if delay is None:
+                continue
+            if delay == 0.0:
+                due.append((bus, sub))
+            else:
                 heapq.heappush(heap, (now + delay, next(counter), bus._deliver, (sub, key, payload)))
+        # One event for all of them: separate events would have had consecutive counters at `now`,
+        # so nothing could run between them; this order is the same, with fewer heap operations.
+        if len(due) == 1:
+            bus, sub = due[0]
+            heapq.heappush(heap, (now, next(counter), bus._deliver, (sub, key, payload)))
+        elif due:
+            heapq.heappush(heap, (now, next(counter), _deliver_all, (due, key, payload)))
+
+
+def _deliver_all(due: list[tuple[SimBus, Subscription]], key: str, payload: bytes) -> None:
+    for bus, sub in due:
+        bus._deliver(sub, key, payload)
 
 
 class SimBus(BusCore):
