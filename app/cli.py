@@ -86,16 +86,31 @@ def _cmd_sim(ns: argparse.Namespace) -> int:
 
 def _cmd_bench(ns: argparse.Namespace) -> int:
     if ns.bench == "perf":
-        from uwbquad.bench.perf import main as perf_main
+        from uwbquad.bench.perf import report, run_perf
 
-        return perf_main(ns)
+        print(report(run_perf(ns.quick, Path(ns.json) if ns.json else None)))
+        return 0
+    from uwbquad.bench.montecarlo import Transport, default_jobs
+
+    jobs = ns.jobs if ns.jobs is not None else default_jobs()
+    out = Path(ns.out)
+    config = load_config(ns.config) if ns.config else None
     if ns.bench == "paper":
-        from uwbquad.bench.paper import main as paper_main
+        from uwbquad.bench import paper
 
-        return paper_main(ns)
-    from uwbquad.bench.sigma import main as sigma_main
+        transport = Transport(ns.transport)
+        seeds = ns.seeds if ns.seeds is not None else paper.default_seeds(transport)
+        res = paper.run_paper(seeds, transport, ns.extra, out, jobs, seconds=ns.seconds, time_scale=ns.time_scale,
+                              config=config)
+        print(paper.report(res, out))
+        return 0
+    from uwbquad.bench import sigma
 
-    return sigma_main(ns)
+    sweep = sigma.run_sigma(ns.seeds, out, jobs, sigmas=sigma.parse_grid(ns.sigmas, sigma.SIGMAS, "--sigmas"),
+                            q_integrals=sigma.parse_grid(ns.q_integrals, sigma.Q_INTEGRALS, "--q-integrals"),
+                            rounds=ns.rounds, seconds=ns.seconds, config=config)
+    print(sigma.report(sweep, out))
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,6 +1,7 @@
 """Monte Carlo machinery shared by the benchmarks: a flight is a (StackConfig, seconds) pair flown on
 the deterministic transport (`flight.sim.simulate`) or on the in-process zenoh stack; many flights
-run in parallel worker processes (spawn-safe: jobs and results are plain picklable data).
+run in parallel worker processes (spawn-safe: jobs and results are plain picklable data). A
+flight's result (`Outcome`) and a batch's timing (`Timing`) are frozen dataclasses.
 
 Paired common random numbers: flights that differ only in estimator (or in any setting) but share
 `cfg.seed` see the same noise draws, because every core draws a fixed number of randoms per step.
@@ -20,7 +21,8 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -32,7 +34,16 @@ from uwbquad.flight.recorder import COLUMNS, summarize
 
 log = logging.getLogger(__name__)
 
-TRANSPORTS = ("deterministic", "zenoh")
+
+
+class Transport(StrEnum):
+    """How a benchmark flies the graph: `flight.sim.simulate`, or the services on in-process zenoh."""
+
+    DETERMINISTIC = "deterministic"
+    ZENOH = "zenoh"
+
+
+TRANSPORTS = tuple(str(t) for t in Transport)
 # The columns a flight keeps for figures (Figures 4-5: x, y, psi against time).
 SERIES = ("t", "true_x", "true_y", "true_psi", "est_x", "est_y", "est_psi", "fix_x", "fix_y", "mcc_weight")
 
@@ -57,7 +68,7 @@ class Flight:
     cfg: StackConfig
     seconds: float
     keep_series: bool = False
-    transport: str = "deterministic"
+    transport: Transport = Transport.DETERMINISTIC
     time_scale: float = 4.0  # zenoh only: bus time runs this many times faster than the wall clock
 
     def __post_init__(self) -> None:
@@ -65,11 +76,12 @@ class Flight:
             raise ConfigError(f"flight seconds must be > 0, got {self.seconds!r}")
         if self.transport not in TRANSPORTS:
             raise ConfigError(f"transport must be one of {TRANSPORTS}, got {self.transport!r}")
+        object.__setattr__(self, "transport", Transport(self.transport))
         if not self.time_scale > 0:
             raise ConfigError(f"time_scale must be > 0, got {self.time_scale!r}")
 
 
-@dataclass
+@dataclass(frozen=True)
 class Outcome:
     """What a flight gave: the recorder's summary over the whole flight and after the occlusion
     (mse_est_vs_ref m^2, mse_true_vs_ref m^2, rmse_est_vs_true m, mean_mcc_weight, diverged, ...),
@@ -328,49 +340,57 @@ def run_flights(flights: Sequence[Flight], jobs: int | None = None, *, label: st
     return [o for o in out if o is not None]
 
 
-@dataclass
+@dataclass(frozen=True)
 class Timing:
-    """Wall time of a batch and what it bought."""
+    """Wall time of a batch (s, start-up and every worker included) and what it bought; the
+    flight_* figures are measured inside one worker (cpu: that process's CPU time, unaffected by
+    other load on the machine)."""
 
-    wall: float
+    wall_s: float
     flights: int
-    sim_seconds: float
-    flight_walls: list[float] = field(default_factory=list)
-    flight_cpus: list[float] = field(default_factory=list)
+    simulated_s: float
+    simulated_s_per_wall_s: float
+    flight_wall_s_mean: float
+    flight_wall_s_median: float
+    flight_wall_s_max: float
+    flight_cpu_s_mean: float
+    jobs: int
 
-    @property
-    def sim_per_wall(self) -> float:
-        return self.sim_seconds / self.wall if self.wall > 0 else math.nan
-
-    def as_dict(self) -> dict[str, Any]:
-        w = np.asarray(self.flight_walls) if self.flight_walls else np.array([math.nan])
-        return {
-            "wall_s": self.wall, "flights": self.flights, "simulated_s": self.sim_seconds,
-            "simulated_s_per_wall_s": self.sim_per_wall,
-            "flight_wall_s_mean": float(np.mean(w)), "flight_wall_s_median": float(np.median(w)),
-            "flight_wall_s_max": float(np.max(w)),
-            "flight_cpu_s_mean": float(np.mean(self.flight_cpus)) if self.flight_cpus else math.nan,
-            "flight_simulated_s_per_wall_s": float(np.sum(self.sim_seconds) / np.sum(w)) if self.flight_walls
-            else math.nan,
-            "jobs_note": "flight_* figures are measured inside one worker (cpu: that process's CPU time, unaffected "
-                         "by other load); wall_s includes start-up and all workers",
-        }
-
-    def line(self) -> str:
-        d = self.as_dict()
-        return (f"wall time {self.wall:.1f} s for {self.flights} flights ({self.sim_seconds:.0f} simulated s): "
-                f"{self.sim_per_wall:.0f} simulated s per wall s; per flight {d['flight_wall_s_mean']:.2f} s mean, "
-                f"{d['flight_wall_s_max']:.2f} s max in a worker")
+    @classmethod
+    def of(cls, wall: float, outcomes: Sequence[Outcome], jobs: int) -> Timing:
+        w = np.array([o.wall for o in outcomes] or [math.nan])
+        cpus = [o.cpu for o in outcomes]
+        sim = float(sum(o.sim_seconds for o in outcomes))
+        return cls(wall_s=wall, flights=len(outcomes), simulated_s=sim,
+                   simulated_s_per_wall_s=sim / wall if wall > 0 else math.nan,
+                   flight_wall_s_mean=float(np.mean(w)), flight_wall_s_median=float(np.median(w)),
+                   flight_wall_s_max=float(np.max(w)),
+                   flight_cpu_s_mean=float(np.mean(cpus)) if cpus else math.nan, jobs=jobs)
 
 
-def timed_run(flights: Sequence[Flight], jobs: int | None, label: str,
+def timed_run(flights: Sequence[Flight], jobs: int, label: str,
               progress: bool = True) -> tuple[list[Outcome], Timing]:
     t0 = time.perf_counter()
     outcomes = run_flights(flights, jobs, label=label, progress=progress)
-    wall = time.perf_counter() - t0
-    timing = Timing(wall, len(outcomes), float(sum(o.sim_seconds for o in outcomes)), [o.wall for o in outcomes],
-                    [o.cpu for o in outcomes])
-    return outcomes, timing
+    return outcomes, Timing.of(time.perf_counter() - t0, outcomes, jobs)
+
+
+def timing_line(t: Timing) -> str:
+    """One line of text for a Timing."""
+    return (f"wall time {t.wall_s:.1f} s for {t.flights} flights ({t.simulated_s:.0f} simulated s) on {t.jobs} "
+            f"worker(s): {t.simulated_s_per_wall_s:.0f} simulated s per wall s; one flight "
+            f"{t.flight_wall_s_mean:.2f} s mean, {t.flight_wall_s_max:.2f} s max, {t.flight_cpu_s_mean:.2f} s CPU")
+
+
+def check_output_dir(out: Path) -> None:
+    """Create `out` (and parents) and make sure a file can be written there, before anything is flown."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".uwbquad-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(f"cannot write to the output folder {str(out)!r}: {exc.strerror or exc}") from None
 
 
 def group(outcomes: Iterable[Outcome]) -> dict[tuple[str, ...], list[Outcome]]:

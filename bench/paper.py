@@ -10,13 +10,14 @@ independent samples would.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import logging
 import math
 import zlib
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -27,14 +28,16 @@ from uwbquad.bench.montecarlo import (
     LATE_FACTOR,
     Flight,
     Outcome,
-    default_jobs,
+    Timing,
+    Transport,
+    check_output_dir,
     group,
     occlusion_time,
     timed_run,
     values,
     versions,
 )
-from uwbquad.common.config import LinkConfig, StackConfig, load_config
+from uwbquad.common.config import LinkConfig, StackConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
 from uwbquad.common.vocabulary import Eq13Denominator, EstimatorKind
@@ -142,7 +145,7 @@ def extra_rows(base: StackConfig) -> list[Row]:
 
 
 def build_flights(base: StackConfig, rows: Sequence[Row], seeds: Sequence[int], seconds: float, *,
-                  transport: str = "deterministic", time_scale: float = 4.0,
+                  transport: Transport = Transport.DETERMINISTIC, time_scale: float = 4.0,
                   keep_series: Sequence[str] = ("paper",)) -> list[Flight]:
     flights = []
     for row in rows:
@@ -164,33 +167,165 @@ def _converged(o: Outcome) -> bool:
     return not o.diverged
 
 
-def estimator_stats(outs: Sequence[Outcome]) -> dict[str, Any]:
+# Results: frozen dataclasses, produced by the analysis functions below and read by the renderers.
+
+@dataclass(frozen=True)
+class EstimatorStats:
+    """One estimator's flights of one row and scenario: per-metric t-intervals over all seeds
+    (diverged flights included; `metrics_converged` over the converged ones when some diverged),
+    after the occlusion, mean L_k, zero fixes, re-initialisations and pacing."""
+
+    n: int
+    diverged: int
+    diverged_seeds: tuple[int, ...]
+    errors: dict[str, str]
+    metrics: dict[str, stats.Interval]
+    after_occlusion: dict[str, stats.Interval]
+    mean_mcc_weight: stats.Interval
+    zero_fixes: stats.Interval
+    relocks: float
+    relocked_seeds: tuple[int, ...]
+    dropped_messages_mean: float
+    estimate_interval_max: float
+    late_estimate_fraction: float
+    metrics_converged: dict[str, stats.Interval] | None = None
+
+
+@dataclass(frozen=True)
+class PairStats:
+    """KF against MCC-KF on the same seeds: the decrease 1 - mean(MCC)/mean(KF) with its paired
+    bootstrap interval, the paired t-interval of MCC - KF, and in how many seeds MCC-KF did better;
+    `decrease_converged` over the seeds where both converged, when some did not."""
+
+    n: int
+    pairs_both_converged: int
+    decrease: dict[str, stats.Interval]
+    difference: dict[str, stats.Interval]
+    mcc_better_seeds: dict[str, int]
+    decrease_converged: dict[str, stats.Interval] | None = None
+
+
+@dataclass(frozen=True)
+class ScenarioResult:
+    """A row's flights of one pre-filter; `borrowed_from[est]` = "paper" where the row did not fly
+    that estimator and the paper row's flights of the same seeds stand in."""
+
+    estimators: dict[str, EstimatorStats]
+    borrowed_from: dict[str, str]
+    paired: PairStats | None
+
+
+@dataclass(frozen=True)
+class RowResult:
+    name: str
+    label: str
+    settings: dict[str, Any]
+    scenarios: dict[str, ScenarioResult]
+
+
+@dataclass(frozen=True)
+class AgreementItem:
+    scenario: str
+    estimator: str
+    metric: str
+    zenoh: stats.Interval
+    deterministic: stats.Interval
+    overlap: bool
+
+
+@dataclass(frozen=True)
+class TransportAgreement:
+    """The zenoh paper row against the deterministic one on the same seeds."""
+
+    n_seeds: int
+    items: tuple[AgreementItem, ...]
+
+    @property
+    def all_overlap(self) -> bool:
+        return all(i.overlap for i in self.items)
+
+
+@dataclass(frozen=True)
+class FlightRecord:
+    """One flight's figures, as results.json lists them."""
+
+    row: str
+    scenario: str
+    estimator: str
+    seed: int
+    summary: dict[str, Any]
+    after_occlusion: dict[str, Any] | None
+    dropped: dict[str, dict[str, int]]
+    error: str | None
+    wall_s: float
+    cpu_s: float
+
+
+@dataclass(frozen=True)
+class Representative:
+    """The seed drawn as lines in a figure (the median one, see representative_seed_index)."""
+
+    scenario: str
+    figure_no: int
+    index: int
+    seed: int
+
+
+@dataclass(frozen=True)
+class PaperResults:
+    """Everything `bench paper` measured: the rows, the run's timing, and for zenoh the agreement
+    with the deterministic transport on the same seeds."""
+
+    transport: Transport
+    seeds: tuple[int, ...]
+    seconds: float
+    time_scale: float | None
+    occlusion_t: float | None
+    rows: dict[str, RowResult]
+    timing: Timing
+    config: StackConfig
+    versions: dict[str, str]
+    flights: tuple[FlightRecord, ...]
+    representatives: tuple[Representative, ...]
+    deterministic_same_seeds: dict[str, RowResult] | None = None
+    deterministic_timing: Timing | None = None
+    agreement: TransportAgreement | None = None
+
+    @property
+    def n_seeds(self) -> int:
+        return len(self.seeds)
+
+    @property
+    def diverged_flights(self) -> int:
+        return sum(bool(f.summary.get("diverged")) or f.error is not None for f in self.flights)
+
+
+def estimator_stats(outs: Sequence[Outcome]) -> EstimatorStats:
     """Per-metric t-intervals over all seeds (diverged flights included) and, when some diverged,
     also over the converged ones; the diverged seeds by number; mean L_k, zero fixes, drops."""
     conv = [o for o in outs if _converged(o)]
-    res: dict[str, Any] = {
-        "n": len(outs),
-        "diverged": len(outs) - len(conv),
-        "diverged_seeds": [o.seed for o in outs if not _converged(o)],
-        "errors": {str(o.seed): o.error for o in outs if o.error},
-        "metrics": {m: stats.t_interval(values(outs, m)).as_dict() for m in METRICS},
-        "after_occlusion": {
-            m: stats.t_interval([float(o.after_occlusion.get(m, math.nan)) for o in outs]).as_dict()
+    return EstimatorStats(
+        n=len(outs),
+        diverged=len(outs) - len(conv),
+        diverged_seeds=tuple(o.seed for o in outs if not _converged(o)),
+        errors={str(o.seed): o.error for o in outs if o.error},
+        metrics={m: stats.t_interval(values(outs, m)) for m in METRICS},
+        after_occlusion={
+            m: stats.t_interval([float(o.after_occlusion.get(m, math.nan)) for o in outs])
             for m in METRICS} if all(o.after_occlusion for o in outs) else {},
-        "mean_mcc_weight": stats.t_interval(values(outs, "mean_mcc_weight")).as_dict(),
-        "zero_fixes": stats.t_interval(values(outs, "zero_fixes")).as_dict(),
-        "relocks": float(np.sum(values(outs, "relocks"))),
-        "relocked_seeds": [o.seed for o in outs if o.metric("relocks") > 0],
-        "dropped_messages_mean": float(np.mean([o.dropped_total for o in outs])) if outs else math.nan,
-        "estimate_interval_max": float(np.max(values(outs, "estimate_interval_max"))) if outs else math.nan,
-        "late_estimate_fraction": float(np.mean(values(outs, "late_estimate_fraction"))) if outs else math.nan,
-    }
-    if len(conv) < len(outs):
-        res["metrics_converged"] = {m: stats.t_interval(values(conv, m)).as_dict() for m in METRICS}
-    return res
+        mean_mcc_weight=stats.t_interval(values(outs, "mean_mcc_weight")),
+        zero_fixes=stats.t_interval(values(outs, "zero_fixes")),
+        relocks=float(np.sum(values(outs, "relocks"))),
+        relocked_seeds=tuple(o.seed for o in outs if o.metric("relocks") > 0),
+        dropped_messages_mean=float(np.mean([o.dropped_total for o in outs])) if outs else math.nan,
+        estimate_interval_max=float(np.max(values(outs, "estimate_interval_max"))) if outs else math.nan,
+        late_estimate_fraction=float(np.mean(values(outs, "late_estimate_fraction"))) if outs else math.nan,
+        metrics_converged={m: stats.t_interval(values(conv, m)) for m in METRICS} if len(conv) < len(outs)
+        else None,
+    )
 
 
-def pair_stats(kf: Sequence[Outcome], mcc: Sequence[Outcome], tag: tuple[str, ...]) -> dict[str, Any]:
+def pair_stats(kf: Sequence[Outcome], mcc: Sequence[Outcome], tag: tuple[str, ...]) -> PairStats:
     """Paired decrease 1 - mean(MCC)/mean(KF) of each metric with its bootstrap interval, the paired
     t-interval of MCC - KF, and in how many seeds MCC-KF did better; over all seeds, and over the
     seeds where both converged when some did not."""
@@ -198,28 +333,28 @@ def pair_stats(kf: Sequence[Outcome], mcc: Sequence[Outcome], tag: tuple[str, ..
     if seeds != [o.seed for o in mcc]:
         raise ConfigError(f"KF and MCC-KF flights of {tag} are not paired seed by seed")
     both = [i for i in range(len(kf)) if _converged(kf[i]) and _converged(mcc[i])]
-    res: dict[str, Any] = {"n": len(kf), "pairs_both_converged": len(both),
-                           "decrease": {}, "difference": {}, "mcc_better_seeds": {}}
-    if len(both) < len(kf):
-        res["decrease_converged"] = {}
+    decrease: dict[str, stats.Interval] = {}
+    difference: dict[str, stats.Interval] = {}
+    better: dict[str, int] = {}
+    dec_conv: dict[str, stats.Interval] | None = {} if len(both) < len(kf) else None
     for m in METRICS:
         a, b = values(kf, m), values(mcc, m)
-        res["decrease"][m] = stats.paired_decrease(a, b, rng=_boot_rng(*tag, m), n_boot=N_BOOT).as_dict()
-        res["difference"][m] = stats.paired_difference(a, b).as_dict()
-        res["mcc_better_seeds"][m] = int(np.sum(b < a))
-        if len(both) < len(kf):
-            res["decrease_converged"][m] = stats.paired_decrease(
-                a[both], b[both], rng=_boot_rng(*tag, m, "converged"), n_boot=N_BOOT).as_dict()
-    return res
+        decrease[m] = stats.paired_decrease(a, b, rng=_boot_rng(*tag, m), n_boot=N_BOOT)
+        difference[m] = stats.paired_difference(a, b)
+        better[m] = int(np.sum(b < a))
+        if dec_conv is not None:
+            dec_conv[m] = stats.paired_decrease(a[both], b[both], rng=_boot_rng(*tag, m, "converged"),
+                                                n_boot=N_BOOT)
+    return PairStats(len(kf), len(both), decrease, difference, better, dec_conv)
 
 
-def analyse(outcomes: Sequence[Outcome], rows: Sequence[Row]) -> dict[str, Any]:
+def analyse(outcomes: Sequence[Outcome], rows: Sequence[Row]) -> dict[str, RowResult]:
     by = group(outcomes)
-    out: dict[str, Any] = {}
+    out: dict[str, RowResult] = {}
     for row in rows:
-        scen_res: dict[str, Any] = {}
+        scen_res: dict[str, ScenarioResult] = {}
         for scen in row.scenarios:
-            ests: dict[str, Any] = {}
+            ests: dict[str, EstimatorStats] = {}
             source: dict[str, str] = {}
             for est in ESTIMATORS:
                 key = (row.name, scen, est)
@@ -228,13 +363,12 @@ def analyse(outcomes: Sequence[Outcome], rows: Sequence[Row]) -> dict[str, Any]:
                     source[est] = "paper"
                 if key in by:
                     ests[est] = estimator_stats(by[key])
-            entry: dict[str, Any] = {"estimators": ests, "borrowed_from": source}
             kf_key = (row.name if "kf" in row.estimators else "paper", scen, "kf")
             mcc_key = (row.name if "mcc_kf" in row.estimators else "paper", scen, "mcc_kf")
-            if kf_key in by and mcc_key in by:
-                entry["paired"] = pair_stats(by[kf_key], by[mcc_key], (row.name, scen))
-            scen_res[scen] = entry
-        out[row.name] = {"label": row.label, "settings": row.settings, "scenarios": scen_res}
+            paired = (pair_stats(by[kf_key], by[mcc_key], (row.name, scen))
+                      if kf_key in by and mcc_key in by else None)
+            scen_res[scen] = ScenarioResult(ests, source, paired)
+        out[row.name] = RowResult(row.name, row.label, dict(row.settings), scen_res)
     return out
 
 
@@ -245,9 +379,99 @@ def representative_seed_index(kf: Sequence[Outcome], mcc: Sequence[Outcome]) -> 
     return int(order[(len(order) - 1) // 2])
 
 
-def _fmt(iv: dict[str, Any], digits: int = 3, pct: bool = False) -> str:
+FIGURES = ((4, "median"), (5, "none"))  # the paper's figure number of each pre-filter
+
+
+def representatives(outcomes: Sequence[Outcome]) -> tuple[Representative, ...]:
+    """For each figure whose flights kept their series, the representative seed."""
+    by = group(outcomes)
+    reps = []
+    for fig_no, scen in FIGURES:
+        kf, mcc = by.get(("paper", scen, "kf"), []), by.get(("paper", scen, "mcc_kf"), [])
+        if not kf or not mcc or any(o.series is None for o in (*kf, *mcc)):
+            continue
+        i = representative_seed_index(kf, mcc)
+        reps.append(Representative(scen, fig_no, i, kf[i].seed))
+    return tuple(reps)
+
+
+def transport_agreement(zenoh_rows: dict[str, RowResult], det_rows: dict[str, RowResult],
+                        n_seeds: int) -> TransportAgreement:
+    items = []
+    for scen, entry in zenoh_rows["paper"].scenarios.items():
+        for est, e in entry.estimators.items():
+            for m in METRICS:
+                z = e.metrics[m]
+                d = det_rows["paper"].scenarios[scen].estimators[est].metrics[m]
+                items.append(AgreementItem(scen, est, m, z, d, bool(z.overlaps(d))))
+    return TransportAgreement(n_seeds, tuple(items))
+
+
+def flight_records(outcomes: Sequence[Outcome]) -> tuple[FlightRecord, ...]:
+    keep = (*METRICS, "final_position_error", "mean_mcc_weight", "zero_fixes", "samples", "diverged",
+            "estimate_interval_max", "late_estimate_fraction", "relocks")
+    return tuple(FlightRecord(o.key[0], o.key[1], o.key[2], o.seed, {k: o.summary.get(k) for k in keep},
+                              {k: o.after_occlusion.get(k) for k in METRICS} if o.after_occlusion else None,
+                              o.dropped, o.error, o.wall, o.cpu) for o in outcomes)
+
+
+def analyse_paper(outcomes: Sequence[Outcome], rows: Sequence[Row], base: StackConfig, *, transport: Transport,
+                  seeds: Sequence[int], seconds: float, time_scale: float, timing: Timing,
+                  det_outcomes: Sequence[Outcome] | None = None, det_timing: Timing | None = None) -> PaperResults:
+    """The results of flown outcomes (and, for zenoh, of the deterministic paper row on the same seeds)."""
+    analysed = analyse(outcomes, rows)
+    det_rows = analyse(det_outcomes, rows[:1]) if det_outcomes is not None else None
+    return PaperResults(
+        transport=Transport(transport), seeds=tuple(seeds), seconds=seconds,
+        time_scale=time_scale if transport == Transport.ZENOH else None, occlusion_t=occlusion_time(base),
+        rows=analysed, timing=timing, config=base, versions=versions(), flights=flight_records(outcomes),
+        representatives=representatives(outcomes), deterministic_same_seeds=det_rows, deterministic_timing=det_timing,
+        agreement=transport_agreement(analysed, det_rows, len(seeds)) if det_rows is not None else None)
+
+
+def default_seeds(transport: Transport) -> int:
+    """Seeds 0..N-1 flown when none are given: 30 on the deterministic transport, 4 on zenoh."""
+    return ZENOH_DEFAULT_SEEDS if transport == Transport.ZENOH else DEFAULT_SEEDS
+
+
+def run_paper(seeds: int, transport: Transport, extra: bool, out: Path | None, jobs: int, *,
+              seconds: float = 60.0, time_scale: float = 4.0, config: StackConfig | None = None,
+              progress: bool = True) -> PaperResults:
+    """Fly seeds 0..seeds-1 of the paper row (and the extra rows) on `transport` with `jobs` worker
+    processes, analyse, and when `out` is given write results.json, table.md and the figures there
+    (the folder is checked before anything flies). `config` (default: the defaults) is flown as the
+    paper did (paper_config); `time_scale` is zenoh's bus time per wall time."""
+    transport = Transport(transport)
+    if seeds < 2:
+        raise ConfigError(f"--seeds must be >= 2 for an interval over seeds, got {seeds}")
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise ConfigError(f"--seconds must be a finite number > 0, got {seconds}")
+    if jobs < 1:
+        raise ConfigError(f"--jobs must be >= 1, got {jobs}")
+    if out is not None:
+        check_output_dir(out)
+    base = paper_config(config if config is not None else StackConfig())
+    seed_list = list(range(seeds))
+    rows = [paper_row(base), *(extra_rows(base) if extra else [])]
+    flights = build_flights(base, rows, seed_list, seconds, transport=transport, time_scale=time_scale)
+    outcomes, timing = timed_run(flights, jobs, f"paper/{transport}", progress)
+    det_out: list[Outcome] | None = None
+    det_timing: Timing | None = None
+    if transport == Transport.ZENOH:
+        det_flights = build_flights(base, rows[:1], seed_list, seconds, keep_series=())
+        det_out, det_timing = timed_run(det_flights, jobs, "paper/deterministic (comparison)", progress)
+    results = analyse_paper(outcomes, rows, base, transport=transport, seeds=seed_list, seconds=seconds,
+                            time_scale=time_scale, timing=timing, det_outcomes=det_out, det_timing=det_timing)
+    if out is not None:
+        write_paper(results, outcomes, out)
+    return results
+
+
+# Rendering: markdown, JSON, figures and the lines the command prints.
+
+def _fmt(iv: stats.Interval, digits: int = 3, pct: bool = False) -> str:
     k = 100.0 if pct else 1.0
-    v, lo, hi = iv["value"] * k, iv["lo"] * k, iv["hi"] * k
+    v, lo, hi = iv.value * k, iv.lo * k, iv.hi * k
     unit = " %" if pct else ""
     d = 1 if pct else digits
     if not math.isfinite(v):
@@ -257,61 +481,60 @@ def _fmt(iv: dict[str, Any], digits: int = 3, pct: bool = False) -> str:
     return f"{v:.{d}f}{unit} [{lo:.{d}f}, {hi:.{d}f}]"
 
 
-def _div(e: dict[str, Any]) -> str:
-    return f"{e['diverged']}/{e['n']}" + (f" (seeds {e['diverged_seeds']})" if e["diverged"] else "")
+def _div(e: EstimatorStats) -> str:
+    return f"{e.diverged}/{e.n}" + (f" (seeds {list(e.diverged_seeds)})" if e.diverged else "")
 
 
-def table_md(results: dict[str, Any]) -> str:
-    rows = results["rows"]
-    lines = [f"# Table II in simulation ({results['transport']} transport)", "",
-             f"{results['n_seeds']} seeds ({results['seeds'][0]}..{results['seeds'][-1]}), "
-             f"{results['seconds']:g} s flights, the KF and MCC-KF of a seed on the same noise. "
+def table_md(results: PaperResults) -> str:
+    rows = results.rows
+    lines = [f"# Table II in simulation ({results.transport} transport)", "",
+             f"{results.n_seeds} seeds ({results.seeds[0]}..{results.seeds[-1]}), "
+             f"{results.seconds:g} s flights, the KF and MCC-KF of a seed on the same noise. "
              "Means over seeds with 95 % t-intervals; decreases 1 - mean(MCC-KF)/mean(KF) with 95 % "
              f"paired bootstrap intervals ({N_BOOT} resamples of seeds). Diverged flights are included in "
              "the means and counted. Re-inits: the estimator restarted at the fix after the MCC-KF had locked "
              "out (estimator.relock_after, not in the paper).", ""]
     paper = rows["paper"]
-    lines += [f"## {paper['label']}", "",
+    lines += [f"## {paper.label}", "",
               "| pre-filter | estimator | MSE est. vs ref. (m²) | paper | MSE true vs ref. (m²) "
               "| RMSE est. vs true (m) | mean L_k | zero fixes | re-inits (flights) | diverged |",
               "|---|---|---|---|---|---|---|---|---|---|"]
-    for scen, entry in paper["scenarios"].items():
-        for est, e in entry["estimators"].items():
-            m = e["metrics"]
+    for scen, entry in paper.scenarios.items():
+        for est, e in entry.estimators.items():
+            m = e.metrics
             lines.append(f"| {SCENARIO_LABEL[scen]} | {ESTIMATOR_LABEL[est]} | {_fmt(m['mse_est_vs_ref'])} "
                          f"| {PAPER_TABLE_II[scen][est]:.3f} | {_fmt(m['mse_true_vs_ref'])} "
-                         f"| {_fmt(m['rmse_est_vs_true'])} | {e['mean_mcc_weight']['value']:.3f} "
-                         f"| {e['zero_fixes']['value']:.1f} | {e['relocks']:g} ({len(e['relocked_seeds'])}) "
+                         f"| {_fmt(m['rmse_est_vs_true'])} | {e.mean_mcc_weight.value:.3f} "
+                         f"| {e.zero_fixes.value:.1f} | {e.relocks:g} ({len(e.relocked_seeds)}) "
                          f"| {_div(e)} |")
-            if "metrics_converged" in e:
-                c = e["metrics_converged"]
-                lines.append(f"| {SCENARIO_LABEL[scen]} | {ESTIMATOR_LABEL[est]}, the {e['n'] - e['diverged']} "
+            if e.metrics_converged is not None:
+                c = e.metrics_converged
+                lines.append(f"| {SCENARIO_LABEL[scen]} | {ESTIMATOR_LABEL[est]}, the {e.n - e.diverged} "
                              f"converged flights | {_fmt(c['mse_est_vs_ref'])} | | {_fmt(c['mse_true_vs_ref'])} "
                              f"| {_fmt(c['rmse_est_vs_true'])} | | | | |")
     lines += ["", "| pre-filter | decrease, MSE est. vs ref. | paper | decrease, MSE true vs ref. "
               "| decrease, RMSE est. vs true | MCC-KF better (seeds, paper metric) |",
               "|---|---|---|---|---|---|"]
-    for scen, entry in paper["scenarios"].items():
-        p = entry.get("paired")
-        if not p:
+    for scen, entry in paper.scenarios.items():
+        p = entry.paired
+        if p is None:
             continue
-        d = p["decrease"]
+        d = p.decrease
         lines.append(f"| {SCENARIO_LABEL[scen]} | {_fmt(d['mse_est_vs_ref'], pct=True)} "
                      f"| {100 * PAPER_TABLE_II[scen]['decrease']:.1f} % | {_fmt(d['mse_true_vs_ref'], pct=True)} "
                      f"| {_fmt(d['rmse_est_vs_true'], pct=True)} "
-                     f"| {p['mcc_better_seeds']['mse_est_vs_ref']}/{p['n']} |")
-        if "decrease_converged" in p:
-            dc = p["decrease_converged"]
-            lines.append(f"| {SCENARIO_LABEL[scen]}, the {p['pairs_both_converged']} seeds where both converged "
+                     f"| {p.mcc_better_seeds['mse_est_vs_ref']}/{p.n} |")
+        if p.decrease_converged is not None:
+            dc = p.decrease_converged
+            lines.append(f"| {SCENARIO_LABEL[scen]}, the {p.pairs_both_converged} seeds where both converged "
                          f"| {_fmt(dc['mse_est_vs_ref'], pct=True)} | | {_fmt(dc['mse_true_vs_ref'], pct=True)} "
                          f"| {_fmt(dc['rmse_est_vs_true'], pct=True)} | |")
-    if any(e.get("after_occlusion") for entry in paper["scenarios"].values()
-           for e in entry["estimators"].values()):
-        lines += ["", f"After the occlusion (t >= {results['occlusion_t']:g} s), MSE est. vs ref. (m²):", "",
+    if any(e.after_occlusion for entry in paper.scenarios.values() for e in entry.estimators.values()):
+        lines += ["", f"After the occlusion (t >= {results.occlusion_t:g} s), MSE est. vs ref. (m²):", "",
                   "| pre-filter | KF | MCC-KF |", "|---|---|---|"]
-        for scen, entry in paper["scenarios"].items():
-            cells = [_fmt(entry["estimators"][est]["after_occlusion"]["mse_est_vs_ref"])
-                     if entry["estimators"][est].get("after_occlusion") else "-" for est in ESTIMATORS]
+        for scen, entry in paper.scenarios.items():
+            cells = [_fmt(entry.estimators[est].after_occlusion["mse_est_vs_ref"])
+                     if entry.estimators[est].after_occlusion else "-" for est in ESTIMATORS]
             lines.append(f"| {SCENARIO_LABEL[scen]} | {cells[0]} | {cells[1]} |")
     others = [name for name in rows if name != "paper"]
     if others:
@@ -321,73 +544,55 @@ def table_md(results: dict[str, Any]) -> str:
                   "|---|---|---|---|---|---|---|---|"]
         for name in others:
             r = rows[name]
-            for scen, entry in r["scenarios"].items():
-                es = entry["estimators"]
+            for scen, entry in r.scenarios.items():
+                es = entry.estimators
                 cells = []
                 for est in ESTIMATORS:
-                    txt = _fmt(es[est]["metrics"]["mse_est_vs_ref"])
-                    if entry["borrowed_from"].get(est):
+                    txt = _fmt(es[est].metrics["mse_est_vs_ref"])
+                    if entry.borrowed_from.get(est):
                         txt += " (paper row)"
                     cells.append(txt)
-                pr = entry.get("paired", {})
-                dec = _fmt(pr["decrease"]["mse_est_vs_ref"], pct=True) if pr else "-"
-                dec_c = (f"{_fmt(pr['decrease_converged']['mse_est_vs_ref'], pct=True)} "
-                         f"({pr['pairs_both_converged']})") if "decrease_converged" in pr else "(all)"
-                m = es["mcc_kf"]
-                lines.append(f"| {r['label']} | {SCENARIO_LABEL[scen]} | {cells[0]} | {cells[1]} | {dec} | {dec_c} "
-                             f"| {m['relocks']:g} ({len(m['relocked_seeds'])}) "
+                pr = entry.paired
+                dec = _fmt(pr.decrease["mse_est_vs_ref"], pct=True) if pr else "-"
+                dec_c = (f"{_fmt(pr.decrease_converged['mse_est_vs_ref'], pct=True)} ({pr.pairs_both_converged})"
+                         if pr is not None and pr.decrease_converged is not None else "(all)")
+                mk = es["mcc_kf"]
+                lines.append(f"| {r.label} | {SCENARIO_LABEL[scen]} | {cells[0]} | {cells[1]} | {dec} | {dec_c} "
+                             f"| {mk.relocks:g} ({len(mk.relocked_seeds)}) "
                              f"| {_div(es['kf'])} / {_div(es['mcc_kf'])} |")
-    if "transport_agreement" in results:
-        ag = results["transport_agreement"]
-        lines += ["", f"## zenoh against deterministic, same {ag['n_seeds']} seeds", "",
+    ag = results.agreement
+    if ag is not None:
+        lines += ["", f"## zenoh against deterministic, same {ag.n_seeds} seeds", "",
                   "| pre-filter | estimator | metric | zenoh | deterministic | intervals overlap |",
                   "|---|---|---|---|---|---|"]
-        for item in ag["items"]:
-            lines.append(f"| {SCENARIO_LABEL[item['scenario']]} | {ESTIMATOR_LABEL[item['estimator']]} "
-                         f"| {item['metric']} | {_fmt(item['zenoh'])} | {_fmt(item['deterministic'])} "
-                         f"| {'yes' if item['overlap'] else 'NO'} |")
-        lines += ["", f"All intervals overlap: {'yes' if ag['all_overlap'] else 'no'}.", "",
+        for item in ag.items:
+            lines.append(f"| {SCENARIO_LABEL[item.scenario]} | {ESTIMATOR_LABEL[item.estimator]} "
+                         f"| {item.metric} | {_fmt(item.zenoh)} | {_fmt(item.deterministic)} "
+                         f"| {'yes' if item.overlap else 'NO'} |")
+        lines += ["", f"All intervals overlap: {'yes' if ag.all_overlap else 'no'}.", "",
                   "Pacing on zenoh (the deterministic transport has every estimate one UWB period after the "
                   "last): largest interval between two estimates, fraction of intervals over "
                   f"{LATE_FACTOR:g} periods.", "",
                   "| pre-filter | estimator | largest interval (s) | late fraction |", "|---|---|---|---|"]
-        for scen, entry in rows["paper"]["scenarios"].items():
-            for est, e in entry["estimators"].items():
-                lines.append(f"| {SCENARIO_LABEL[scen]} | {ESTIMATOR_LABEL[est]} | {e['estimate_interval_max']:.3f} "
-                             f"| {100 * e['late_estimate_fraction']:.1f} % |")
-    t = results["timing"]
+        for scen, entry in paper.scenarios.items():
+            for est, e in entry.estimators.items():
+                lines.append(f"| {SCENARIO_LABEL[scen]} | {ESTIMATOR_LABEL[est]} | {e.estimate_interval_max:.3f} "
+                             f"| {100 * e.late_estimate_fraction:.1f} % |")
+    t = results.timing
     lines += ["", "## Run", "",
-              f"{t['flights']} flights, {t['simulated_s']:.0f} simulated s in {t['wall_s']:.1f} s of wall time on "
-              f"{results['jobs']} worker(s): {t['simulated_s_per_wall_s']:.0f} simulated s per wall s; one flight "
-              f"{t['flight_wall_s_mean']:.2f} s of wall time on average (max {t['flight_wall_s_max']:.2f} s), "
-              f"{t['flight_cpu_s_mean']:.2f} s of CPU time.", ""]
+              f"{t.flights} flights, {t.simulated_s:.0f} simulated s in {t.wall_s:.1f} s of wall time on "
+              f"{t.jobs} worker(s): {t.simulated_s_per_wall_s:.0f} simulated s per wall s; one flight "
+              f"{t.flight_wall_s_mean:.2f} s of wall time on average (max {t.flight_wall_s_max:.2f} s), "
+              f"{t.flight_cpu_s_mean:.2f} s of CPU time.", ""]
     return "\n".join(lines) + "\n"
 
 
-def transport_agreement(zenoh_res: dict[str, Any], det_res: dict[str, Any], n_seeds: int) -> dict[str, Any]:
-    items = []
-    for scen, entry in zenoh_res["paper"]["scenarios"].items():
-        for est, e in entry["estimators"].items():
-            for m in METRICS:
-                z = e["metrics"][m]
-                d = det_res["paper"]["scenarios"][scen]["estimators"][est]["metrics"][m]
-                zi = stats.Interval(z["value"], z["lo"], z["hi"], z["n"])
-                di = stats.Interval(d["value"], d["lo"], d["hi"], d["n"])
-                items.append({"scenario": scen, "estimator": est, "metric": m, "zenoh": z, "deterministic": d,
-                              "overlap": bool(zi.overlaps(di))})
-    return {"n_seeds": n_seeds, "items": items, "all_overlap": all(i["overlap"] for i in items)}
-
-
-def _flight_records(outcomes: Sequence[Outcome]) -> list[dict[str, Any]]:
-    keep = (*METRICS, "final_position_error", "mean_mcc_weight", "zero_fixes", "samples", "diverged",
-            "estimate_interval_max", "late_estimate_fraction", "relocks")
-    return [{"row": o.key[0], "scenario": o.key[1], "estimator": o.key[2], "seed": o.seed,
-             **{k: o.summary.get(k) for k in keep},
-             "after_occlusion": {k: o.after_occlusion.get(k) for k in METRICS} if o.after_occlusion else None,
-             "dropped": o.dropped, "error": o.error, "wall_s": o.wall, "cpu_s": o.cpu} for o in outcomes]
-
-
 def json_safe(x: Any) -> Any:
+    """x as JSON can hold it: dataclasses as dicts, enums as their values, non-finite floats as strings."""
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return json_safe({f.name: getattr(x, f.name) for f in dataclasses.fields(x)})
+    if isinstance(x, Enum):
+        return json_safe(x.value)
     if isinstance(x, float) and not math.isfinite(x):
         return str(x)
     if isinstance(x, dict):
@@ -399,79 +604,75 @@ def json_safe(x: Any) -> Any:
     return x
 
 
-def write_figures(outcomes: Sequence[Outcome], base: StackConfig, out: Path, transport: str) -> dict[str, Any]:
+METHOD = {"interval": "95 % Student t over seeds", "decrease": "1 - mean(MCC-KF)/mean(KF)",
+          "decrease_interval": f"95 % percentile bootstrap over seeds, paired, {N_BOOT} resamples, "
+                               f"Generator seeded from {BOOT_SEED} and the row/scenario/metric name",
+          "representative_seed": "the seed whose KF + MCC-KF paper metric is the median",
+          "diverged": "true position > 10 m from the reference, a non-finite estimate, or a numerical "
+                      "error; included in the means and counted"}
+
+
+def results_json(results: PaperResults) -> dict[str, Any]:
+    """results.json's content."""
+    doc: dict[str, Any] = {
+        "transport": results.transport, "seeds": results.seeds, "n_seeds": results.n_seeds,
+        "seconds": results.seconds, "time_scale": results.time_scale, "jobs": results.timing.jobs,
+        "scenarios": SCENARIOS, "paper_table_ii": PAPER_TABLE_II, "occlusion_t": results.occlusion_t,
+        "rows": results.rows, "timing": results.timing, "config": results.config, "versions": results.versions,
+        "method": METHOD,
+    }
+    if results.deterministic_same_seeds is not None:
+        doc["deterministic_same_seeds"] = {"rows": results.deterministic_same_seeds,
+                                           "timing": results.deterministic_timing}
+    if results.agreement is not None:
+        doc["transport_agreement"] = dict(json_safe(results.agreement), all_overlap=results.agreement.all_overlap)
+    doc["figures"] = {r.scenario: {"seed": r.seed, "figure": figure_name(r)} for r in results.representatives}
+    doc["flights"] = [dict(json_safe(f)) for f in results.flights]
+    return dict(json_safe(doc))
+
+
+def figure_name(rep: Representative) -> str:
+    return f"fig{rep.figure_no}_{rep.scenario}.png"
+
+
+def write_figures(results: PaperResults, outcomes: Sequence[Outcome], out: Path) -> list[Path]:
+    """Figures 4-5 (x, y, psi against time) of the paper row, one per representative."""
     from uwbquad.bench.figures import flight_figure
 
     by = group(outcomes)
-    reps: dict[str, Any] = {}
-    for fig_no, scen in ((4, "median"), (5, "none")):
-        kf, mcc = by.get(("paper", scen, "kf"), []), by.get(("paper", scen, "mcc_kf"), [])
-        if not kf or not mcc or any(o.series is None for o in (*kf, *mcc)):
-            continue
-        i = representative_seed_index(kf, mcc)
+    paths = []
+    for rep in results.representatives:
+        kf, mcc = by[("paper", rep.scenario, "kf")], by[("paper", rep.scenario, "mcc_kf")]
         runs = {"kf": [o.series for o in kf if o.series is not None],
                 "mcc_kf": [o.series for o in mcc if o.series is not None]}
-        path = out / f"fig{fig_no}_{scen}.png"
-        flight_figure(runs, i, base.controller.reference,
-                      f"Figure {fig_no}: pre-filter {SCENARIO_LABEL[scen]}, {transport} transport", path,
-                      occlusion_t=occlusion_time(base), rep_seed=kf[i].seed)
-        reps[scen] = {"seed": kf[i].seed, "figure": path.name}
-    return reps
+        path = out / figure_name(rep)
+        flight_figure(runs, rep.index, results.config.controller.reference,
+                      f"Figure {rep.figure_no}: pre-filter {SCENARIO_LABEL[rep.scenario]}, "
+                      f"{results.transport} transport", path, occlusion_t=results.occlusion_t, rep_seed=rep.seed)
+        paths.append(path)
+    return paths
 
 
-def run(base: StackConfig, seeds: Sequence[int], seconds: float, *, transport: str, time_scale: float,
-        jobs: int, extra: bool, out: Path, progress: bool = True) -> dict[str, Any]:
-    """Fly, analyse and write results.json, table.md and the figures into `out`; returns the results."""
-    rows = [paper_row(base), *(extra_rows(base) if extra else [])]
-    flights = build_flights(base, rows, seeds, seconds, transport=transport, time_scale=time_scale)
-    outcomes, timing = timed_run(flights, jobs, f"paper/{transport}", progress)
-    results: dict[str, Any] = {
-        "transport": transport, "seeds": list(seeds), "n_seeds": len(seeds), "seconds": seconds,
-        "time_scale": time_scale if transport == "zenoh" else None, "jobs": jobs,
-        "scenarios": SCENARIOS, "paper_table_ii": PAPER_TABLE_II, "occlusion_t": occlusion_time(base),
-        "rows": analyse(outcomes, rows), "timing": timing.as_dict(),
-        "config": asdict(base), "versions": versions(),
-        "method": {"interval": "95 % Student t over seeds", "decrease": "1 - mean(MCC-KF)/mean(KF)",
-                   "decrease_interval": f"95 % percentile bootstrap over seeds, paired, {N_BOOT} resamples, "
-                                        f"Generator seeded from {BOOT_SEED} and the row/scenario/metric name",
-                   "representative_seed": "the seed whose KF + MCC-KF paper metric is the median",
-                   "diverged": "true position > 10 m from the reference, a non-finite estimate, or a numerical "
-                               "error; included in the means and counted"},
-    }
-    if transport == "zenoh":
-        det_flights = build_flights(base, rows[:1], seeds, seconds, keep_series=())
-        det_out, det_timing = timed_run(det_flights, jobs, "paper/deterministic (comparison)", progress)
-        det_rows = analyse(det_out, rows[:1])
-        results["deterministic_same_seeds"] = {"rows": det_rows, "timing": det_timing.as_dict()}
-        results["transport_agreement"] = transport_agreement(results["rows"], det_rows, len(seeds))
+def write_paper(results: PaperResults, outcomes: Sequence[Outcome], out: Path) -> None:
+    """results.json, table.md and the figures into `out`."""
     out.mkdir(parents=True, exist_ok=True)
-    results["figures"] = write_figures(outcomes, base, out, transport)
-    results["flights"] = _flight_records(outcomes)
-    (out / "results.json").write_text(json.dumps(json_safe(results), indent=1, sort_keys=False) + "\n")
+    write_figures(results, outcomes, out)
+    (out / "results.json").write_text(json.dumps(results_json(results), indent=1, sort_keys=False) + "\n")
     (out / "table.md").write_text(table_md(results))
-    return results
 
 
-def main(ns: argparse.Namespace) -> int:
-    base = paper_config(load_config(ns.config) if getattr(ns, "config", None) else StackConfig())
-    n = ns.seeds if ns.seeds is not None else (ZENOH_DEFAULT_SEEDS if ns.transport == "zenoh" else DEFAULT_SEEDS)
-    if n < 2:
-        raise ConfigError(f"--seeds must be >= 2 for an interval over seeds, got {n}")
-    if not ns.seconds > 0:
-        raise ConfigError(f"--seconds must be > 0, got {ns.seconds}")
-    jobs = ns.jobs if ns.jobs is not None else default_jobs()
-    out = Path(ns.out)
-    results = run(base, list(range(n)), ns.seconds, transport=ns.transport, time_scale=ns.time_scale, jobs=jobs,
-                  extra=ns.extra, out=out)
-    print((out / "table.md").read_text())
-    t = results["timing"]
-    print(f"wall time {t['wall_s']:.1f} s for {t['flights']} flights of {ns.seconds:g} s "
-          f"({t['simulated_s_per_wall_s']:.0f} simulated s per wall s on {jobs} worker(s); "
-          f"one flight {t['flight_wall_s_mean']:.2f} s mean, {t['flight_wall_s_max']:.2f} s max, "
-          f"{t['flight_cpu_s_mean']:.2f} s CPU)")
-    figs = ", ".join(f["figure"] for f in results["figures"].values())
-    print(f"wrote {out / 'results.json'}, {out / 'table.md'} and figures {figs}")
-    diverged = sum(bool(f["diverged"]) or f["error"] is not None for f in results["flights"])
-    if diverged:
-        print(f"note: {diverged} flight(s) diverged; they are counted in table.md and results.json")
-    return 0
+def report(results: PaperResults, out: Path | None) -> str:
+    """What `uwbquad bench paper` prints: the table, the timing and what was written."""
+    t = results.timing
+    lines = [table_md(results),
+             f"wall time {t.wall_s:.1f} s for {t.flights} flights of {results.seconds:g} s "
+             f"({t.simulated_s_per_wall_s:.0f} simulated s per wall s on {t.jobs} worker(s); "
+             f"one flight {t.flight_wall_s_mean:.2f} s mean, {t.flight_wall_s_max:.2f} s max, "
+             f"{t.flight_cpu_s_mean:.2f} s CPU)"]
+    if out is not None:
+        figs = ", ".join(figure_name(r) for r in results.representatives)
+        lines.append(f"wrote {out / 'results.json'}, {out / 'table.md'} and figures {figs}")
+    if results.diverged_flights:
+        lines.append(f"note: {results.diverged_flights} flight(s) diverged; they are counted in table.md and "
+                     "results.json")
+    return "\n".join(lines)

@@ -1,37 +1,132 @@
-"""`uwbquad bench perf`: per-step costs and latencies, each compared with its reference in the same run.
+"""`uwbquad bench perf`: end-to-end speed, each figure next to its goal, measured in one run.
 
-- one MCC-KF, KF and gated-KF predict+update against filterpy's KalmanFilter predict+update, on the same
-  10-state, 5-measurement data;
-- one multilateration with 6 anchors;
-- chain latency over zenoh, services as separate processes through a router: from a UWB fix's stamp to the
-  command computed from it arriving at a subscriber beside the plant, next to one raw zenoh hop
-  (200-byte messages, publisher and subscriber in separate processes through the same kind of router);
-- deterministic-mode speed: simulated seconds per wall second for a 60 s flight of the full graph.
+- deterministic speed: simulated seconds per wall second (and per CPU second) of a 60 s flight of the
+  full graph at the default configuration, in this process (one core); goal GOAL_SIM_SPEED;
+- `uwbquad bench paper` at its defaults (30 seeds, deterministic transport) on two worker processes,
+  timed as a command (a subprocess: start-up, flights, analysis, figures and files); goal GOAL_PAPER_WALL_S;
+- chain latency over zenoh, services as separate processes through a router: from a UWB fix's stamp to
+  the command computed from it arriving at a subscriber beside the plant, against one raw zenoh hop
+  between two other processes through the same router, measured in the same window (so both see the
+  same load); goal GOAL_CHAIN_VS_HOP_P99 on the ratio of the p99s;
+- secondary: one multilateration with 6 anchors, and one predict+update of our KF, MCC-KF and gated
+  KF against filterpy's KalmanFilter on the same data (only when filterpy, a test extra, is installed).
+
+Results are frozen dataclasses (`PerfResults`); `report` renders them as text.
 """
 
 from __future__ import annotations
 
-import argparse
+import importlib.util
 import json
+import logging
 import math
 import statistics
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import timeit
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from uwbquad.bench.montecarlo import check_output_dir
+from uwbquad.bench.paper import json_safe
 from uwbquad.common.config import EstimatorConfig, StackConfig, UwbConfig
 
-GOAL_MCC_VS_FILTERPY = 0.3
+log = logging.getLogger(__name__)
+
+GOAL_SIM_SPEED = 150.0        # simulated s per wall s, one 60 s flight on one core
+GOAL_PAPER_WALL_S = 30.0      # s, default `bench paper` on two cores
+GOAL_CHAIN_VS_HOP_P99 = 3.0   # chain p99 / raw hop p99
 GOAL_MULTILATERATION_US = 50.0
-GOAL_CHAIN_VS_HOP_P99 = 5.0
-GOAL_SIM_SPEED = 100.0
+PAPER_JOBS = 2
+SIM_SECONDS = 60.0
+CHAIN_WARM_UP = 5.0  # s of bus time before chain samples count (start-up transients)
+HOP_PERIOD = 0.01    # s between two raw-hop samples
+
+
+@dataclass(frozen=True)
+class SimSpeed:
+    """One deterministic flight of `seconds` simulated s; the best of `runs` (the least disturbed
+    by other load), wall and CPU time in s."""
+
+    seconds: float
+    runs: int
+    wall_s: float
+    cpu_s: float
+
+    @property
+    def per_wall_s(self) -> float:
+        return self.seconds / self.wall_s
+
+    @property
+    def per_cpu_s(self) -> float:
+        return self.seconds / self.cpu_s
+
+
+@dataclass(frozen=True)
+class PaperTiming:
+    """`uwbquad bench paper --seeds N --jobs J` as a command: its wall time (s), and from its
+    results.json the flights' own wall time and the mean CPU time of one flight."""
+
+    seeds: int
+    jobs: int
+    flights: int
+    command_wall_s: float
+    flights_wall_s: float
+    flight_cpu_s_mean: float
+    default: bool  # the default seed count (else --quick's)
+
+
+@dataclass(frozen=True)
+class Latency:
+    """Percentiles of a latency sample, microseconds."""
+
+    median_us: float
+    p99_us: float
+    n: int
+
+    @classmethod
+    def of(cls, seconds: list[float]) -> Latency:
+        if not seconds:
+            return cls(math.nan, math.nan, 0)
+        a = np.array(seconds) * 1e6
+        return cls(float(np.median(a)), float(np.percentile(a, 99)), len(a))
+
+
+@dataclass(frozen=True)
+class ChainLatency:
+    chain: Latency
+    raw_hop: Latency
+    seconds: float  # s of measurement window
+
+    @property
+    def p99_ratio(self) -> float:
+        return self.chain.p99_us / self.raw_hop.p99_us if self.raw_hop.p99_us > 0 else math.nan
+
+
+@dataclass(frozen=True)
+class StepTimes:
+    """One predict+update, microseconds (median over batches of the mean per call)."""
+
+    mcc_kf_us: float
+    kf_us: float
+    gated_kf_us: float
+    filterpy_kf_us: float
+
+
+@dataclass(frozen=True)
+class PerfResults:
+    sim: SimSpeed
+    paper: PaperTiming | None
+    chain: ChainLatency
+    multilateration_us: float
+    filters: StepTimes | None  # None when filterpy is not installed
+    filters_note: str = ""
 
 
 def _per_call_us(fn: Callable[[], object], number: int, repeat: int) -> float:
@@ -40,99 +135,41 @@ def _per_call_us(fn: Callable[[], object], number: int, repeat: int) -> float:
     return statistics.median(times) / number * 1e6
 
 
-def _estimator_data(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """n (u, y) pairs around the paper's hover, with 5% zero fixes."""
-    u = rng.normal(0.0, 0.05, size=(n, 3))
-    y = np.column_stack([rng.normal(0, 0.01, n), rng.normal(0, 0.01, n), rng.normal(0, 0.01, n),
-                         rng.normal(2.0, 0.05, n), rng.normal(4.0, 0.05, n)])
-    y[rng.random(n) < 0.05, 3:] = 0.0
-    return u, y
+def measure_sim_speed(seconds: float = SIM_SECONDS, runs: int = 3) -> SimSpeed:
+    """The best of `runs` deterministic flights of the default configuration (after a 1 s warm-up
+    flight that takes imports and first-call costs out of the measurement)."""
+    from uwbquad.flight.sim import simulate
+
+    simulate(StackConfig(), 1.0)
+    walls, cpus = [], []
+    for _ in range(runs):
+        t0, c0 = time.perf_counter(), time.process_time()
+        simulate(StackConfig(), seconds)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return SimSpeed(seconds, runs, min(walls), min(cpus))
 
 
-def bench_estimators(number: int, repeat: int) -> dict[str, float]:
-    import contextlib
-    import os
-    from collections.abc import Iterator
+def measure_paper(seeds: int | None, jobs: int = PAPER_JOBS) -> PaperTiming:
+    """`uwbquad bench paper` (default seeds when `seeds` is None) as a subprocess, into a temporary folder."""
+    from uwbquad.bench.paper import DEFAULT_SEEDS
 
-    from filterpy.kalman import KalmanFilter as FilterpyKF
-
-    from uwbquad.common.model import measurement_matrix
-    from uwbquad.services.estimator.core import EstimatorCore
-    from uwbquad.services.estimator.filters import (
-        NO_C_KERNEL_ENV,
-        GatedKalmanFilter,
-        KalmanFilter,
-        LinearModel,
-        MccKalmanFilter,
-    )
-
-    @contextlib.contextmanager
-    def kernel_env(value: str | None) -> Iterator[None]:
-        """NO_C_KERNEL_ENV set to `value` (None: unset) while filters are built; they read it then."""
-        before = os.environ.get(NO_C_KERNEL_ENV)
-        if value is None:
-            os.environ.pop(NO_C_KERNEL_ENV, None)
-        else:
-            os.environ[NO_C_KERNEL_ENV] = value
-        try:
-            yield
-        finally:
-            if before is None:
-                os.environ.pop(NO_C_KERNEL_ENV, None)
-            else:
-                os.environ[NO_C_KERNEL_ENV] = before
-
-    cfg = EstimatorConfig()
-    core = EstimatorCore(cfg)
-    model: LinearModel = core.model
-    u, y = _estimator_data(number, np.random.default_rng(0))
-    x0 = np.array(cfg.initial_state)
-    P0 = cfg.p0 * np.eye(10)
-    out: dict[str, float] = {}
-
-    def ours(filt: KalmanFilter) -> Callable[[], None]:
-        belief = [x0.copy(), P0.copy()]
-        counter = [0]
-
-        def step() -> None:
-            k = counter[0] % number
-            belief[0], belief[1], _ = filt.step(belief[0], belief[1], u[k], y[k])
-            counter[0] = k + 1
-        return step
-
-    # Our filters as the stack runs them: the compiled kernel whenever it is built, whatever the caller's
-    # environment says; the numpy path of the MCC-KF beside them for comparison.
-    with kernel_env(None):
-        mcc, kf = MccKalmanFilter(model, cfg.sigma), KalmanFilter(model)
-        gated = GatedKalmanFilter(model, cfg.gate_probability)
-    with kernel_env("1"):
-        mcc_numpy = MccKalmanFilter(model, cfg.sigma)
-    out["compiled_kernel"] = float(mcc.backend == "compiled")  # 1.0: the figures below are the C kernel's
-    out["mcc_kf_step_us"] = _per_call_us(ours(mcc), number, repeat)
-    out["kf_step_us"] = _per_call_us(ours(kf), number, repeat)
-    out["gated_kf_step_us"] = _per_call_us(ours(gated), number, repeat)
-    out["mcc_kf_numpy_step_us"] = _per_call_us(ours(mcc_numpy), number, repeat)
-
-    fp = FilterpyKF(dim_x=10, dim_z=5, dim_u=3)
-    fp.F, fp.B, fp.H = np.array(model.Phi), np.array(model.Gamma), measurement_matrix()
-    fp.Q, fp.R = np.array(model.Q), np.array(model.R)
-    fp.x, fp.P = x0.reshape(10, 1).copy(), P0.copy()
-    counter = [0]
-
-    def filterpy_step() -> None:
-        k = counter[0] % number
-        fp.predict(u=u[k].reshape(3, 1))
-        fp.update(y[k].reshape(5, 1))
-        counter[0] = k + 1
-
-    out["filterpy_kf_step_us"] = _per_call_us(filterpy_step, number, repeat)
-    out["mcc_kf_vs_filterpy"] = out["mcc_kf_step_us"] / out["filterpy_kf_step_us"]
-    out["kf_vs_filterpy"] = out["kf_step_us"] / out["filterpy_kf_step_us"]
-    out["mcc_kf_numpy_vs_filterpy"] = out["mcc_kf_numpy_step_us"] / out["filterpy_kf_step_us"]
-    return out
+    n = DEFAULT_SEEDS if seeds is None else seeds
+    with tempfile.TemporaryDirectory(prefix="uwbquad-perf-paper-") as tmp:
+        cmd = [sys.executable, "-m", "uwbquad.app.cli", "--log-level", "WARNING", "bench", "paper",
+               "--seeds", str(n), "--jobs", str(jobs), "--out", tmp]
+        t0 = time.perf_counter()
+        done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        wall = time.perf_counter() - t0
+        if done.returncode != 0:
+            raise RuntimeError(f"bench paper failed ({done.returncode}): {done.stderr.strip()[-2000:]}")
+        saved = json.loads((Path(tmp) / "results.json").read_text())
+    t = saved["timing"]
+    return PaperTiming(n, jobs, int(t["flights"]), wall, float(t["wall_s"]), float(t["flight_cpu_s_mean"]),
+                       default=seeds is None)
 
 
-def bench_multilateration(number: int, repeat: int) -> dict[str, float]:
+def measure_multilateration(number: int, repeat: int) -> float:
     from uwbquad.services.uwb.multilateration import Multilaterator
 
     anchors = np.array([a.position for a in UwbConfig().anchors])
@@ -148,22 +185,63 @@ def bench_multilateration(number: int, repeat: int) -> dict[str, float]:
         solver.solve(ranges[k], valid)
         counter[0] = k + 1
 
-    return {"multilateration_us": _per_call_us(solve, number, repeat), "anchors": float(len(anchors))}
+    return _per_call_us(solve, number, repeat)
 
 
-def bench_sim_speed(seconds: float = 60.0) -> dict[str, float]:
-    from uwbquad.flight.sim import simulate
+def _estimator_data(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """n (u, y) pairs around the paper's hover, with 5% zero fixes."""
+    u = rng.normal(0.0, 0.05, size=(n, 3))
+    y = np.column_stack([rng.normal(0, 0.01, n), rng.normal(0, 0.01, n), rng.normal(0, 0.01, n),
+                         rng.normal(2.0, 0.05, n), rng.normal(4.0, 0.05, n)])
+    y[rng.random(n) < 0.05, 3:] = 0.0
+    return u, y
 
-    simulate(StackConfig(), 1.0)  # imports and first-call costs out of the measurement
-    t0 = time.perf_counter()
-    simulate(StackConfig(), seconds)
-    wall = time.perf_counter() - t0
-    return {"sim_seconds": seconds, "sim_wall_s": wall, "sim_speed": seconds / wall}
+
+def filterpy_available() -> bool:
+    return importlib.util.find_spec("filterpy") is not None
 
 
-def _percentiles(samples: list[float]) -> dict[str, float]:
-    a = np.array(samples) * 1e6
-    return {"median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99)), "n": float(len(a))}
+def measure_filters(number: int, repeat: int) -> StepTimes:
+    """Our filters' step against filterpy's KalmanFilter predict+update on the same data (needs filterpy)."""
+    from filterpy.kalman import KalmanFilter as FilterpyKF
+
+    from uwbquad.common.model import measurement_matrix
+    from uwbquad.services.estimator.core import EstimatorCore
+    from uwbquad.services.estimator.filters import GatedKalmanFilter, KalmanFilter, LinearModel, MccKalmanFilter
+
+    cfg = EstimatorConfig()
+    model: LinearModel = EstimatorCore(cfg).model
+    u, y = _estimator_data(number, np.random.default_rng(0))
+    x0 = np.array(cfg.initial_state)
+    P0 = cfg.p0 * np.eye(10)
+
+    def ours(filt: KalmanFilter) -> Callable[[], None]:
+        belief = [x0.copy(), P0.copy()]
+        counter = [0]
+
+        def step() -> None:
+            k = counter[0] % number
+            belief[0], belief[1], _ = filt.step(belief[0], belief[1], u[k], y[k])
+            counter[0] = k + 1
+        return step
+
+    mcc_us = _per_call_us(ours(MccKalmanFilter(model, cfg.sigma)), number, repeat)
+    kf_us = _per_call_us(ours(KalmanFilter(model)), number, repeat)
+    gated_us = _per_call_us(ours(GatedKalmanFilter(model, cfg.gate_probability)), number, repeat)
+
+    fp = FilterpyKF(dim_x=10, dim_z=5, dim_u=3)
+    fp.F, fp.B, fp.H = np.array(model.Phi), np.array(model.Gamma), measurement_matrix()
+    fp.Q, fp.R = np.array(model.Q), np.array(model.R)
+    fp.x, fp.P = x0.reshape(10, 1).copy(), P0.copy()
+    counter = [0]
+
+    def filterpy_step() -> None:
+        k = counter[0] % number
+        fp.predict(u=u[k].reshape(3, 1))
+        fp.update(y[k].reshape(5, 1))
+        counter[0] = k + 1
+
+    return StepTimes(mcc_us, kf_us, gated_us, _per_call_us(filterpy_step, number, repeat))
 
 
 _HOP_PUBLISHER = """
@@ -173,39 +251,21 @@ conf = make_config(mode="client", connect=[sys.argv[1]], wait_for_router=True)
 with zenoh.open(conf) as s:
     pub = s.declare_publisher(sys.argv[2], congestion_control=zenoh.CongestionControl.BLOCK)
     time.sleep(1.0)
-    for i in range(int(sys.argv[3])):
+    end = time.time() + float(sys.argv[3])
+    while time.time() < end:
         pub.put(struct.pack("<d", time.time()) + bytes(192))
-        time.sleep(0.01)
+        time.sleep(float(sys.argv[4]))
 """
 
 
-def bench_raw_hop(endpoint: str, key: str, count: int) -> dict[str, float]:
-    """One zenoh hop between two processes through the router at `endpoint`."""
+def measure_chain(seconds: float) -> ChainLatency:
+    """Router and services as processes at time scale 1; fix stamp -> command arrival here, and in the
+    same window a raw hop (200-byte messages every HOP_PERIOD s) between a publisher process and a
+    subscriber in this process, through the same router."""
     import struct
 
     import zenoh
 
-    from uwbquad.common.bus.zenoh_config import make_config
-
-    latencies: list[float] = []
-    done = threading.Event()
-
-    def on_sample(sample: zenoh.Sample) -> None:
-        latencies.append(time.time() - struct.unpack("<d", bytes(sample.payload.to_bytes())[:8])[0])
-        if len(latencies) >= count:
-            done.set()
-
-    with zenoh.open(make_config(mode="client", connect=[endpoint])) as session:
-        sub = session.declare_subscriber(key, on_sample)
-        proc = subprocess.Popen([sys.executable, "-c", _HOP_PUBLISHER, endpoint, key, str(count)])
-        done.wait(timeout=count * 0.01 + 30)
-        proc.wait(timeout=30)
-        sub.undeclare()
-    return _percentiles(latencies)
-
-
-def bench_chain(seconds: float) -> dict[str, Any]:
-    """Services as processes through a router; fix stamp -> command arrival, at time scale 1."""
     from uwbquad.common.bus.zenoh_bus import ZenohBus
     from uwbquad.common.bus.zenoh_config import make_config
     from uwbquad.common.keys import Keys, Topic
@@ -215,68 +275,118 @@ def bench_chain(seconds: float) -> dict[str, Any]:
 
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     root = f"bench/{int(time.time())}"
-    cfg_path = Path(f"/tmp/uwbquad-bench-{int(time.time())}.json")
+    hop_key = f"{root}/rawhop"
+    cfg_path = Path(tempfile.gettempdir()) / f"uwbquad-bench-{int(time.time())}.json"
     cfg_path.write_text(json.dumps({"root": root}))
     epoch = time.time()
     base = [sys.executable, "-m", "uwbquad.app.cli", "--log-level", "WARNING"]
     router = subprocess.Popen([*base, "router", "--listen", endpoint])
     procs = [subprocess.Popen([*base, "run", name, "--connect", endpoint, "--config", str(cfg_path),
                                "--epoch", repr(epoch)]) for name in SERVICE_NAMES]
-    latencies: list[float] = []
+    chain: list[float] = []
+    hop: list[float] = []
+    publisher: subprocess.Popen[bytes] | None = None
     try:
         conf = make_config(mode="client", connect=[endpoint], wait_for_router=True)
         with ZenohBus("bench", Keys(root, "uav0"), conf=conf, epoch=epoch) as bus:
             def on_cmd(cmd: Command) -> None:
-                if cmd.fix_stamp >= 0 and bus.now() > 5.0:  # after start-up transients
-                    latencies.append(bus.now() - cmd.fix_stamp)
+                if cmd.fix_stamp >= 0 and bus.now() > CHAIN_WARM_UP:
+                    chain.append(bus.now() - cmd.fix_stamp)
+
+            def on_hop(sample: zenoh.Sample) -> None:  # zenoh's thread, as a raw subscriber sees it
+                if bus.now() > CHAIN_WARM_UP:
+                    hop.append(time.time() - struct.unpack("<d", bytes(sample.payload.to_bytes())[:8])[0])
+
             bus.subscribe(Topic.CMD, Command, on_cmd)
+            hop_sub = bus.session.declare_subscriber(hop_key, on_hop)
+            publisher = subprocess.Popen([sys.executable, "-c", _HOP_PUBLISHER, endpoint, hop_key,
+                                          repr(seconds + CHAIN_WARM_UP), repr(HOP_PERIOD)])
             stop = threading.Event()
-            threading.Timer(seconds + 5.0, stop.set).start()
-            bus.spin(stop)
-        hop = bench_raw_hop(endpoint, f"{root}/rawhop", 1000)
+            timer = threading.Timer(seconds + CHAIN_WARM_UP, stop.set)
+            timer.start()
+            try:
+                bus.spin(stop)
+            finally:
+                timer.cancel()
+                hop_sub.undeclare()
     finally:
-        for p in (*procs, router):
+        for p in (*procs, router, *((publisher,) if publisher else ())):
             p.terminate()
-        for p in (*procs, router):
+        for p in (*procs, router, *((publisher,) if publisher else ())):
             p.wait(timeout=10)
         cfg_path.unlink(missing_ok=True)
-    chain = _percentiles(latencies)
-    return {"chain": chain, "raw_hop": hop,
-            "chain_p99_vs_hop_p99": chain["p99_us"] / hop["p99_us"] if hop["p99_us"] > 0 else math.nan}
+    return ChainLatency(Latency.of(chain), Latency.of(hop), seconds)
 
 
-def main(ns: argparse.Namespace) -> int:
-    quick = bool(getattr(ns, "quick", False))
+def run_perf(quick: bool = False, json_out: Path | None = None, *, paper: bool = True) -> PerfResults:
+    """Every measurement of the module docstring; `quick`: fewer repetitions, a shorter chain window
+    and a 4-seed `bench paper`; `paper=False` skips the `bench paper` timing. Writes the results as
+    JSON to `json_out` when given (its folder is checked first)."""
+    if json_out is not None:
+        check_output_dir(json_out.parent)
     number, repeat = (300, 5) if quick else (2000, 9)
-    results: dict[str, Any] = {}
-    print("estimator steps (10 states, 5 measurements), median of batch means:", flush=True)
-    est = bench_estimators(number, repeat)
-    results["estimators"] = est
-    print(f"  MCC-KF {est['mcc_kf_step_us']:.1f} us   KF {est['kf_step_us']:.1f} us   "
-          f"gated KF {est['gated_kf_step_us']:.1f} us   filterpy KF {est['filterpy_kf_step_us']:.1f} us")
-    print(f"  MCC-KF / filterpy = {est['mcc_kf_vs_filterpy']:.2f} (goal <= {GOAL_MCC_VS_FILTERPY})   "
-          f"KF / filterpy = {est['kf_vs_filterpy']:.2f}   "
-          f"({'compiled kernel' if est['compiled_kernel'] else 'numpy path: kernel not built'})")
-    print(f"  MCC-KF numpy path {est['mcc_kf_numpy_step_us']:.1f} us = "
-          f"{est['mcc_kf_numpy_vs_filterpy']:.2f} x filterpy", flush=True)
-    ml = bench_multilateration(number, repeat)
-    results["multilateration"] = ml
-    print(f"multilateration, {int(ml['anchors'])} anchors, 3D: {ml['multilateration_us']:.1f} us "
-          f"(goal < {GOAL_MULTILATERATION_US:.0f} us)", flush=True)
-    sim = bench_sim_speed()
-    results["deterministic"] = sim
-    print(f"deterministic 60 s flight: {sim['sim_wall_s']:.2f} s wall = {sim['sim_speed']:.0f} simulated s per s "
-          f"(goal >= {GOAL_SIM_SPEED:.0f})", flush=True)
-    chain = bench_chain(10.0 if quick else 30.0)
-    results["zenoh"] = chain
-    c, h = chain["chain"], chain["raw_hop"]
-    print(f"chain fix -> estimate -> cmd over zenoh processes: median {c['median_us']:.0f} us, "
-          f"p99 {c['p99_us']:.0f} us (n={int(c['n'])})")
-    print(f"raw zenoh hop through the router: median {h['median_us']:.0f} us, p99 {h['p99_us']:.0f} us "
-          f"(n={int(h['n'])})")
-    print(f"chain p99 / hop p99 = {chain['chain_p99_vs_hop_p99']:.1f} (goal <= {GOAL_CHAIN_VS_HOP_P99:.0f})")
-    if getattr(ns, "json", None):
-        Path(ns.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(ns.json).write_text(json.dumps(results, indent=2, sort_keys=True))
-        print(f"wrote {ns.json}")
-    return 0
+    log.info("perf: deterministic %.0f s flight", SIM_SECONDS)
+    sim = measure_sim_speed(runs=1 if quick else 3)
+    log.info("perf: multilateration")
+    ml = measure_multilateration(number, repeat)
+    filters: StepTimes | None = None
+    note = ""
+    if filterpy_available():
+        log.info("perf: filter steps against filterpy")
+        filters = measure_filters(number, repeat)
+    else:
+        note = "filterpy not installed (a test extra: pip install -e '.[test]'): filter step comparison skipped"
+    log.info("perf: chain latency over zenoh processes")
+    chain = measure_chain(10.0 if quick else 30.0)
+    paper_t: PaperTiming | None = None
+    if paper:
+        log.info("perf: bench paper on %d workers", PAPER_JOBS)
+        paper_t = measure_paper(4 if quick else None)
+    res = PerfResults(sim, paper_t, chain, ml, filters, note)
+    if json_out is not None:
+        json_out.write_text(json.dumps(perf_json(res), indent=2, sort_keys=True) + "\n")
+    return res
+
+
+def perf_json(res: PerfResults) -> dict[str, object]:
+    doc = dict(json_safe(res))
+    doc["derived"] = {"sim_speed": res.sim.per_wall_s, "sim_speed_cpu": res.sim.per_cpu_s,
+                      "chain_p99_vs_hop_p99": res.chain.p99_ratio}
+    return doc
+
+
+def _goal(ok: bool) -> str:
+    return "met" if ok else "NOT met"
+
+
+def report(res: PerfResults) -> str:
+    """The lines `uwbquad bench perf` prints."""
+    s = res.sim
+    lines = [f"deterministic {s.seconds:.0f} s flight (best of {s.runs}): {s.wall_s:.2f} s wall = "
+             f"{s.per_wall_s:.0f} simulated s per wall s (goal >= {GOAL_SIM_SPEED:.0f}: "
+             f"{_goal(s.per_wall_s >= GOAL_SIM_SPEED)}); {s.cpu_s:.2f} s CPU = {s.per_cpu_s:.0f} per CPU s"]
+    if res.paper is not None:
+        p = res.paper
+        which = "default" if p.default else "quick, not the default"
+        lines.append(f"bench paper, {p.seeds} seeds ({which}), {p.flights} flights on {p.jobs} workers: "
+                     f"{p.command_wall_s:.1f} s wall for the command (goal <= {GOAL_PAPER_WALL_S:.0f}: "
+                     f"{_goal(p.command_wall_s <= GOAL_PAPER_WALL_S) if p.default else 'n/a'}); flights "
+                     f"{p.flights_wall_s:.1f} s, one flight {p.flight_cpu_s_mean:.2f} s CPU")
+    c, h = res.chain.chain, res.chain.raw_hop
+    lines += [f"chain fix -> estimate -> cmd over zenoh processes: median {c.median_us:.0f} us, "
+              f"p99 {c.p99_us:.0f} us (n={c.n})",
+              f"raw zenoh hop through the same router, same window: median {h.median_us:.0f} us, "
+              f"p99 {h.p99_us:.0f} us (n={h.n})",
+              f"chain p99 / hop p99 = {res.chain.p99_ratio:.1f} (goal <= {GOAL_CHAIN_VS_HOP_P99:.0f}: "
+              f"{_goal(res.chain.p99_ratio <= GOAL_CHAIN_VS_HOP_P99)})",
+              f"multilateration, 6 anchors, 3D: {res.multilateration_us:.1f} us "
+              f"(goal < {GOAL_MULTILATERATION_US:.0f} us)"]
+    if res.filters is not None:
+        f = res.filters
+        lines.append(f"filter step (10 states, 5 measurements): MCC-KF {f.mcc_kf_us:.1f} us, KF {f.kf_us:.1f} us, "
+                     f"gated KF {f.gated_kf_us:.1f} us; filterpy KF {f.filterpy_kf_us:.1f} us "
+                     f"(MCC-KF / filterpy = {f.mcc_kf_us / f.filterpy_kf_us:.2f})")
+    else:
+        lines.append(f"filter step: {res.filters_note}")
+    return "\n".join(lines)
+

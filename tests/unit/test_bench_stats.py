@@ -113,9 +113,9 @@ def test_sweep_rule_picks_the_smallest_value_not_measurably_worse_than_the_best(
     scores = {"1": common + 0.05, "3": common + rng.normal(0.0, 1e-3, 20), "10": common.copy(),
               "30": common + 0.02}
     got = choose(grid, scores, {"1": True, "3": True, "10": True, "30": True})
-    assert got["best"] == 10.0
-    assert got["plateau"] == [3.0, 10.0]  # 1 and 30 are clearly worse, 3 is not measurably worse
-    assert got["chosen"] == 3.0
+    assert got.best == 10.0
+    assert got.plateau == (3.0, 10.0)  # 1 and 30 are clearly worse, 3 is not measurably worse
+    assert got.chosen == 3.0
     # An ineligible point (diverged or locked out) is never chosen, however good its score.
     got = choose(grid, dict(scores, **{"1": common - 0.01}), {"1": False, "3": True, "10": True, "30": True})
-    assert got["chosen"] == 3.0
+    assert got.chosen == 3.0
