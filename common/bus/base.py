@@ -161,7 +161,7 @@ class BusCore(Bus):
         return key
 
     def publish(self, topic: Topic | str, msg: Message, *, service: str | None = None) -> None:
-        key = self.publish_key(topic, service)
+        key = self._pub_keys.get((topic, service)) or self.publish_key(topic, service)  # cached: the hot path
         seq = self._seq.get(key, 0)
         self._seq[key] = seq + 1
         msg.seq = seq

@@ -143,7 +143,7 @@ class UwbCore:
     def step(self, t: float, tag_position: np.ndarray) -> UwbOutput:
         """One round at time t (s) with the tag at tag_position (m, ENU)."""
         tag = np.asarray(tag_position, dtype=float)
-        if tag.shape != (3,) or not np.all(np.isfinite(tag)):
+        if tag.shape != (3,) or not all(map(math.isfinite, tag.tolist())):  # floats: cheaper than np.isfinite
             raise ConfigError(f"tag_position must be 3 finite numbers (m, ENU), got {tag_position!r}")
         self._apply_schedule(t)
         cfg, rng, n = self.cfg, self.rng, len(self.ids)
