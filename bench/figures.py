@@ -28,7 +28,9 @@ def _col(series: np.ndarray, name: str) -> np.ndarray:
 def _band(runs: Sequence[np.ndarray], name: str, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pointwise percentiles of column `name` over runs, each interpolated onto `grid` (s)."""
     stack = np.stack([np.interp(grid, _col(r, "t"), _col(r, name), left=np.nan, right=np.nan) for r in runs])
-    lo, hi = np.nanpercentile(stack, BAND, axis=0)
+    # nanpercentile works column by column in Python; without a NaN, percentile gives the same values at once.
+    percentile = np.nanpercentile if np.isnan(stack).any() else np.percentile
+    lo, hi = percentile(stack, BAND, axis=0)
     return lo, hi
 
 
