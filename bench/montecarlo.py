@@ -410,7 +410,7 @@ def values(outcomes: Sequence[Outcome], name: str, fn: Callable[[Outcome], float
 def versions() -> dict[str, str]:
     """Versions of the interpreter, the packages the results depend on, and the source tree."""
     out = {"python": sys.version.split()[0], "platform": platform.platform()}
-    for dist in ("uwbquad", "numpy", "scipy", "control", "eclipse-zenoh", "msgpack", "matplotlib"):
+    for dist in ("uwbquad", "numpy", "scipy", "control", "eclipse-zenoh", "msgspec", "matplotlib"):
         try:
             out[dist] = importlib.metadata.version(dist)
         except importlib.metadata.PackageNotFoundError:

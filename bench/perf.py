@@ -20,6 +20,7 @@ import importlib.util
 import json
 import logging
 import math
+import os
 import statistics
 import subprocess
 import sys
@@ -127,6 +128,9 @@ class PerfResults:
     multilateration_us: float
     filters: StepTimes | None  # None when filterpy is not installed
     filters_note: str = ""
+    load_before: float = math.nan  # 1-minute load average when the run started and ended: other work
+    load_after: float = math.nan   # on the machine slows every figure here
+    cores: int = 0
 
 
 def _per_call_us(fn: Callable[[], object], number: int, repeat: int) -> float:
@@ -324,6 +328,7 @@ def run_perf(quick: bool = False, json_out: Path | None = None, *, paper: bool =
     JSON to `json_out` when given (its folder is checked first)."""
     if json_out is not None:
         check_output_dir(json_out.parent)
+    load_before = os.getloadavg()[0]
     number, repeat = (300, 5) if quick else (2000, 9)
     log.info("perf: deterministic %.0f s flight", SIM_SECONDS)
     sim = measure_sim_speed(runs=1 if quick else 3)
@@ -342,7 +347,7 @@ def run_perf(quick: bool = False, json_out: Path | None = None, *, paper: bool =
     if paper:
         log.info("perf: bench paper on %d workers", PAPER_JOBS)
         paper_t = measure_paper(4 if quick else None)
-    res = PerfResults(sim, paper_t, chain, ml, filters, note)
+    res = PerfResults(sim, paper_t, chain, ml, filters, note, load_before, os.getloadavg()[0], os.cpu_count() or 0)
     if json_out is not None:
         json_out.write_text(json.dumps(perf_json(res), indent=2, sort_keys=True) + "\n")
     return res
@@ -388,5 +393,7 @@ def report(res: PerfResults) -> str:
                      f"(MCC-KF / filterpy = {f.mcc_kf_us / f.filterpy_kf_us:.2f})")
     else:
         lines.append(f"filter step: {res.filters_note}")
+    lines.append(f"load average {res.load_before:.1f} at the start, {res.load_after:.1f} at the end, on {res.cores} "
+                 "cores: work beside this run slows every figure above")
     return "\n".join(lines)
 
