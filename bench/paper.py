@@ -627,7 +627,9 @@ def results_json(results: PaperResults) -> dict[str, Any]:
     if results.agreement is not None:
         doc["transport_agreement"] = dict(json_safe(results.agreement), all_overlap=results.agreement.all_overlap)
     doc["figures"] = {r.scenario: {"seed": r.seed, "figure": figure_name(r)} for r in results.representatives}
-    doc["flights"] = [dict(json_safe(f)) for f in results.flights]
+    doc["flights"] = [{"row": f.row, "scenario": f.scenario, "estimator": f.estimator, "seed": f.seed, **f.summary,
+                       "after_occlusion": f.after_occlusion, "dropped": f.dropped, "error": f.error,
+                       "wall_s": f.wall_s, "cpu_s": f.cpu_s} for f in results.flights]
     return dict(json_safe(doc))
 
 

@@ -76,6 +76,7 @@ def test_smoke_run_writes_results_table_and_figures(tmp_path: Path) -> None:
     res = paper.run_paper(2, Transport.DETERMINISTIC, False, tmp_path, 2, seconds=5.0, progress=False)
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["seeds"] == [0, 1] and len(saved["flights"]) == 8  # 2 scenarios x 2 estimators x 2 seeds
+    assert {"row", "seed", "mse_est_vs_ref", "diverged", "wall_s"} <= set(saved["flights"][0])
     for scen in paper.SCENARIOS:
         entry = saved["rows"]["paper"]["scenarios"][scen]
         for est in paper.ESTIMATORS:
