@@ -289,8 +289,23 @@ class PlantCore:
         x[X], x[Y], x[X_DOT], x[Y_DOT] = s[6:10]
         return x
 
-    def imu(self) -> ImuOut:
-        """Attitude with white noise (cfg.imu.attitude_noise_std) plus bias; rates with white noise."""
+    def truth_lists(self) -> tuple[list[float], list[float], list[float], list[float]]:
+        """truth() as Python lists (position, velocity, attitude, rates), the form messages carry:
+        at 100 Hz, four arrays made only to be turned back into lists cost 4 % of a flight."""
+        phi, phi_dot, theta, theta_dot, psi, psi_dot, x, y, x_dot, y_dot = self._state.tolist()
+        return [x, y, self._z], [x_dot, y_dot, 0.0], [phi, theta, psi], [phi_dot, theta_dot, psi_dot]
+
+    def _imu_reading(self) -> np.ndarray:
         reading = self._state.take(_IMU_ORDER)  # [phi, theta, psi, phi_dot, theta_dot, psi_dot]
         reading += self._imu_rng.standard_normal(DRAWS_PER_IMU) * self._imu_scale + self._imu_bias
+        return reading
+
+    def imu(self) -> ImuOut:
+        """Attitude with white noise (cfg.imu.attitude_noise_std) plus bias; rates with white noise."""
+        reading = self._imu_reading()
         return ImuOut(attitude=reading[:3], rates=reading[3:])
+
+    def imu_lists(self) -> tuple[list[float], list[float]]:
+        """imu() as Python lists (attitude, rates): the same draws and values."""
+        r = self._imu_reading().tolist()
+        return r[:3], r[3:]

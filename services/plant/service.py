@@ -45,9 +45,8 @@ class PlantService:
             log.warning("no command for %.1f s: levelling off", t - self.cmd_time)
             self.failsafe = True
         self.core.step(t, _LEVEL if self.failsafe else self.u)
-        truth = self.core.truth()
-        imu = self.core.imu()
-        self.bus.publish(Topic.TRUTH, TruthState(
-            stamp=t, position=truth.position.tolist(), velocity=truth.velocity.tolist(),
-            attitude=truth.attitude.tolist(), rates=truth.rates.tolist()))
-        self.bus.publish(Topic.IMU, ImuSample(stamp=t, attitude=imu.attitude.tolist(), rates=imu.rates.tolist()))
+        position, velocity, attitude, rates = self.core.truth_lists()
+        imu_attitude, imu_rates = self.core.imu_lists()
+        self.bus.publish(Topic.TRUTH, TruthState(stamp=t, position=position, velocity=velocity, attitude=attitude,
+                                                 rates=rates))
+        self.bus.publish(Topic.IMU, ImuSample(stamp=t, attitude=imu_attitude, rates=imu_rates))
