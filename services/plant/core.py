@@ -189,7 +189,7 @@ class PlantCore:
         imu = cfg.imu
         self._imu_scale = np.array([imu.attitude_noise_std] * 3 + [imu.rate_noise_std] * 3)
         self._imu_bias = np.array([*imu.attitude_bias, 0.0, 0.0, 0.0])
-        self._one = np.ones(1)
+        self._buffers: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # per chunk size: z, terms
         # [phi, phi_dot, theta, theta_dot, psi, psi_dot, x, y, x_dot, y_dot]
         self._state = np.zeros(N_INNER + 4)
         self._z = 0.0
@@ -252,24 +252,36 @@ class PlantCore:
             self._advance(self._chunk(n), u)
 
     def _advance(self, chunk: _Chunk, u: np.ndarray) -> None:
-        n1 = chunk.m + 1
-        noise = self._rng.standard_normal(DRAWS_PER_SUBSTEP * chunk.m)
-        out = chunk.affine @ np.concatenate((self._state, u, self._one, noise))
+        # The same float operations as the plain form (z = [s0, u, 1, noise]; out = affine z; ...),
+        # in preallocated buffers: at 100 Hz this is an eighth of a flight, most of it numpy call overhead.
+        m = chunk.m
+        n1 = m + 1
+        bufs = self._buffers.get(m)
+        if bufs is None:
+            bufs = self._buffers[m] = (np.empty(N_INNER + 8 + DRAWS_PER_SUBSTEP * m), np.empty(4 * n1))
+        z, terms = bufs
+        z[:N_INNER + 4] = self._state
+        z[N_INNER + 4:N_INNER + 7] = u
+        z[N_INNER + 7] = 1.0
+        self._rng.standard_normal(out=z[N_INNER + 8:])
+        out = chunk.affine @ z
         tp = np.tan(out[:2 * n1])               # tan theta_j, tan phi_j
         cosines = np.cos(out[2 * n1:7 * n1])    # cos theta_j, cos psi_j, sin psi_j (twice), -cos psi_j
         tp[n1:] /= cosines[:n1]                 # [T, P] = [tan theta, tan phi / cos theta]
         # (4) with f_T = m g / (c phi c theta):
         #   x_ddot = g (T c psi + P s psi),  y_ddot = g (T s psi - P c psi)
-        terms = tp.reshape(2, n1) * cosines[n1:].reshape(2, 2, n1)  # [axis, T or P term, substep]
+        terms[:2 * n1] = tp
+        terms[2 * n1:] = tp
+        np.multiply(terms, cosines[n1:], out=terms)  # [axis, T or P term, substep], flattened
         new = out[7 * n1:]
         new[N_INNER:] += (chunk.accel_w @ terms.reshape(2, 2 * n1).T).ravel()  # [x, y, x_dot, y_dot]
-        tilt_cos = math.cos(new[0]) * math.cos(new[2])
-        if tilt_cos < MIN_TILT_COSINE or math.cos(new[0]) <= 0.0:
+        roll_cos = math.cos(new[0])
+        if roll_cos * math.cos(new[2]) < MIN_TILT_COSINE or roll_cos <= 0.0:
             raise ValueError(
                 f"plant.step: tilt beyond 80 deg (roll {new[0]:.3f}, pitch {new[2]:.3f} rad): "
                 "the altitude-hold thrust of eq. 4 is undefined")
         self._state = new
-        self._k += chunk.m
+        self._k += m
 
     def truth(self) -> TruthOut:
         phi, phi_dot, theta, theta_dot, psi, psi_dot, x, y, x_dot, y_dot = self._state.tolist()
