@@ -42,9 +42,8 @@ class PlantService:
 
     def _tick(self, t: float) -> None:
         self.core.advance(t)
-        truth = self.core.truth()
-        imu = self.core.imu()
-        self.bus.publish(Topic.TRUTH, TruthState(
-            stamp=t, position=truth.position.tolist(), velocity=truth.velocity.tolist(),
-            attitude=truth.attitude.tolist(), rates=truth.rates.tolist()))
-        self.bus.publish(Topic.IMU, ImuSample(stamp=t, attitude=imu.attitude.tolist(), rates=imu.rates.tolist()))
+        position, velocity, attitude, rates = self.core.truth_lists()
+        imu_attitude, imu_rates = self.core.imu_lists()
+        self.bus.publish(Topic.TRUTH, TruthState(stamp=t, position=position, velocity=velocity, attitude=attitude,
+                                                 rates=rates))
+        self.bus.publish(Topic.IMU, ImuSample(stamp=t, attitude=imu_attitude, rates=imu_rates))

@@ -11,6 +11,7 @@ when one of them has an anchor occluded, and their trajectories may differ freel
 from __future__ import annotations
 
 import logging
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -142,7 +143,7 @@ class UwbCore:
     def step(self, t: float, tag_position: np.ndarray) -> UwbOutput:
         """One round at time t (s) with the tag at tag_position (m, ENU)."""
         tag = np.asarray(tag_position, dtype=float)
-        if tag.shape != (3,) or not np.all(np.isfinite(tag)):
+        if tag.shape != (3,) or not all(map(math.isfinite, tag.tolist())):  # floats: cheaper than np.isfinite
             raise ConfigError(f"tag_position must be 3 finite numbers (m, ENU), got {tag_position!r}")
         self._apply_schedule(t)
         cfg, rng, n = self.cfg, self.rng, len(self.ids)

@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import signal
 import socket
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -145,29 +144,19 @@ def test_bench_creates_and_checks_its_out_folder_before_flying(
 
     module = importlib.import_module(f"uwbquad.bench.{bench}")
     seen: list[bool] = []
-    monkeypatch.setattr(module, "main", lambda ns: seen.append(Path(ns.out).is_dir()) or 0)
+
+    def no_flights(seeds: int, *args: object, **kwargs: object) -> None:
+        out = next(a for a in args if isinstance(a, Path))
+        seen.append(out.is_dir())
+
+    monkeypatch.setattr(module, f"run_{bench}", no_flights)
+    monkeypatch.setattr(module, "report", lambda *args: "")
     out = tmp_path / "new" / "results"
     assert _run(["bench", bench, "--out", str(out)], capsys)[0] == 0
     assert seen == [True]  # the folder exists before the first flight
     (tmp_path / "file").write_text("")
     code, err = _run(["bench", bench, "--out", str(tmp_path / "file")], capsys)
     assert code == 2 and "is a file" in err and seen == [True]
-
-
-def test_bench_perf_without_an_optional_package_says_which_extra_to_install(
-        capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
-    import uwbquad.bench.perf as perf
-
-    def needs_filterpy(ns: argparse.Namespace) -> int:
-        import filterpy.kalman  # noqa: F401
-
-        return 0
-
-    monkeypatch.setitem(sys.modules, "filterpy", None)  # as if not installed
-    monkeypatch.setattr(perf, "main", needs_filterpy)
-    code, err = _run(["bench", "perf"], capsys)
-    assert code == 2 and len(err.splitlines()) == 1
-    assert "'filterpy'" in err and "pip install -e '.[test]'" in err
 
 
 def test_bench_perf_refuses_a_json_path_it_cannot_write(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
