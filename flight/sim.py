@@ -30,12 +30,25 @@ class SimResult:
     services: dict[str, Any]
 
 
-def simulate(cfg: StackConfig, seconds: float = 60.0) -> SimResult:
-    """Fly cfg for `seconds` of simulated time; bit-for-bit repeatable for a given cfg (and seed)."""
+def simulate(cfg: StackConfig, seconds: float = 60.0, *, record: str | Path | None = None) -> SimResult:
+    """Fly cfg for `seconds` of simulated time; bit-for-bit repeatable for a given cfg (and seed).
+    record: also write every payload of the flight to this MCAP file (flight.mcap_io), from the
+    recorder's own thread; the flight is the same with or without it. The file is closed (complete,
+    with its summary) however the flight ends, Ctrl-C included."""
     if not seconds > 0:
         raise ConfigError(f"seconds must be > 0, got {seconds!r}")
     keys = Keys(cfg.root, cfg.vehicle)
     loop = SimLoop(cfg.seed)
+    if record is None:
+        return _fly(cfg, seconds, keys, loop)
+    from uwbquad.flight.mcap_io import McapRecorder, config_metadata
+
+    with McapRecorder(record, keys, metadata=config_metadata(cfg, loop.mission_start)) as recorder:
+        loop.tap(recorder.put)
+        return _fly(cfg, seconds, keys, loop)
+
+
+def _fly(cfg: StackConfig, seconds: float, keys: Keys, loop: SimLoop) -> SimResult:
     buses = {name: loop.bus(name, keys, links=cfg.links, bus_cfg=cfg.bus) for name in SERVICE_NAMES}
     services = {name: build_service(name, buses[name], cfg) for name in SERVICE_NAMES}
     recorder_bus = loop.bus("recorder", keys, bus_cfg=cfg.bus)

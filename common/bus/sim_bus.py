@@ -94,6 +94,7 @@ class SimLoop:
         self._routes: dict[str, list[tuple[SimBus, Subscription]]] = {}
         self._buses: list[SimBus] = []
         self._boots: set[int] = set()
+        self._taps: list[Callable[[str, bytes, float], None]] = []
 
     @property
     def now(self) -> float:
@@ -165,6 +166,12 @@ class SimLoop:
             key = key_or_topic
         self._send(key, payload)
 
+    def tap(self, callback: Callable[[str, bytes, float], None]) -> None:
+        """Call callback(key, payload, now) for every payload put on the loop (published or injected),
+        as it is put, before any delivery: a recorder's view of the wire. A tap schedules nothing and
+        draws nothing, so the simulation runs exactly as without it."""
+        self._taps.append(callback)
+
     # Routing, used by SimBus.
 
     def _route(self, key: str) -> list[tuple[SimBus, Subscription]]:
@@ -216,6 +223,9 @@ class SimLoop:
 
     def _send(self, key: str, payload: bytes) -> None:
         now = self._now
+        if self._taps:
+            for tap in self._taps:
+                tap(key, payload, now)
         heap = self._heap
         counter = self._counter
         for bus, sub in self._route(key):

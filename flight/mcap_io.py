@@ -1,0 +1,315 @@
+"""Recording the bus to MCAP, and reading a recording back.
+
+Why the `mcap` package (pure Python writer and reader, MIT) and not foxglove-sdk: the recorder must
+keep the wire payloads byte for byte under this project's own encoding (msgpack), which the mcap
+writer takes as they are, and the replay and the tests need a reader, which mcap has and which reads
+a file cut short record by record; foxglove-sdk is a compiled runtime with its own logging context
+and live server, of which a recorder would use only the file sink.
+
+A recording (`McapRecorder`) holds, for one vehicle:
+- one raw channel per key (topic = the key, e.g. "uwbquad/uav0/uwb/fix"), message encoding
+  "msgpack", no schema, metadata {"uwbquad.type": message type name}: the payloads as published,
+  log_time = when the recorder got them (bus time, ns), publish_time = the message's stamp (ns);
+  a payload that does not decode is kept too, and counted;
+- the Foxglove view channels of flight.foxglove (JSON encoding, JSON schemas);
+- metadata "uwbquad": the schema version, root, vehicle, and the StackConfig when the recorder knows it.
+
+Writing happens in the recorder's own thread: `put` only appends to a queue, so the loop it listens to
+is never held up. Chunks are closed every `chunk_period` s of recorded time (and when the queue runs
+dry) and flushed to the OS, so a recording cut by kill -9 is readable up to its last complete chunk
+(`read_recording` reads it record by record and says it was cut).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import msgspec
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from uwbquad.common.config import StackConfig
+from uwbquad.common.errors import ConfigError, MessageError
+from uwbquad.common.keys import Keys, Topic
+from uwbquad.common.messages import (
+    SCHEMA_VERSION,
+    AnchorCommand,
+    AnchorLayout,
+    Command,
+    Estimate,
+    EstimatorCommand,
+    ImuSample,
+    LinkCommand,
+    RangeSet,
+    ServiceHealth,
+    Setpoint,
+    TruthState,
+    UwbFix,
+    decode,
+)
+from uwbquad.common.messages import Message as WireMessage
+from uwbquad.flight.foxglove import FOXGLOVE_SCHEMAS, PROJECT_SCHEMAS, FoxgloveViews, schema_bytes, stamp_ns
+
+log = logging.getLogger(__name__)
+
+WIRE_ENCODING = "msgpack"
+METADATA_NAME = "uwbquad"
+PROFILE = ""  # no MCAP profile: the raw channels are this project's own
+
+TOPIC_TYPES: dict[str, type[WireMessage]] = {
+    Topic.TRUTH: TruthState, Topic.IMU: ImuSample, Topic.RANGES: RangeSet, Topic.FIX: UwbFix,
+    Topic.ANCHORS: AnchorLayout, Topic.ESTIMATE: Estimate, Topic.CMD: Command, Topic.SETPOINT: Setpoint,
+    Topic.ANCHOR_CMD: AnchorCommand, Topic.ESTIMATOR_CMD: EstimatorCommand, Topic.LINK_CMD: LinkCommand,
+}
+
+
+def topic_of(keys: Keys, key: str) -> tuple[str, type[WireMessage] | None]:
+    """(topic, message type) of a key of `keys`' vehicle: HEALTH keys ("health/plant") are
+    ServiceHealth; an unknown topic has type None."""
+    prefix = keys.prefix + "/"
+    topic = key[len(prefix):] if key.startswith(prefix) else key
+    if topic.startswith(Topic.HEALTH.value + "/"):
+        return topic, ServiceHealth
+    return topic, TOPIC_TYPES.get(topic)
+
+
+_STOP = object()
+
+
+@dataclass
+class RecorderStats:
+    """What a recorder wrote: messages per raw channel (by key), per view channel, undecodable payloads."""
+
+    raw: dict[str, int] = field(default_factory=dict)
+    views: dict[str, int] = field(default_factory=dict)
+    undecodable: int = 0
+    chunks_flushed: int = 0
+
+
+class McapRecorder:
+    """Writes the payloads given to `put` (from any thread) into an MCAP file at `path` from its own thread.
+
+    `keys` names the vehicle; `metadata` goes into the file's "uwbquad" metadata record beside the schema
+    version. Close it (or leave its context) to finish the file with its summary and index."""
+
+    def __init__(self, path: str | Path, keys: Keys, *, metadata: dict[str, str] | None = None,
+                 chunk_period: float = 1.0, chunk_size: int = 256 * 1024) -> None:
+        if not chunk_period > 0:
+            raise ConfigError(f"chunk_period must be > 0 s, got {chunk_period!r}")
+        self.path = Path(path)
+        self.keys = keys
+        self.stats = RecorderStats()
+        self._chunk_ns = round(chunk_period * 1e9)
+        self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile=PROFILE, library="uwbquad")
+        meta = {"schema_version": str(SCHEMA_VERSION), "root": keys.root, "vehicle": keys.vehicle}
+        self._writer.add_metadata(METADATA_NAME, {**meta, **(metadata or {})})
+        self._schemas = {name: self._writer.register_schema(name, "jsonschema", schema_bytes(name))
+                         for name in (*FOXGLOVE_SCHEMAS, *PROJECT_SCHEMAS)}
+        self._channels: dict[str, int] = {}
+        self._views = FoxgloveViews()
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._last_flush: int | None = None
+        self._error: BaseException | None = None
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="mcap-recorder", daemon=True)
+        self._thread.start()
+
+    def put(self, key: str, payload: bytes, t: float) -> None:
+        """Record `payload` seen on `key` at bus time `t` (s). Cheap and thread-safe: the work is the thread's."""
+        self._queue.put((key, payload, t))
+
+    def close(self) -> None:
+        """Write what is queued, then the summary; idempotent. Raises what the writer thread failed with."""
+        if self._closed:
+            return
+        self._closed = True
+        self._queue.put(_STOP)
+        self._thread.join()
+        try:
+            if self._error is None:
+                self._writer.finish()
+        finally:
+            self._file.close()
+        if self._error is not None:
+            raise self._error
+
+    def __enter__(self) -> McapRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # The writer thread.
+
+    def _run(self) -> None:
+        try:
+            while True:
+                try:
+                    item = self._queue.get(timeout=0.5)
+                except queue.Empty:
+                    self._flush()  # a quiet bus: what was recorded reaches the disk all the same
+                    continue
+                if item is _STOP:
+                    return
+                self._write(*item)
+        except BaseException as exc:  # reported by close(); the loop keeps running meanwhile
+            log.exception("recording to %s failed", self.path)
+            self._error = exc
+
+    def _flush(self) -> None:
+        self._writer.flush()
+        self.stats.chunks_flushed += 1
+
+    def _channel(self, topic: str, encoding: str, schema: str | None, meta: dict[str, str]) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            cid = self._writer.register_channel(topic, encoding, self._schemas[schema] if schema else 0, meta)
+            self._channels[topic] = cid
+        return cid
+
+    def _write(self, key: str, payload: bytes, t: float) -> None:
+        log_ns = stamp_ns(t)
+        _, msg_type = topic_of(self.keys, key)
+        msg: WireMessage | None = None
+        if msg_type is not None:
+            try:
+                msg = decode(payload, msg_type)
+            except MessageError:
+                self.stats.undecodable += 1
+        cid = self._channel(key, WIRE_ENCODING, None, {"uwbquad.type": msg_type.TYPE if msg_type else ""})
+        publish_ns = stamp_ns(msg.stamp) if msg is not None else log_ns
+        self._writer.add_message(cid, log_ns, payload, publish_ns, msg.seq if msg is not None else 0)
+        self.stats.raw[key] = self.stats.raw.get(key, 0) + 1
+        if msg is not None:
+            for channel, schema, obj in self._views.views(msg):
+                vid = self._channel(channel, "json", schema, {})
+                self._writer.add_message(vid, log_ns, json.dumps(obj).encode(), publish_ns)
+                self.stats.views[channel] = self.stats.views.get(channel, 0) + 1
+        if self._last_flush is None:
+            self._last_flush = log_ns
+        elif log_ns - self._last_flush >= self._chunk_ns:
+            self._flush()
+            self._last_flush = log_ns
+
+
+# Reading.
+
+
+@dataclass
+class RecordedMessage:
+    channel: str        # the MCAP channel topic (a key for raw channels)
+    encoding: str       # the channel's message encoding
+    schema: str         # the channel's schema name ("" for raw channels)
+    log_time: int       # ns
+    publish_time: int   # ns
+    data: bytes
+
+
+@dataclass
+class Recording:
+    """What `read_recording` found: metadata "uwbquad", channels (topic -> (encoding, schema name,
+    metadata)), schemas (name -> (encoding, data)), the messages in file order; `cut` tells why
+    reading stopped early (None for a complete file with its footer)."""
+
+    path: Path
+    metadata: dict[str, str]
+    channels: dict[str, tuple[str, str, dict[str, str]]]
+    schemas: dict[str, tuple[str, bytes]]
+    messages: list[RecordedMessage]
+    cut: str | None
+
+    def on(self, channel: str) -> Iterator[RecordedMessage]:
+        return (m for m in self.messages if m.channel == channel)
+
+    def counts(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for m in self.messages:
+            out[m.channel] = out.get(m.channel, 0) + 1
+        return out
+
+
+def read_recording(path: str | Path) -> Recording:
+    """Read an MCAP recording record by record (so a file cut by a crash gives what its complete chunks
+    hold). ConfigError naming the file when it is not MCAP at all."""
+    p = Path(path)
+    metadata: dict[str, str] = {}
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    messages: list[RecordedMessage] = []
+    cut: str | None = "no footer"
+    try:
+        with open(p, "rb") as f:
+            if f.read(8) != b"\x89MCAP0\r\n":
+                raise ConfigError(f"{p}: not an MCAP file (unknown format)")
+            f.seek(0)
+            try:
+                for record in StreamReader(f).records:
+                    if isinstance(record, Schema):
+                        schemas[record.id] = record
+                    elif isinstance(record, Channel):
+                        channels[record.id] = record
+                    elif isinstance(record, Metadata) and record.name == METADATA_NAME:
+                        metadata = dict(record.metadata)
+                    elif isinstance(record, Message):
+                        ch = channels.get(record.channel_id)
+                        if ch is None:
+                            continue
+                        sc = schemas.get(ch.schema_id)
+                        messages.append(RecordedMessage(ch.topic, ch.message_encoding, sc.name if sc else "",
+                                                        record.log_time, record.publish_time, record.data))
+                cut = None
+            except Exception as exc:  # a record cut short (EndOfFile), a bad chunk, garbage: all mean "cut here"
+                cut = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such file") from None
+    return Recording(p, metadata, {c.topic: (c.message_encoding, schemas[c.schema_id].name if c.schema_id in schemas
+                                             else "", dict(c.metadata)) for c in channels.values()},
+                     {s.name: (s.encoding, s.data) for s in schemas.values()}, messages, cut)
+
+
+def sim_tap(recorder: McapRecorder) -> Callable[[str, bytes, float], None]:
+    """The SimLoop tap that feeds `recorder` (SimLoop.tap): every payload at its publish time."""
+    return recorder.put
+
+
+def config_metadata(cfg: StackConfig, mission_start: float | None = None) -> dict[str, str]:
+    """The "uwbquad" metadata of a recording of a stack flown with `cfg`: the whole configuration as
+    JSON (what a replay re-runs the estimator with) and the mission start (bus time, s) where known."""
+    meta = {"config": json.dumps(msgspec.to_builtins(cfg), sort_keys=True), "seed": str(cfg.seed),
+            "estimator": str(cfg.estimator.kind)}
+    if mission_start is not None:
+        meta["mission_start"] = repr(float(mission_start))
+    return meta
+
+
+def record_session(session: Any, cfg: StackConfig, path: str | Path, stop: threading.Event, *,
+                   time_scale: float = 1.0, epoch: float = 0.0) -> RecorderStats:
+    """Record every payload on cfg's vehicle keys heard by zenoh `session` into `path` until `stop` is
+    set; the file is closed cleanly then (and on any error). Log times are bus time, (wall - epoch) *
+    time_scale, the stack's clock (ZenohBus)."""
+    import time
+
+    keys = Keys(cfg.root, cfg.vehicle)
+    with McapRecorder(path, keys, metadata=config_metadata(cfg)) as recorder:
+        put = recorder.put
+
+        def on_sample(sample: Any) -> None:  # zenoh's thread: enqueue only
+            put(str(sample.key_expr), sample.payload.to_bytes(), (time.time() - epoch) * time_scale)
+
+        subscriber = session.declare_subscriber(f"{keys.prefix}/**", on_sample)
+        log.info("recording %s/** to %s; Ctrl-C stops", keys.prefix, path)
+        try:
+            stop.wait()
+        finally:
+            subscriber.undeclare()
+    return recorder.stats
