@@ -166,8 +166,26 @@ def _cmd_up(ns: argparse.Namespace) -> int:
     if ns.connect:
         machine = replace(machine, connect=ns.connect[0])
     cfg = _config(config)
-    return up(cfg, Path(config).resolve() if config else None, machine, router_conf,
-              connect=ns.connect, mission_start=ns.mission_start, stop=stop)
+    recorder = _record_child(ns) if ns.record else None
+    try:
+        return up(cfg, Path(config).resolve() if config else None, machine, router_conf,
+                  connect=ns.connect, mission_start=ns.mission_start, stop=stop)
+    finally:
+        if recorder is not None:
+            _stop_child(recorder)
+
+
+def _stop_child(child: Any) -> None:
+    import signal
+    import subprocess
+
+    if child.poll() is None:
+        child.send_signal(signal.SIGINT)  # the recorder closes its file cleanly on SIGINT
+    try:
+        child.wait(timeout=30.0)
+    except subprocess.TimeoutExpired:
+        child.kill()
+        child.wait()
 
 
 def _zenoh_conf(ns: argparse.Namespace) -> Any:
@@ -228,11 +246,103 @@ def _cmd_sim(ns: argparse.Namespace) -> int:
         cfg = replace(cfg, seed=ns.seed)
     if ns.estimator is not None:
         cfg = replace(cfg, estimator=replace(cfg.estimator, kind=ns.estimator))
-    result = simulate(cfg, ns.seconds)
+    record = writable_file(ns.record, "--record") if ns.record else None
+    result = simulate(cfg, ns.seconds, record=record)
     write_outputs(result, out, cfg, ns.seconds)
     shown = {k: v for k, v in result.summary.items() if k != "dropped"}
     print(json.dumps(shown, indent=2, sort_keys=True))
-    print(f"wrote {out / 'flight.csv'} and {out / 'summary.json'}")
+    print(f"wrote {out / 'flight.csv'} and {out / 'summary.json'}" + (f" and {record}" if record else ""))
+    return 0
+
+
+def _cmd_record(ns: argparse.Namespace) -> int:
+    _check_endpoints(ns)
+    if ns.epoch is None and ns.time_scale != 1.0:
+        raise ConfigError("--epoch is required with --time-scale other than 1, so that the recording shares the "
+                          "stack's bus clock")
+    out = writable_file(ns.out, "--out")
+    stop = StopRequest().install()
+    from uwbquad.app.launcher import open_client
+    from uwbquad.flight.mcap_io import record_session
+
+    cfg = _config(ns.config)
+    conf = _zenoh_conf(ns)
+    session = open_client(conf, stop.event, "recorder")
+    if session is None:
+        return 0
+    with session:
+        stats = record_session(session, cfg, out, stop.event, time_scale=ns.time_scale, epoch=ns.epoch or 0.0)
+    print(f"uwbquad record: wrote {out}: {sum(stats.raw.values())} messages on {len(stats.raw)} keys"
+          + (f", {stats.undecodable} undecodable" if stats.undecodable else ""), flush=True)
+    return 0
+
+
+def _record_child(ns: argparse.Namespace) -> Any:
+    """`up --record FILE`: a `uwbquad record` process joined to the router up hosts (or reaches)."""
+    import subprocess
+
+    if ns.time_scale != 1.0:
+        raise ConfigError("--record needs --time-scale 1 (the recorder keeps bus time by the wall clock)")
+    out = writable_file(ns.record, "--record")
+    endpoints = ns.connect or [ns.listen[0] if ns.listen else DEFAULT_ROUTER]
+    cmd = [sys.executable, "-m", "uwbquad.app.cli", "record", "--out", str(out),
+           *(["--config", ns.config] if ns.config else [])]
+    for endpoint in endpoints:
+        cmd += ["--connect", endpoint.replace("0.0.0.0", "127.0.0.1")]
+    return subprocess.Popen(cmd)
+
+
+def _cmd_replay(ns: argparse.Namespace) -> int:
+    from uwbquad.flight.replay import replay, write_replay_outputs
+
+    if ns.dashboard and ns.fast:
+        raise ConfigError("--dashboard follows the replay at --time-scale X; --fast gives it nothing to watch")
+    out = writable_dir(ns.out, "--out")
+    cfg = _config(ns.config) if ns.config else None
+    stop = StopRequest().install()
+    observe = None
+    if ns.dashboard:
+        from uwbquad.flight.nodes import build_node
+
+        def observe(bus: Any, cfg: StackConfig) -> None:
+            node = build_node(NodeName.DASHBOARD, bus, cfg, host=ns.host, port=ns.port)
+            node.__enter__()
+            print(f"dashboard: http://{ns.host}:{ns.port}/", flush=True)
+
+    result = replay(ns.file, estimator=ns.estimator, time_scale=None if ns.fast else ns.time_scale, cfg=cfg,
+                    observe=observe, stop=stop.event)
+    written = write_replay_outputs(result, out)
+    s = result.summary
+    err = s.get("horizontal_error")
+    line = f"uwbquad replay: {s['estimates']} estimates with {s['estimator']}"
+    if err and err.get("n"):
+        line += (f"; horizontal error against the recorded truth: RMSE {err['rmse_m']:.3f} m, median "
+                 f"{err['median_m']:.3f} m, p95 {err['p95_m']:.3f} m over {err['n']} estimates")
+    print(line)
+    skipped = sum(result.skipped.values())
+    if skipped:
+        first = f" (first: {s['first_skipped']})" if s.get("first_skipped") else ""
+        print(f"uwbquad replay: skipped {skipped} invalid entries: "
+              + ", ".join(f"{n} {why}" for why, n in sorted(result.skipped.items())) + first)
+    if s.get("cut"):
+        print(f"uwbquad replay: the recording is cut short ({s['cut']}): replayed up to its last complete chunk")
+    vs = s.get("vs_recorded")
+    if vs and vs.get("max_abs_diff_m") is not None:
+        print(f"uwbquad replay: against the recorded estimates: {vs['matched']} matched, largest difference "
+              f"{vs['max_abs_diff_m']:.3g} m")
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def _cmd_convert(ns: argparse.Namespace) -> int:
+    from uwbquad.flight.rangelog import convert_lias
+
+    out = writable_dir(ns.out, "--out")
+    for path in (ns.uwb, ns.mocap):
+        if not Path(path).is_file():
+            raise ConfigError(f"{path}: no such file")
+    convert_lias(ns.uwb, ns.mocap, out, tag=ns.tag)
+    print(f"wrote the range log {out} (anchors.csv, ranges.csv, truth.csv)")
     return 0
 
 
@@ -324,6 +434,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_dashboard_bind_args(p)
     p.add_argument("--machine", metavar="FILE",
                    help="a launch manifest (deploy/machines/*.toml): run only what it lists")
+    p.add_argument("--record", metavar="FILE.mcap", default=None,
+                   help="also record every message of the vehicle to this MCAP file (uwbquad record)")
     add_zenoh_args(p, default_mode="router")
     p.set_defaults(func=_cmd_up)
 
@@ -374,7 +486,50 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--estimator", choices=[str(k) for k in EstimatorKind], default=None,
                    help="estimator kind (default: the configuration's)")
     p.add_argument("--out", default="out/sim", metavar="DIR", help="folder for flight.csv and summary.json")
+    p.add_argument("--record", metavar="FILE.mcap", default=None,
+                   help="also record every message of the flight to this MCAP file")
     p.set_defaults(func=_cmd_sim)
+
+    p = command(sub, "record", help="record a running stack's messages to an MCAP file",
+                description="Joins the zenoh network as a client and writes every message on the vehicle's keys "
+                            "to an MCAP file: the wire payloads as they are, plus Foxglove channels (poses, frame "
+                            "tree, anchors and rays) and JSON channels (ranges, fixes, health, commands) that "
+                            "Foxglove opens with no set-up. Ctrl-C (or SIGTERM) closes the file cleanly.")
+    p.add_argument("--out", default="recording.mcap", metavar="FILE.mcap", help="the MCAP file to write")
+    _add_config_arg(p)
+    _add_time_scale_arg(p)
+    _add_epoch_arg(p)
+    add_zenoh_args(p, default_mode="client")
+    p.set_defaults(func=_cmd_record)
+
+    p = command(sub, "replay", help="re-run the estimator on a recording (MCAP or range log) and score it",
+                description="Re-publishes a recording's UWB (and IMU and command) messages with their recorded "
+                            "stamps on the deterministic transport, so the estimator service re-runs on the "
+                            "recorded flight; FILE is an MCAP recording of uwbquad or a range-log folder "
+                            "(docs/RECORDINGS.md). Writes OUT/estimates.csv and OUT/summary.json and, where the "
+                            "recording has truth, the error's RMSE, median and p95 and OUT/error.png and "
+                            "OUT/trajectory.png.")
+    p.add_argument("file", metavar="FILE", help="an MCAP recording, or a range-log folder")
+    p.add_argument("--estimator", choices=[str(k) for k in EstimatorKind], default=None,
+                   help="estimator kind (default: the recorded one; a range log: the configuration's)")
+    _add_config_arg(p)
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--time-scale", type=positive_scale, default=1.0, metavar="X",
+                      help="replay X times faster than it was recorded")
+    pace.add_argument("--fast", action="store_true", help="as fast as the CPU allows")
+    p.add_argument("--dashboard", action="store_true", help="serve the dashboard, following the replay")
+    _add_dashboard_bind_args(p, only="with --dashboard: ")
+    p.add_argument("--out", default="out/replay", metavar="DIR", help="folder for the estimates, summary and plots")
+    p.set_defaults(func=_cmd_replay)
+
+    p = command(sub, "convert", help="convert a recording into the range-log format (docs/RECORDINGS.md)")
+    conv = p.add_subparsers(dest="format", required=True, metavar="FORMAT")
+    cp = command(conv, "lias", help="the LIAS-CUHKSZ planar two-way-ranging recording")
+    cp.add_argument("uwb", metavar="UWB_CSV", help="UWB_dynamic_exp_*.csv")
+    cp.add_argument("mocap", metavar="MOCAP_CSV", help="motion_capture_dynamic_exp_*.csv")
+    cp.add_argument("--tag", type=int, choices=(0, 1, 2), default=0, help="which of the trolley's 3 tags")
+    cp.add_argument("--out", required=True, metavar="DIR", help="the range-log folder to write")
+    p.set_defaults(func=_cmd_convert)
 
     p = command(sub, "bench", help="benchmarks: perf, paper, sigma")
     bench = p.add_subparsers(dest="bench", required=True, metavar="BENCH")

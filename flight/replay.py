@@ -1,0 +1,375 @@
+"""Replaying a recording through the estimator service on the deterministic transport.
+
+Two kinds of recording:
+- an MCAP recording of this project (flight.mcap_io): its recorded IMU, command, UWB fix, estimator
+  command and link command payloads are put back on the bus, byte for byte, each at the bus time it
+  was recorded, so the estimator service (the recorded kind and tuning, or another) runs on exactly
+  the flight that was flown; the recorded truth is what its estimates are scored against;
+- a range log (flight.rangelog): the ranges are gathered into epochs of one UWB period (the latest
+  range of each anchor in (t - h, t], epochs at t0 + k h, h = 1 / uwb.rate_hz) and each epoch is
+  published as a RangeSet and multilaterated (services.uwb.multilateration: 3d, or 2.5d at the
+  truth's median height, else the anchors' mean height, when the anchors are coplanar) into the
+  UwbFix the paper's estimators take; the anchors are published as an AnchorLayout first. A range log
+  has no IMU or command: the attitude is taken as level with yaw 0 and the command as 0, so what is
+  evaluated is the horizontal position.
+
+Either way the replay runs on a SimLoop: `time_scale` None runs as fast as the CPU allows (--fast),
+a number paces the loop to the wall clock (bus s per wall s), which a dashboard needs to follow it.
+The score is the horizontal error |p_est - p_true| (m) at each estimate's stamp, the truth
+interpolated linearly in time.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from uwbquad.common.bus.sim_bus import SimBus, SimLoop
+from uwbquad.common.config import StackConfig, from_dict
+from uwbquad.common.errors import ConfigError, GeometryError, MessageError
+from uwbquad.common.keys import Keys, Topic
+from uwbquad.common.messages import AnchorLayout, Estimate, RangeSet, TruthState, UwbFix, decode
+from uwbquad.common.model import PSI, X_DOT, Y_DOT, X, Y
+from uwbquad.common.vocabulary import EstimatorKind, FixMode
+from uwbquad.flight.mcap_io import WIRE_ENCODING, read_recording, topic_of
+from uwbquad.flight.rangelog import RangeLog, RecordingError, is_range_log, read_range_log
+from uwbquad.services.graph import build_service
+
+log = logging.getLogger(__name__)
+
+REPLAYED = (Topic.IMU, Topic.CMD, Topic.FIX, Topic.ESTIMATOR_CMD, Topic.LINK_CMD)
+PACE_STEP = 0.05  # s of bus time between two looks at the wall clock when paced
+
+ESTIMATE_COLUMNS = ("t", "est_x", "est_y", "est_psi", "est_x_dot", "est_y_dot", "mcc_weight", "nis", "accepted",
+                    "true_x", "true_y", "error")
+ESTIMATE_UNITS = ("s", "m", "m", "rad", "m/s", "m/s", "1", "1", "0/1", "m", "m", "m")
+
+
+@dataclass
+class ReplayResult:
+    """source "mcap" or "rangelog"; estimates (n, len(ESTIMATE_COLUMNS)) (truth and error NaN without
+    truth); summary: the metrics and what was skipped (JSON-ready)."""
+
+    source: str
+    estimator: str
+    estimates: np.ndarray
+    summary: dict[str, Any]
+    skipped: dict[str, int] = field(default_factory=dict)
+
+
+class _Collector:
+    def __init__(self, bus: SimBus) -> None:
+        self.rows: list[Estimate] = []
+        bus.subscribe(Topic.ESTIMATE, Estimate, self.rows.append)
+
+
+def _error_metrics(err: np.ndarray) -> dict[str, float | int]:
+    e = err[np.isfinite(err)]
+    if len(e) == 0:
+        return {"n": 0}
+    return {"n": len(e), "rmse_m": float(np.sqrt(np.mean(e * e))), "median_m": float(np.median(e)),
+            "p95_m": float(np.percentile(e, 95)), "max_m": float(np.max(e))}
+
+
+def _table(estimates: list[Estimate], truth: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
+    rows = np.full((len(estimates), len(ESTIMATE_COLUMNS)), np.nan)
+    for i, e in enumerate(estimates):
+        s = e.state
+        rows[i, :9] = (e.stamp, s[X], s[Y], s[PSI], s[X_DOT], s[Y_DOT], e.mcc_weight, e.nis, float(e.accepted))
+    if truth is not None and len(rows):
+        tt, pp = truth
+        inside = (rows[:, 0] >= tt[0]) & (rows[:, 0] <= tt[-1])  # no extrapolation
+        rows[inside, 9] = np.interp(rows[inside, 0], tt, pp[:, 0])
+        rows[inside, 10] = np.interp(rows[inside, 0], tt, pp[:, 1])
+        rows[:, 11] = np.hypot(rows[:, 1] - rows[:, 9], rows[:, 2] - rows[:, 10])
+    return rows
+
+
+def _run(loop: SimLoop, end: float, time_scale: float | None, stop: threading.Event | None) -> None:
+    if time_scale is None:
+        loop.run_until(end)
+        return
+    t0_bus, t0_wall = loop.now, time.monotonic()
+    t = loop.now
+    while t < end and not (stop is not None and stop.is_set()):
+        t = min(end, t + PACE_STEP)
+        loop.run_until(t)
+        wait = t0_wall + (t - t0_bus) / time_scale - time.monotonic()
+        if wait > 0:
+            (stop or threading.Event()).wait(wait)
+
+
+def _with_estimator(cfg: StackConfig, estimator: str | None) -> StackConfig:
+    if estimator is None:
+        return cfg
+    try:
+        kind = EstimatorKind(estimator)
+    except ValueError:
+        raise ConfigError(f"unknown estimator {estimator!r}") from None
+    return replace(cfg, estimator=replace(cfg.estimator, kind=kind))
+
+
+Observer = Callable[[SimBus, StackConfig], Any]
+
+
+def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: float | None = None,
+                cfg: StackConfig | None = None, observe: Observer | None = None,
+                stop: threading.Event | None = None) -> ReplayResult:
+    """Re-run the estimator service on the MCAP recording at `path` (module docstring). estimator: another
+    kind than the recorded one (then the recorded estimator commands are left out); cfg: the stack
+    configuration (default: the one stored in the recording); observe(bus, cfg): a node built on the
+    replay's loop (the dashboard)."""
+    rec = read_recording(path)
+    meta = rec.metadata
+    if "root" not in meta or "vehicle" not in meta:
+        raise RecordingError(f"{rec.path}: an MCAP file, but not a uwbquad recording (no 'uwbquad' metadata)")
+    keys = Keys(meta["root"], meta["vehicle"])
+    if cfg is None:
+        cfg = from_dict(StackConfig, json.loads(meta["config"])) if "config" in meta else StackConfig()
+    cfg = _with_estimator(cfg, estimator)
+    replayed = {keys.key(t) for t in REPLAYED if not (t is Topic.ESTIMATOR_CMD and estimator is not None)}
+    wire = [m for m in rec.messages if m.encoding == WIRE_ENCODING]
+    if not wire:
+        raise RecordingError(f"{rec.path}: no messages recorded")
+    start = min(m.log_time for m in wire) / 1e9
+    mission_start = float(meta.get("mission_start", start))
+    loop = SimLoop(cfg.seed, mission_start=mission_start)
+    loop.run_until(start)  # a recording in Unix time: its timers start with it, not at bus time 0
+    bus = loop.bus("estimator", keys, links=cfg.links, bus_cfg=cfg.bus)
+    build_service("estimator", bus, cfg)
+    collector = _Collector(loop.bus("replay", keys, bus_cfg=cfg.bus))
+    if observe is not None:
+        observe(loop.bus("dashboard", keys, bus_cfg=cfg.bus), cfg)
+    truth_t: list[float] = []
+    truth_p: list[list[float]] = []
+    recorded: list[Estimate] = []
+    skipped: dict[str, int] = {}
+    first_fix = _first_fix_used(wire, keys)
+    fix_key = keys.key(Topic.FIX)
+    left_out = 0
+    end = start
+    for m in wire:
+        t = m.log_time / 1e9
+        end = max(end, t)
+        topic, msg_type = topic_of(keys, m.channel)
+        if m.channel == fix_key and m.log_time < first_fix:
+            left_out += 1
+        elif m.channel in replayed:
+            loop.schedule(t, loop.inject, m.channel, m.data)
+        elif msg_type in (TruthState, Estimate):
+            try:
+                msg = decode(m.data, msg_type)
+            except MessageError:
+                skipped[f"{topic}/undecodable"] = skipped.get(f"{topic}/undecodable", 0) + 1
+                continue
+            if isinstance(msg, TruthState):
+                if truth_t and msg.stamp <= truth_t[-1]:
+                    continue
+                truth_t.append(msg.stamp)
+                truth_p.append(msg.position)
+            else:
+                recorded.append(msg)  # type: ignore[arg-type]
+    if not any(m.channel == keys.key(Topic.FIX) for m in rec.messages):
+        raise RecordingError(f"{rec.path}: no UWB fixes recorded on {keys.key(Topic.FIX)}: nothing to replay")
+    _run(loop, end + 1e-9, time_scale, stop)
+    for reason, n in bus.drop_counts().items():
+        if not reason.startswith(("health/", "link_cmd/")):
+            skipped[reason] = skipped.get(reason, 0) + n
+    truth = (np.array(truth_t), np.array(truth_p)) if len(truth_t) >= 2 else None
+    table = _table(collector.rows, truth)
+    summary: dict[str, Any] = {
+        "source": "mcap", "recording": str(rec.path), "estimator": str(cfg.estimator.kind),
+        "recorded_estimator": meta.get("estimator", ""), "estimates": len(table),
+        "horizontal_error": _error_metrics(table[:, 11]) if truth is not None else None,
+        "skipped": skipped, "cut": rec.cut, "fixes_before_the_recorded_start": left_out,
+        "vs_recorded": _vs_recorded(collector.rows, recorded),
+    }
+    return ReplayResult("mcap", str(cfg.estimator.kind), table, summary, skipped)
+
+
+def _first_fix_used(wire: list[Any], keys: Keys) -> int:
+    """log_time (ns) of the first fix the recorded estimator can have started from: the one before the
+    fix of its first estimate (the start rule takes a fix and the one before it, EstimatorCore). A live
+    estimator joins the bus later than the recorder, so the fixes before that never reached it; 0 when
+    nothing was estimated."""
+    fix_key, est_key = keys.key(Topic.FIX), keys.key(Topic.ESTIMATE)
+    first_stamp: float | None = None
+    for m in wire:
+        if m.channel == est_key:
+            try:
+                first_stamp = decode(m.data, Estimate).fix_stamp
+            except MessageError:
+                continue
+            break
+    if first_stamp is None:
+        return 0
+    previous = 0
+    for m in wire:
+        if m.channel != fix_key:
+            continue
+        try:
+            stamp = decode(m.data, UwbFix).stamp
+        except MessageError:
+            continue
+        if stamp >= first_stamp:
+            return previous
+        previous = m.log_time
+    return previous
+
+
+def _vs_recorded(replayed: list[Estimate], recorded: list[Estimate]) -> dict[str, Any]:
+    """How far the replayed estimates are from the recorded ones at the same stamps (m, in x and y)."""
+    by_stamp = {e.stamp: e for e in recorded}
+    diffs = [max(abs(e.state[X] - r.state[X]), abs(e.state[Y] - r.state[Y]))
+             for e in replayed if (r := by_stamp.get(e.stamp)) is not None]
+    return {"matched": len(diffs), "recorded": len(recorded),
+            "max_abs_diff_m": float(max(diffs)) if diffs else None}
+
+
+def _epochs(rl: RangeLog, period: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(epoch stamps (m,), ranges (m, anchors) m, valid (m, anchors)): per epoch (t - period, t] the
+    latest range of each anchor."""
+    ids = list(rl.anchors)
+    col = {a: i for i, a in enumerate(ids)}
+    t0 = float(rl.t[0])
+    k = np.ceil((rl.t - t0) / period - 1e-9).astype(int)  # epoch index: t in (t0 + (k-1) h, t0 + k h]
+    n = int(k[-1]) + 1
+    ranges = np.zeros((n, len(ids)))
+    valid = np.zeros((n, len(ids)), dtype=bool)
+    for ki, a, r in zip(k.tolist(), rl.anchor.tolist(), rl.r.tolist(), strict=True):
+        ranges[ki, col[a]] = r
+        valid[ki, col[a]] = True
+    return t0 + np.arange(n) * period, ranges, valid
+
+
+def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_scale: float | None = None,
+                     cfg: StackConfig | None = None, observe: Observer | None = None,
+                     stop: threading.Event | None = None) -> ReplayResult:
+    """Run the estimator service on the range log in `folder` (module docstring)."""
+    from uwbquad.services.uwb.multilateration import Multilaterator
+
+    rl = read_range_log(folder)
+    cfg = _with_estimator(cfg or StackConfig(), estimator)
+    keys = Keys(cfg.root, cfg.vehicle)
+    period = 1.0 / cfg.uwb.rate_hz
+    ids = list(rl.anchors)
+    anchor_xyz = np.array([rl.anchors[a] for a in ids])
+    try:
+        ml = Multilaterator(anchor_xyz, str(FixMode.THREE_D))
+    except GeometryError:
+        altitude = float(np.median(rl.truth[1][:, 2])) if rl.truth is not None else float(anchor_xyz[:, 2].mean())
+        try:
+            ml = Multilaterator(anchor_xyz, str(FixMode.TWO_HALF_D), known_altitude=altitude)
+        except GeometryError as exc:
+            raise RecordingError(f"{rl.folder / 'anchors.csv'}: no fix possible from these anchors ({exc})") from None
+    stamps, ranges, valid = _epochs(rl, period)
+    loop = SimLoop(cfg.seed, mission_start=float(stamps[0]))
+    loop.run_until(float(stamps[0]) - period if stamps[0] - period > 0 else 0.0)
+    bus = loop.bus("estimator", keys, links=cfg.links, bus_cfg=cfg.bus)
+    build_service("estimator", bus, cfg)
+    source = loop.bus("uwb", keys, bus_cfg=cfg.bus)
+    collector = _Collector(loop.bus("replay", keys, bus_cfg=cfg.bus))
+    if observe is not None:
+        observe(loop.bus("dashboard", keys, bus_cfg=cfg.bus), cfg)
+    n = len(ids)
+    layout = AnchorLayout(stamp=loop.now, anchor_ids=ids, positions=anchor_xyz.ravel().tolist(),
+                          occluded=[False] * n, nlos_bias=[0.0] * n, nlos_spread=[0.0] * n,
+                          nlos_dropout=[0.0] * n, heavy_tail=[False] * n)
+    source.publish(Topic.ANCHORS, layout)
+    failed = 0
+
+    def epoch(k: int) -> None:
+        nonlocal failed
+        t = float(stamps[k])
+        r, v = ranges[k], valid[k]
+        source.publish(Topic.RANGES, RangeSet(stamp=t, anchor_ids=ids, ranges=r.tolist(), valid=v.tolist(),
+                                              nlos=[False] * n))
+        fix = ml.solve(r, v)
+        if fix.ok:
+            source.publish(Topic.FIX, UwbFix(stamp=t, position=fix.position.tolist(), n_used=fix.n_used,
+                                             residual_rms=fix.residual_rms, filtered=False))
+        else:  # published as zeros, as the Pozyx does; the estimator coasts
+            failed += 1
+            source.publish(Topic.FIX, UwbFix(stamp=t, position=[0.0, 0.0, 0.0], n_used=0, residual_rms=0.0,
+                                             filtered=False))
+
+    for k in range(len(stamps)):
+        if valid[k].any():
+            loop.schedule(float(stamps[k]), epoch, k)
+    _run(loop, float(stamps[-1]) + 1e-9, time_scale, stop)
+    table = _table(collector.rows, rl.truth)
+    summary: dict[str, Any] = {
+        "source": "rangelog", "recording": str(rl.folder), "estimator": str(cfg.estimator.kind),
+        "measurements": len(rl.t), "epochs": int(valid.any(axis=1).sum()), "failed_fixes": failed,
+        "fix_mode": ml.mode, "estimates": len(table),
+        "horizontal_error": _error_metrics(table[:, 11]) if rl.truth is not None else None,
+        "skipped": dict(rl.skipped), "first_skipped": rl.first_skip or None,
+    }
+    return ReplayResult("rangelog", str(cfg.estimator.kind), table, summary, dict(rl.skipped))
+
+
+def replay(path: str | Path, **kw: Any) -> ReplayResult:
+    """Replay `path`: an MCAP file or a range-log folder; RecordingError for anything else."""
+    p = Path(path)
+    if not p.exists():
+        raise RecordingError(f"{p}: no such file or folder")
+    if is_range_log(p):
+        return replay_range_log(p, **kw)
+    if p.is_file():
+        with open(p, "rb") as f:
+            magic = f.read(8)
+        if magic == b"\x89MCAP0\r\n":
+            return replay_mcap(p, **kw)
+    raise RecordingError(f"{p}: unknown format (expected an MCAP recording or a range-log folder with "
+                         "anchors.csv and ranges.csv)")
+
+
+def write_replay_outputs(result: ReplayResult, out: Path) -> list[Path]:
+    """out/estimates.csv, out/summary.json and, with truth, out/error.png and out/trajectory.png."""
+    out.mkdir(parents=True, exist_ok=True)
+    written = [out / "estimates.csv", out / "summary.json"]
+    with open(written[0], "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow([f"{c} [{u}]" for c, u in zip(ESTIMATE_COLUMNS, ESTIMATE_UNITS, strict=True)])
+        for row in result.estimates.tolist():
+            w.writerow(["" if isinstance(v, float) and math.isnan(v) else f"{v:.6f}" for v in row])
+    written[1].write_text(json.dumps(result.summary, indent=2, sort_keys=True) + "\n")
+    data = result.estimates
+    if result.summary.get("horizontal_error") and np.isfinite(data[:, 11]).any():
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(8, 3.5))
+        ax.plot(data[:, 0] - data[0, 0], data[:, 11], lw=0.8)
+        ax.set_xlabel("time since the first estimate, s")
+        ax.set_ylabel("horizontal error, m")
+        ax.set_title(f"{result.estimator}: error against the recorded truth")
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(out / "error.png", dpi=120)
+        plt.close(fig)
+        fig, ax = plt.subplots(figsize=(6, 6))
+        ax.plot(data[:, 9], data[:, 10], "k-", lw=1.0, label="truth")
+        ax.plot(data[:, 1], data[:, 2], "-", lw=0.8, label=f"estimate ({result.estimator})")
+        ax.set_xlabel("x (east), m")
+        ax.set_ylabel("y (north), m")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.legend()
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(out / "trajectory.png", dpi=120)
+        plt.close(fig)
+        written += [out / "error.png", out / "trajectory.png"]
+    return written

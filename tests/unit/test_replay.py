@@ -1,0 +1,240 @@
+"""`uwbquad replay` (flight.replay, flight.rangelog): an MCAP recording re-run through the estimator
+reproduces its estimates; another estimator gives another, scored run; the LIAS recording through
+the range-log format is scored against motion capture; bad recordings are one line, partly broken
+ones replay what is valid."""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from uwbquad.app.cli import main
+from uwbquad.common.config import StackConfig
+from uwbquad.common.keys import Keys
+from uwbquad.common.messages import Estimate, decode
+from uwbquad.flight.mcap_io import McapRecorder, read_recording
+from uwbquad.flight.rangelog import RecordingError, convert_lias, read_range_log
+from uwbquad.flight.replay import replay
+from uwbquad.flight.sim import simulate
+
+LIAS = Path(__file__).resolve().parents[1] / "data" / "lias"
+
+
+@pytest.fixture(autouse=True)
+def _keep_signal_handlers() -> Iterator[None]:
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    yield
+    for s, handler in saved.items():
+        signal.signal(s, handler)
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("flight") / "flight.mcap"
+    simulate(StackConfig(), 8.0, record=path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def lias_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return convert_lias(LIAS / "UWB_dynamic_exp_fast.csv", LIAS / "motion_capture_dynamic_exp_fast.csv",
+                        tmp_path_factory.mktemp("lias") / "log")
+
+
+def _cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    try:
+        code = main(argv)
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_replay_with_the_recorded_estimator_reproduces_the_recorded_estimates(flight: Path) -> None:
+    recorded = [decode(m.data, Estimate) for m in read_recording(flight).on("uwbquad/uav0/estimate")]
+    result = replay(flight)
+    assert result.estimator == "mcc_kf"
+    assert len(result.estimates) == len(recorded) > 100
+    for row, est in zip(result.estimates.tolist(), recorded, strict=True):
+        assert row[0] == est.stamp
+        assert row[1] == pytest.approx(est.state[6], abs=1e-12)
+        assert row[2] == pytest.approx(est.state[8], abs=1e-12)
+    vs = result.summary["vs_recorded"]
+    assert vs["matched"] == len(recorded) and vs["max_abs_diff_m"] <= 1e-12
+    assert result.summary["horizontal_error"]["n"] == len(recorded)
+
+
+def test_replay_with_another_estimator_is_a_different_evaluated_run(flight: Path, tmp_path: Path,
+                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = _cli(["replay", str(flight), "--fast", "--estimator", "kf", "--out", str(tmp_path)], capsys)
+    assert code == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["estimator"] == "kf" and summary["recorded_estimator"] == "mcc_kf"
+    assert summary["vs_recorded"]["max_abs_diff_m"] > 0.01
+    err = summary["horizontal_error"]
+    assert err["n"] > 100 and 0 < err["median_m"] <= err["p95_m"] and err["rmse_m"] > 0
+    assert f"RMSE {err['rmse_m']:.3f} m" in out
+    for name in ("estimates.csv", "error.png", "trajectory.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    header = (tmp_path / "estimates.csv").read_text().splitlines()[0]
+    assert header.startswith("t [s],est_x [m],est_y [m]")
+
+
+# The LIAS recording (tests/data/lias: 60 s of the fast run, tag 0) through the range-log format. Measured
+# with this repository's estimator at its default tuning (mcc_kf, 20 Hz epochs, 2.5D fixes); the pins
+# allow 5 mm for changes of the estimator's numerics.
+LIAS_PINNED = {"mcc_kf": (0.186, 0.158, 0.310), "kf": (0.201, 0.158, 0.312)}
+
+
+@pytest.mark.parametrize("kind", sorted(LIAS_PINNED))
+def test_replay_of_the_lias_range_log_prints_the_error_against_motion_capture(
+        kind: str, lias_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = _cli(["replay", str(lias_log), "--fast", "--estimator", kind, "--out", str(tmp_path)], capsys)
+    assert code == 0
+    m = re.search(r"RMSE ([\d.]+) m, median ([\d.]+) m, p95 ([\d.]+) m over (\d+) estimates", out)
+    assert m is not None, out
+    rmse, median, p95 = (float(m.group(i)) for i in (1, 2, 3))
+    assert (rmse, median, p95) == pytest.approx(LIAS_PINNED[kind], abs=0.005)
+    assert int(m.group(4)) > 1000
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["fix_mode"] == "2.5d" and summary["failed_fixes"] == 0 and summary["skipped"] == {}
+
+
+def test_the_lias_converter_writes_the_documented_format(lias_log: Path) -> None:
+    log = read_range_log(lias_log)
+    assert sorted(log.anchors) == list(range(8))
+    assert log.truth is not None and len(log.truth[0]) > 1000
+    assert (log.r > 0).all() and len(log.t) > 9000
+    assert (lias_log / "ranges.csv").read_text().splitlines()[2] == "stamp,anchor_id,range"
+
+
+def _log(folder: Path, anchors: str | None, ranges: str | None, truth: str | None = None) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, text in (("anchors.csv", anchors), ("ranges.csv", ranges), ("truth.csv", truth)):
+        if text is not None:
+            (folder / name).write_text(text)
+    return folder
+
+
+ANCHORS = "id,x,y,z\n1,0,0,0\n2,10,0,0.5\n3,0,10,1.0\n4,10,10,2.5\n"
+
+
+def _ranges(n: int = 40, extra: str = "") -> str:
+    lines = ["stamp,anchor_id,range"]
+    for k in range(n):
+        for a, (x, y, z) in {1: (0, 0, 0), 2: (10, 0, 0.5), 3: (0, 10, 1.0), 4: (10, 10, 2.5)}.items():
+            lines.append(f"{0.05 * k:.2f},{a},{((5 - x) ** 2 + (5 - y) ** 2 + (1 - z) ** 2) ** 0.5:.3f}")
+        if k == 20 and extra:
+            lines.append(extra)
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.parametrize(("files", "expected"), [
+    ((None, _ranges()), "missing anchors file anchors.csv"),
+    ((ANCHORS, None), "missing measurements file ranges.csv"),
+    (("name,east,north\n1,0,0\n", _ranges()), "header must be 'id,x,y,z'"),
+    ((ANCHORS, "stamp,anchor_id,range\n0.0,9,3.0\n0.1,9,3.0\n"), "no valid measurement; first skipped: "),
+    ((ANCHORS, "time;anchor;range\n"), "unknown format"),
+])
+def test_a_bad_range_log_is_one_line_naming_the_file(files: tuple[str | None, str | None], expected: str,
+                                                     tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    folder = _log(tmp_path / "log", *files)
+    code, _, err = _cli(["replay", str(folder), "--fast", "--out", str(tmp_path / "out")], capsys)
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert expected in err and str(folder) in err
+
+
+def test_an_unknown_file_format_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "flight.bag"
+    bad.write_bytes(b"#ROSBAG V2.0\n")
+    code, _, err = _cli(["replay", str(bad), "--fast", "--out", str(tmp_path / "out")], capsys)
+    assert code == 2 and err.strip() == f"uwbquad replay: error: {bad}: unknown format (expected an MCAP " \
+        "recording or a range-log folder with anchors.csv and ranges.csv)"
+
+
+def test_an_mcap_file_of_another_program_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from mcap.writer import Writer
+
+    path = tmp_path / "other.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.finish()
+    code, _, err = _cli(["replay", str(path), "--fast", "--out", str(tmp_path / "out")], capsys)
+    assert code == 2 and "not a uwbquad recording" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize(("extra", "reason"), [
+    ("0.10,2,7.0", "stamp going backwards"),
+    ("1.02,7,7.0", "anchor id not in anchors.csv"),
+    ("1.02,3,seven", "unreadable line"),
+])
+def test_a_partly_broken_range_log_replays_what_is_valid_and_says_what_it_skipped(
+        extra: str, reason: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    truth = "stamp,x,y,z\n0,5,5,1\n10,5,5,1\n"
+    folder = _log(tmp_path / "log", ANCHORS, _ranges(extra=extra), truth)
+    code, out, _ = _cli(["replay", str(folder), "--fast", "--out", str(tmp_path / "out")], capsys)
+    assert code == 0
+    assert f"skipped 1 invalid entries: 1 {reason}" in out
+    assert f"{folder / 'ranges.csv'}:86" in out  # the skipped line: after the header and 21 rounds of 4
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["measurements"] == 160 and summary["fix_mode"] == "3d"
+    assert summary["horizontal_error"]["max_m"] < 0.01  # the ranges are exact: the fix is the truth
+
+
+def test_a_cut_mcap_recording_replays_its_complete_chunks(flight: Path, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    data = flight.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    code, out, _ = _cli(["replay", str(cut), "--fast", "--out", str(tmp_path / "out")], capsys)
+    assert code == 0
+    assert "the recording is cut short" in out
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    whole = read_recording(flight).counts()["uwbquad/uav0/estimate"]
+    assert 0 < summary["estimates"] < whole
+    assert summary["vs_recorded"]["max_abs_diff_m"] <= 1e-12
+
+
+def test_bad_payloads_in_a_recording_are_skipped_and_counted(tmp_path: Path) -> None:
+    path = tmp_path / "r.mcap"
+    good = read_recording_messages()
+    with McapRecorder(path, Keys(), metadata={}) as rec:
+        for key, payload, t in good:
+            rec.put(key, payload, t)
+        rec.put("uwbquad/uav0/uwb/fix", b"\xc1", good[-1][2])
+    result = replay(path)
+    assert result.skipped == {"uwb/fix/garbage": 1}
+    assert result.summary["estimates"] > 0
+
+
+def read_recording_messages() -> list[tuple[str, bytes, float]]:
+    """A short flight's payloads, (key, payload, t)."""
+    from uwbquad.common.bus.sim_bus import SimLoop
+    from uwbquad.flight import sim
+
+    got: list[tuple[str, bytes, float]] = []
+    original = sim._fly
+
+    def fly(cfg: StackConfig, seconds: float, keys: Keys, loop: SimLoop) -> Any:
+        loop.tap(lambda k, p, t: got.append((k, p, t)))
+        return original(cfg, seconds, keys, loop)
+
+    sim._fly = fly
+    try:
+        sim.simulate(StackConfig(), 3.0)
+    finally:
+        sim._fly = original
+    return got
+
+
+def test_range_log_errors_are_recording_errors(tmp_path: Path) -> None:
+    with pytest.raises(RecordingError, match="anchor id 1 given twice"):
+        read_range_log(_log(tmp_path / "d", "id,x,y,z\n1,0,0,0\n1,1,1,1\n", _ranges()))
