@@ -115,6 +115,7 @@ class McapRecorder:
         self._writer.add_metadata(METADATA_NAME, {**meta, **(metadata or {})})
         self._schemas = {name: self._writer.register_schema(name, "jsonschema", schema_bytes(name))
                          for name in (*FOXGLOVE_SCHEMAS, *PROJECT_SCHEMAS)}
+        self._file.flush()  # the header and metadata on disk at once: even an empty recording reads
         self._channels: dict[str, int] = {}
         self._views = FoxgloveViews()
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()

@@ -47,7 +47,10 @@ from uwbquad.services.graph import build_service
 
 log = logging.getLogger(__name__)
 
-REPLAYED = (Topic.IMU, Topic.CMD, Topic.FIX, Topic.ESTIMATOR_CMD, Topic.LINK_CMD)
+# What goes back on the bus: the estimator's inputs (ranges and anchors too, for a range-domain
+# estimator), and the truth and setpoint for a dashboard following the replay. Estimates are the replay's own.
+REPLAYED = (Topic.IMU, Topic.CMD, Topic.FIX, Topic.RANGES, Topic.ANCHORS, Topic.ESTIMATOR_CMD, Topic.LINK_CMD,
+            Topic.TRUTH, Topic.SETPOINT)
 PACE_STEP = 0.05  # s of bus time between two looks at the wall clock when paced
 
 ESTIMATE_COLUMNS = ("t", "est_x", "est_y", "est_psi", "est_x_dot", "est_y_dot", "mcc_weight", "nis", "accepted",
@@ -166,7 +169,7 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
             left_out += 1
         elif m.channel in replayed:
             loop.schedule(t, loop.inject, m.channel, m.data)
-        elif msg_type in (TruthState, Estimate):
+        if msg_type in (TruthState, Estimate):
             try:
                 msg = decode(m.data, msg_type)
             except MessageError:
@@ -306,6 +309,13 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
     for k in range(len(stamps)):
         if valid[k].any():
             loop.schedule(float(stamps[k]), epoch, k)
+    if observe is not None and rl.truth is not None:  # for the dashboard: the truth as the plant's
+        def truth(p: list[float]) -> None:
+            source.publish(Topic.TRUTH, TruthState(stamp=loop.now, position=p, velocity=[0.0] * 3,
+                                                   attitude=[0.0] * 3, rates=[0.0] * 3))
+        for ti, p in zip(rl.truth[0].tolist(), rl.truth[1].tolist(), strict=True):
+            if ti >= loop.now:
+                loop.schedule(ti, truth, p)
     _run(loop, float(stamps[-1]) + 1e-9, time_scale, stop)
     table = _table(collector.rows, rl.truth)
     summary: dict[str, Any] = {

@@ -238,3 +238,20 @@ def read_recording_messages() -> list[tuple[str, bytes, float]]:
 def test_range_log_errors_are_recording_errors(tmp_path: Path) -> None:
     with pytest.raises(RecordingError, match="anchor id 1 given twice"):
         read_range_log(_log(tmp_path / "d", "id,x,y,z\n1,0,0,0\n1,1,1,1\n", _ranges()))
+
+
+@pytest.mark.parametrize("which", ["mcap", "rangelog"])
+def test_a_node_following_the_replay_hears_what_a_dashboard_shows(which: str, flight: Path, lias_log: Path) -> None:
+    from uwbquad.common.keys import Topic
+    from uwbquad.common.messages import AnchorLayout, RangeSet, TruthState
+
+    heard: dict[str, int] = {}
+
+    def observe(bus: Any, cfg: StackConfig) -> None:
+        for topic, msg_type in ((Topic.TRUTH, TruthState), (Topic.ANCHORS, AnchorLayout), (Topic.RANGES, RangeSet),
+                                (Topic.ESTIMATE, Estimate)):
+            bus.subscribe(topic, msg_type, lambda m, t=topic: heard.__setitem__(t, heard.get(t, 0) + 1))
+
+    result = replay(flight if which == "mcap" else lias_log, observe=observe)
+    assert heard[Topic.ESTIMATE] == result.summary["estimates"]
+    assert heard[Topic.TRUTH] > 100 and heard[Topic.RANGES] > 100 and heard[Topic.ANCHORS] >= 1

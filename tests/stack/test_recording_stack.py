@@ -1,0 +1,76 @@
+"""`uwbquad up --record`: a flight of the whole stack on zenoh, recorded by its own `uwbquad record`
+process, read back with the mcap reader, checked against the Foxglove schemas, and replayed."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import jsonschema
+import pytest
+
+from tests.stack.conftest import unique_config
+from tests.waiting import wait_for
+from uwbquad.common.keys import Keys, Topic
+from uwbquad.flight.foxglove import FOXGLOVE_SCHEMAS, PROJECT_SCHEMAS
+from uwbquad.flight.inprocess import free_tcp_port
+from uwbquad.flight.mcap_io import WIRE_ENCODING, read_recording
+from uwbquad.flight.replay import replay
+
+pytestmark = pytest.mark.slow
+
+
+def _estimates_on_disk(path: Path) -> int:
+    if not path.exists() or path.stat().st_size < 8:
+        return 0
+    return sum(1 for _ in read_recording(path).on("/estimate"))
+
+
+def test_up_record_writes_every_channel_and_the_replay_reproduces_its_estimates(tmp_path: Path) -> None:
+    cfg = unique_config()
+    config_file = tmp_path / "stack.json"
+    config_file.write_text(json.dumps({"root": cfg.root}))
+    path = tmp_path / "flight.mcap"
+    up = subprocess.Popen([sys.executable, "-m", "uwbquad.app.cli", "--log-level", "WARNING", "up", "--record",
+                           str(path), "--no-dashboard", "--config", str(config_file),
+                           "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_for(lambda: _estimates_on_disk(path) >= 100, 120, "100 estimates recorded")
+        up.send_signal(signal.SIGINT)
+        assert up.wait(timeout=60) == 130
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait()
+    rec = read_recording(path)
+    assert rec.cut is None  # closed cleanly, with its summary
+    keys = Keys(cfg.root, cfg.vehicle)
+    counts = rec.counts()
+    for topic in (Topic.TRUTH, Topic.IMU, Topic.RANGES, Topic.FIX, Topic.ANCHORS, Topic.ESTIMATE, Topic.CMD):
+        assert counts[keys.key(topic)] > 0, topic
+    for service in ("plant", "uwb", "estimator", "controller"):
+        assert counts[keys.key(Topic.HEALTH, service)] > 0
+    # The views are one per wire message (truth and estimate give a pose each and a transform each).
+    assert counts["/pose/true"] == counts[keys.key(Topic.TRUTH)]
+    assert counts["/pose/estimate"] == counts[keys.key(Topic.ESTIMATE)]
+    assert counts["/tf"] == counts[keys.key(Topic.TRUTH)] + counts[keys.key(Topic.ESTIMATE)]
+    assert counts["/uwb/fix"] == counts[keys.key(Topic.FIX)]
+    assert set(rec.schemas) == set(FOXGLOVE_SCHEMAS) | set(PROJECT_SCHEMAS)
+    validators = {n: jsonschema.Draft202012Validator(json.loads(d)) for n, (_, d) in rec.schemas.items()}
+    for m in rec.messages:
+        if m.encoding != WIRE_ENCODING:
+            validators[m.schema].validate(json.loads(m.data))
+
+    same = replay(path)
+    vs = same.summary["vs_recorded"]
+    assert vs["matched"] == vs["recorded"] == counts[keys.key(Topic.ESTIMATE)]
+    # Not bit for bit: which IMU sample reached the live estimator before a fix of the same instant is a
+    # race between two publishers that no recording of another subscriber can settle (docs/RECORDINGS.md).
+    assert vs["max_abs_diff_m"] < 0.005
+    other = replay(path, estimator="kf")
+    assert other.summary["vs_recorded"]["max_abs_diff_m"] > vs["max_abs_diff_m"]
+    assert other.summary["horizontal_error"]["n"] > 100
