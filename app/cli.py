@@ -12,6 +12,7 @@ import logging
 import math
 import os
 import re
+import signal
 import sys
 import tempfile
 from collections.abc import Callable, Sequence
@@ -166,7 +167,7 @@ def _cmd_up(ns: argparse.Namespace) -> int:
     if ns.connect:
         machine = replace(machine, connect=ns.connect[0])
     cfg = _config(config)
-    recorder = _record_child(ns) if ns.record else None
+    recorder = _record_child(ns, config, machine.endpoint) if ns.record else None
     try:
         return up(cfg, Path(config).resolve() if config else None, machine, router_conf,
                   connect=ns.connect, mission_start=ns.mission_start, stop=stop)
@@ -176,7 +177,6 @@ def _cmd_up(ns: argparse.Namespace) -> int:
 
 
 def _stop_child(child: Any) -> None:
-    import signal
     import subprocess
 
     if child.poll() is None:
@@ -277,18 +277,15 @@ def _cmd_record(ns: argparse.Namespace) -> int:
     return 0
 
 
-def _record_child(ns: argparse.Namespace) -> Any:
-    """`up --record FILE`: a `uwbquad record` process joined to the router up hosts (or reaches)."""
+def _record_child(ns: argparse.Namespace, config: str | None, endpoint: str) -> Any:
+    """`up --record FILE`: a `uwbquad record` process joined to `endpoint`, the router up hosts or reaches."""
     import subprocess
 
     if ns.time_scale != 1.0:
         raise ConfigError("--record needs --time-scale 1 (the recorder keeps bus time by the wall clock)")
     out = writable_file(ns.record, "--record")
-    endpoints = ns.connect or [ns.listen[0] if ns.listen else DEFAULT_ROUTER]
-    cmd = [sys.executable, "-m", "uwbquad.app.cli", "record", "--out", str(out),
-           *(["--config", ns.config] if ns.config else [])]
-    for endpoint in endpoints:
-        cmd += ["--connect", endpoint.replace("0.0.0.0", "127.0.0.1")]
+    cmd = [sys.executable, "-m", "uwbquad.app.cli", "--log-level", logging.getLevelName(logging.getLogger().level),
+           "record", "--out", str(out), "--connect", endpoint, *(["--config", config] if config else [])]
     return subprocess.Popen(cmd)
 
 
@@ -311,6 +308,8 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
 
     result = replay(ns.file, estimator=ns.estimator, time_scale=None if ns.fast else ns.time_scale, cfg=cfg,
                     observe=observe, stop=stop.event)
+    if stop.event.is_set():
+        print("uwbquad replay: stopped by a signal; what was replayed so far is scored below")
     written = write_replay_outputs(result, out)
     s = result.summary
     err = s.get("horizontal_error")
@@ -331,7 +330,7 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
         print(f"uwbquad replay: against the recorded estimates: {vs['matched']} matched, largest difference "
               f"{vs['max_abs_diff_m']:.3g} m")
     print("wrote " + ", ".join(str(p) for p in written))
-    return 0
+    return (130 if stop.signum == signal.SIGINT else 0) if stop.event.is_set() else 0
 
 
 def _cmd_convert(ns: argparse.Namespace) -> int:
