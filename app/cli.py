@@ -29,6 +29,7 @@ from uwbquad.common.vocabulary import EstimatorKind, NodeName, ServiceName
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"   # what `up` hosts and what `run` reaches without --connect
 DEFAULT_DASHBOARD_PORT = 8080
+EAGER_RETRY = 0.02  # s between two tries of `up --record`'s recorder to reach the router up is opening
 _RUST_LOCATION = re.compile(r"\s+at \S+[.]rs:\d+[.]?")
 
 
@@ -267,7 +268,7 @@ def _cmd_record(ns: argparse.Namespace) -> int:
 
     cfg = _config(ns.config)
     conf = _zenoh_conf(ns)
-    session = open_client(conf, stop.event, "recorder")
+    session = _open_eagerly(conf, stop.event) if ns.eager else open_client(conf, stop.event, "recorder")
     if session is None:
         return 0
     with session:
@@ -275,6 +276,20 @@ def _cmd_record(ns: argparse.Namespace) -> int:
     print(f"uwbquad record: wrote {out}: {sum(stats.raw.values())} messages on {len(stats.raw)} keys"
           + (f", {stats.undecodable} undecodable" if stats.undecodable else ""), flush=True)
     return 0
+
+
+def _open_eagerly(conf: Any, stop: Any) -> Any:
+    """A client session tried every EAGER_RETRY s until the router answers (None if stopped first): `up
+    --record` starts the recorder before its router, and it must join before the services publish."""
+    import zenoh
+
+    conf.insert_json5("connect/timeout_ms", "0")
+    while not stop.is_set():
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError:
+            stop.wait(EAGER_RETRY)
+    return None
 
 
 def _record_child(ns: argparse.Namespace, config: str | None, endpoint: str) -> Any:
@@ -285,7 +300,7 @@ def _record_child(ns: argparse.Namespace, config: str | None, endpoint: str) -> 
         raise ConfigError("--record needs --time-scale 1 (the recorder keeps bus time by the wall clock)")
     out = writable_file(ns.record, "--record")
     cmd = [sys.executable, "-m", "uwbquad.app.cli", "--log-level", logging.getLevelName(logging.getLogger().level),
-           "record", "--out", str(out), "--connect", endpoint, *(["--config", config] if config else [])]
+           "record", "--eager", "--out", str(out), "--connect", endpoint, *(["--config", config] if config else [])]
     return subprocess.Popen(cmd)
 
 
@@ -495,6 +510,7 @@ def build_parser() -> argparse.ArgumentParser:
                             "tree, anchors and rays) and JSON channels (ranges, fixes, health, commands) that "
                             "Foxglove opens with no set-up. Ctrl-C (or SIGTERM) closes the file cleanly.")
     p.add_argument("--out", default="recording.mcap", metavar="FILE.mcap", help="the MCAP file to write")
+    p.add_argument("--eager", action="store_true", help=argparse.SUPPRESS)  # up --record: join at once
     _add_config_arg(p)
     _add_time_scale_arg(p)
     _add_epoch_arg(p)

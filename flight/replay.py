@@ -143,7 +143,8 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
     replayed = {keys.key(t) for t in REPLAYED if not (t is Topic.ESTIMATOR_CMD and estimator is not None)}
     wire = [m for m in rec.messages if m.encoding == WIRE_ENCODING]
     if not wire:
-        raise RecordingError(f"{rec.path}: no messages recorded")
+        why = "cut short before its first complete chunk" if rec.cut else "empty"
+        raise RecordingError(f"{rec.path}: {why}: no messages recorded")
     start = min(m.log_time for m in wire) / 1e9
     mission_start = float(meta.get("mission_start", start))
     loop = SimLoop(cfg.seed, mission_start=mission_start)

@@ -15,6 +15,7 @@ import pytest
 from tests.stack.conftest import unique_config
 from tests.waiting import wait_for
 from uwbquad.common.keys import Keys, Topic
+from uwbquad.common.messages import ServiceHealth, decode
 from uwbquad.flight.foxglove import FOXGLOVE_SCHEMAS, PROJECT_SCHEMAS
 from uwbquad.flight.inprocess import free_tcp_port
 from uwbquad.flight.mcap_io import WIRE_ENCODING, read_recording
@@ -54,6 +55,23 @@ def test_up_record_writes_every_channel_and_the_replay_reproduces_its_estimates(
         assert counts[keys.key(topic)] > 0, topic
     for service in ("plant", "uwb", "estimator", "controller"):
         assert counts[keys.key(Topic.HEALTH, service)] > 0
+    # Against the bus traffic: between its first and last recorded health message, each service published
+    # (its own counter) exactly as many messages as the recording holds on its keys (the recorder may join
+    # a moment after the services start, so the count starts at a health message).
+    own = {"plant": (Topic.TRUTH, Topic.IMU), "uwb": (Topic.RANGES, Topic.FIX, Topic.ANCHORS),
+           "estimator": (Topic.ESTIMATE,), "controller": (Topic.CMD,)}
+    for service, topics in own.items():
+        health_key = keys.key(Topic.HEALTH, service)
+        mine = {keys.key(t) for t in topics} | {health_key}
+        seen, marks = 0, []
+        for m in rec.messages:
+            if m.channel in mine:
+                if m.channel == health_key:
+                    marks.append((decode(m.data, ServiceHealth).published, seen))
+                seen += 1
+        assert len(marks) >= 3, service
+        (first_published, first_seen), (last_published, last_seen) = marks[0], marks[-1]
+        assert last_seen - first_seen == last_published - first_published, service
     # The views are one per wire message (truth and estimate give a pose each and a transform each).
     assert counts["/pose/true"] == counts[keys.key(Topic.TRUTH)]
     assert counts["/pose/estimate"] == counts[keys.key(Topic.ESTIMATE)]
