@@ -12,6 +12,7 @@ class EstimatorKind(StrEnum):
     KF = "kf"              # the Kalman filter of eqs. 11-16 with L = 1
     MCC_KF = "mcc_kf"      # the paper's MCC-KF (eqs. 11-16)
     GATED_KF = "gated_kf"  # the KF with a chi-square gate on the normalised innovation
+    RANGE_MCC = "range_mcc"  # the robust range-domain filter (services/estimator/range_filter.py, issue 12)
 
     @property
     def label(self) -> str:
@@ -19,7 +20,42 @@ class EstimatorKind(StrEnum):
         return _ESTIMATOR_LABELS[self]
 
 
-_ESTIMATOR_LABELS = {EstimatorKind.KF: "KF", EstimatorKind.MCC_KF: "MCC-KF", EstimatorKind.GATED_KF: "gated KF"}
+_ESTIMATOR_LABELS = {EstimatorKind.KF: "KF", EstimatorKind.MCC_KF: "MCC-KF", EstimatorKind.GATED_KF: "gated KF",
+                     EstimatorKind.RANGE_MCC: "range MCC"}
+
+# The kinds that fuse the multilaterated fix on the paper's hover model (services/estimator/core.py).
+FIX_ESTIMATORS = (EstimatorKind.KF, EstimatorKind.MCC_KF, EstimatorKind.GATED_KF)
+
+
+class RangingSchedule(StrEnum):
+    """How the virtual UWB radios take their two-way ranges (services/uwb/core.py)."""
+
+    ALL = "all"    # every anchor once per round, one stamp per round (the Pozyx positioning mode)
+    SLOT = "slot"  # one anchor per slot in turn, each range with its own stamp (plain TWR radios)
+
+
+class Inflation(StrEnum):
+    """What a range update of the range filter inflated (range_filter.py, "No lock-out")."""
+
+    NONE = "none"
+    BIAS = "bias"      # this anchor's bias variance
+    MOTION = "motion"  # the position-velocity block of P
+
+
+class NlosCause(StrEnum):
+    """Why the range filter flags an anchor NLOS (range_filter.py, "Per-anchor health")."""
+
+    BIAS = "bias"      # b - 2 std(b) > nlos_bias_threshold
+    WEIGHT = "weight"  # windowed mean weight < nlos_weight_threshold
+    NOISE = "noise"    # its range noise is adapted
+
+
+class FixVerdict(StrEnum):
+    """The range filter's validate_fix verdict."""
+
+    OK = "ok"
+    TOO_FEW_RANGES = "too_few_ranges"
+    INCONSISTENT = "inconsistent"
 
 
 class ServiceName(StrEnum):

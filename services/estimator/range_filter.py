@@ -112,40 +112,15 @@ import statistics
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import StrEnum
 
 import numpy as np
 import scipy.stats
 
+from uwbquad.common.constraints import COUNT, NON_NEGATIVE, POSITIVE, PROBABILITY, Constraint
 from uwbquad.common.errors import ConfigError
+from uwbquad.common.vocabulary import FixVerdict, Inflation, NlosCause
 
 _WEIGHT_FLOOR = 1e-12  # R / w stays finite; below reject_weight anyway
-
-
-# The filter's name lists. They belong in common/vocabulary.py, which issue 11's helpers are rewriting
-# at the same time; they move there at merge (written once here meanwhile).
-class Inflation(StrEnum):
-    """What a range update inflated (module docstring, "No lock-out")."""
-
-    NONE = "none"
-    BIAS = "bias"      # this anchor's bias variance
-    MOTION = "motion"  # the position-velocity block of P
-
-
-class NlosCause(StrEnum):
-    """Why an anchor is flagged NLOS (module docstring, "Per-anchor health")."""
-
-    BIAS = "bias"      # b - 2 std(b) > nlos_bias_threshold
-    WEIGHT = "weight"  # windowed mean weight < nlos_weight_threshold
-    NOISE = "noise"    # its range noise is adapted
-
-
-class FixVerdict(StrEnum):
-    """validate_fix's verdict."""
-
-    OK = "ok"
-    TOO_FEW_RANGES = "too_few_ranges"
-    INCONSISTENT = "inconsistent"
 
 
 def welsch_efficiency(sigma: float) -> float:
@@ -174,14 +149,11 @@ def kernel_size_for_efficiency(efficiency: float) -> float:
     return math.sqrt(lo * hi)
 
 
-def _positive(name: str, value: float) -> None:
-    if not (math.isfinite(value) and value > 0):
-        raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
-
-
-def _nonneg(name: str, value: float) -> None:
-    if not (math.isfinite(value) and value >= 0):
-        raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
+# The filter's own rules on numbers (the shared ones are in common/constraints.py).
+_EFFICIENCY = Constraint("Gaussian efficiency of the kernel", gt=0.0, le=1.0)
+_FALSE_ALARM = Constraint("false-alarm probability", ge=0.0, lt=1.0, noun="a probability")
+_AT_LEAST_ONE = Constraint("count of one or more", ge=1, integer=True)
+_GROWTH = Constraint("inflation factor", gt=1.0)
 
 
 @dataclass(frozen=True)
@@ -221,29 +193,19 @@ class RangeFilterParams:
             raise ConfigError(f"range_filter.altitude must be finite, got {self.altitude!r}")
         for name in ("accel_noise", "range_std", "bias_prior_std", "velocity_prior_std", "max_position_std",
                      "reacquire_std", "max_short_bias", "settle_time", "nlos_bias_threshold"):
-            _positive(f"range_filter.{name}", getattr(self, name))
-        _nonneg("range_filter.bias_walk", self.bias_walk)
-        if not (0.0 < self.kernel_efficiency <= 1.0):
-            raise ConfigError(f"range_filter.kernel_efficiency must be in (0, 1], got {self.kernel_efficiency!r}")
+            POSITIVE.check(f"range_filter.{name}", getattr(self, name))
+        NON_NEGATIVE.check("range_filter.bias_walk", self.bias_walk)
+        _EFFICIENCY.check("range_filter.kernel_efficiency", self.kernel_efficiency)
         for name in ("gate_prob", "fix_false_alarm"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and 0.0 <= v < 1.0):
-                raise ConfigError(f"range_filter.{name} must be in [0, 1), got {v!r}")
+            _FALSE_ALARM.check(f"range_filter.{name}", getattr(self, name))
         for name in ("reject_weight", "nlos_weight_threshold"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and 0.0 <= v <= 1.0):
-                raise ConfigError(f"range_filter.{name} must be in [0, 1], got {v!r}")
+            PROBABILITY.check(f"range_filter.{name}", getattr(self, name))
         if not isinstance(self.estimate_biases, bool):
             raise ConfigError(f"range_filter.estimate_biases must be true or false, got {self.estimate_biases!r}")
         for name in ("irls_iterations", "bias_inflate_after", "motion_inflate_after", "nlos_window"):
-            v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 1):
-                raise ConfigError(f"range_filter.{name} must be an integer >= 1, got {v!r}")
-        if not (isinstance(self.max_nlos_anchors, int) and self.max_nlos_anchors >= 0):
-            raise ConfigError(f"range_filter.max_nlos_anchors must be an integer >= 0, got {self.max_nlos_anchors!r}")
-        if not (math.isfinite(self.motion_inflation) and self.motion_inflation > 1.0):
-            raise ConfigError(
-                f"range_filter.motion_inflation must be a finite number > 1, got {self.motion_inflation!r}")
+            _AT_LEAST_ONE.check(f"range_filter.{name}", getattr(self, name))
+        COUNT.check("range_filter.max_nlos_anchors", self.max_nlos_anchors)
+        _GROWTH.check("range_filter.motion_inflation", self.motion_inflation)
 
     @property
     def kernel_size(self) -> float:

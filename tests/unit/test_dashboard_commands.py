@@ -93,7 +93,7 @@ def test_nlos_settings_alone_keep_the_occlusion() -> None:
     (lambda: commands.link_command(0.0, math.nan, 0.0), "link jitter must be a finite number, got nan"),
     (lambda: commands.estimator_command("mcc_kf", 0.0), "estimator sigma must be > 0, got 0"),
     (lambda: commands.estimator_command("ukf", 1.0),
-     "estimator kind must be one of 'kf', 'mcc_kf' or 'gated_kf', got 'ukf'"),
+     "estimator kind must be one of 'kf', 'mcc_kf', 'gated_kf' or 'range_mcc', got 'ukf'"),
     (lambda: commands.anchor_command(0, nlos_dropout=1.2), "NLOS dropout must be a probability in [0, 1], got 1.2"),
     (lambda: commands.anchor_command(0, occluded="yes"), "occlusion must be true or false, got 'yes'"),  # type: ignore[arg-type]
     (lambda: commands.setpoint_command(3.0, 3.0, math.inf, BOUNDS), "setpoint psi must be a finite number, got inf"),
