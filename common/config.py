@@ -35,7 +35,15 @@ from uwbquad.common.constraints import (
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
 from uwbquad.common.model import VehicleParams
-from uwbquad.common.vocabulary import ControllerForm, Eq13Denominator, EstimatorKind, FixMode, NodeName, choices
+from uwbquad.common.vocabulary import (
+    ControllerForm,
+    Eq13Denominator,
+    EstimatorKind,
+    FixMode,
+    NodeName,
+    RangingSchedule,
+    choices,
+)
 
 T = TypeVar("T")
 
@@ -98,6 +106,8 @@ class UwbConfig:
     zero_on_failure: bool = True           # Pozyx publishes a failed fix as (0, 0, 0)
     median_window: int = 0                 # moving median over the last k fixes; 0 = off (paper: 5)
     max_residual: float = 1.0              # m, a fix whose residual RMS exceeds this failed
+    schedule: RangingSchedule = RangingSchedule.ALL  # "all" anchors per round, or one anchor per "slot"
+    slot_time: float = 0.0                 # s per slot of the "slot" schedule; 0: 1/rate_hz shared by the anchors
 
     def __post_init__(self) -> None:
         if len(self.anchors) == 0:
@@ -115,12 +125,20 @@ class UwbConfig:
         POSITIVE.check("uwb.max_residual", self.max_residual)
         _member("uwb.fix_mode", FixMode, self.fix_mode)
         COUNT.check("uwb.median_window", self.median_window)
+        _member("uwb.schedule", RangingSchedule, self.schedule)
+        NON_NEGATIVE.check("uwb.slot_time", self.slot_time)
         for a in self.occluded:
             if a not in ids:
                 raise ConfigError(f"uwb.occluded names anchor {a}, which is not among {ids}")
         for ev in self.occlusion_schedule:
             if ev.anchor_id not in ids:
                 raise ConfigError(f"uwb.occlusion_schedule names anchor {ev.anchor_id}, not among {ids}")
+
+    @property
+    def slot_period(self) -> float:
+        """s between two ranges of the "slot" schedule: slot_time, or 1/rate_hz over the anchors when 0
+        (a cycle through every anchor then lasts one round, and the fix keeps the round's rate)."""
+        return self.slot_time if self.slot_time > 0 else 1.0 / (self.rate_hz * len(self.anchors))
 
 
 @dataclass(frozen=True)

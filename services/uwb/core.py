@@ -4,8 +4,9 @@ median pre-filter). Pure: no I/O, no clock; randomness from the Generator it is 
 
 Paired Monte Carlo: every step draws the same random numbers in the same order whatever happens
 (occlusion, dropouts, failures, tag position): 2n standard normals, n chi-square(3) variates, n + 1
-uniforms for n anchors. So two flights with one seed see the same noise on the LOS anchors even
-when one of them has an anchor occluded, and their trajectories may differ freely.
+uniforms for n anchors ("all" schedule, `step`); 2 standard normals, 1 chi-square(3) variate and 2
+uniforms per slot ("slot" schedule, `step_slot`). So two flights with one seed see the same noise on
+the LOS anchors even when one of them has an anchor occluded, and their trajectories may differ freely.
 """
 
 from __future__ import annotations
@@ -95,6 +96,9 @@ class UwbCore:
         self._events = sorted(cfg.occlusion_schedule, key=lambda ev: ev.t)
         self._next_event = 0
         self._window: deque[np.ndarray] = deque(maxlen=max(cfg.median_window, 1))
+        self._slot = 0  # slots ranged so far ("slot" schedule): the next anchor is ids[_slot % n]
+        self._cycle_ranges = np.zeros(n)
+        self._cycle_valid = np.zeros(n, dtype=bool)
 
     @property
     def n_anchors(self) -> int:
@@ -164,12 +168,55 @@ class UwbCore:
         valid = uniforms[:n] >= p_miss
         ranges = np.where(valid, np.maximum(measured, 0.0), 0.0)
 
+        published, n_used, residual, filtered, raw, reason = self._fix(ranges, valid, float(uniforms[n]))
+        return UwbOutput(t, self.ids, _readonly(ranges), _readonly(valid), _readonly(occ), published, n_used,
+                         residual, filtered, raw, reason)
+
+    def step_slot(self, t: float, tag_position: np.ndarray) -> UwbOutput:
+        """One slot of the "slot" schedule at time t (s): the next anchor in turn (ids order) ranges to
+        the tag at tag_position (m, ENU). The output holds that one anchor's range; the slot that
+        completes a cycle through every anchor also multilaterates the cycle's ranges (each taken at
+        its own slot, so a moving tag blurs the fix as on real radios) and publishes the fix as `step`
+        does; the other slots publish none (fix None, reason "pending")."""
+        tag = np.asarray(tag_position, dtype=float)
+        if tag.shape != (3,) or not np.all(np.isfinite(tag)):
+            raise ConfigError(f"tag_position must be 3 finite numbers (m, ENU), got {tag_position!r}")
+        self._apply_schedule(t)
+        cfg, rng, n = self.cfg, self.rng, len(self.ids)
+        normals = rng.standard_normal(2)  # fixed draws per slot, as in `step`
+        chi2 = float(rng.chisquare(3.0))
+        uniforms = rng.random(2)
+        i = self._slot % n
+        self._slot += 1
+        occ = bool(self._occluded[i])
+        true = float(np.linalg.norm(tag - self.positions[i]))
+        z = abs(float(normals[1]))
+        excess = float(self._spread[i]) * (z / np.sqrt(chi2 / 3.0) if self._heavy[i] else z)
+        measured = true + cfg.range_noise_std * float(normals[0]) + (float(self._bias[i]) + excess if occ else 0.0)
+        p_los = cfg.range_dropout
+        p_miss = 1.0 - (1.0 - p_los) * (1.0 - float(self._nlos_dropout[i])) if occ else p_los
+        valid = bool(uniforms[0] >= p_miss)
+        value = max(measured, 0.0) if valid else 0.0
+        self._cycle_ranges[i], self._cycle_valid[i] = value, valid
+        one = (self.ids[i],)
+        r, v, o = _readonly(np.array([value])), _readonly(np.array([valid])), _readonly(np.array([occ]))
+        if i < n - 1:
+            return UwbOutput(t, one, r, v, o, None, 0, 0.0, False, None, "pending")
+        published, n_used, residual, filtered, raw, reason = self._fix(
+            self._cycle_ranges.copy(), self._cycle_valid.copy(), float(uniforms[1]))
+        return UwbOutput(t, one, r, v, o, published, n_used, residual, filtered, raw, reason)
+
+    def _fix(self, ranges: np.ndarray, valid: np.ndarray,
+             u_fail: float) -> tuple[np.ndarray | None, int, float, bool, np.ndarray | None, str]:
+        """Multilaterate, apply the firmware's failures (u_fail: the uniform deciding a late fix),
+        zeros on failure and the moving median: (published, n_used, residual_rms, filtered, raw, reason)."""
+        cfg = self.cfg
         sol: Fix = self.multilaterator.solve(ranges, valid)
         if not sol.ok:
             reason = sol.reason
         elif sol.residual_rms > cfg.max_residual:
             reason = "residual"
-        elif uniforms[n] < cfg.fix_fail_prob:
+        elif u_fail < cfg.fix_fail_prob:
             reason = "late"
         else:
             reason = "ok"
@@ -186,8 +233,7 @@ class UwbCore:
             self._window.append(published)
             published = _readonly(_median(self._window))
             filtered = True
-        return UwbOutput(t, self.ids, _readonly(ranges), _readonly(valid), _readonly(occ), published, n_used,
-                         residual, filtered, raw, reason)
+        return published, n_used, residual, filtered, raw, reason
 
 
 def _median(window: deque[np.ndarray]) -> np.ndarray:

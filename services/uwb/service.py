@@ -11,7 +11,8 @@ from uwbquad.common.config import UwbConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
 from uwbquad.common.messages import AnchorCommand, AnchorLayout, RangeSet, TruthState, UwbFix
-from uwbquad.services.uwb.core import UwbCore
+from uwbquad.common.vocabulary import RangingSchedule
+from uwbquad.services.uwb.core import UwbCore, UwbOutput
 
 log = logging.getLogger(__name__)
 
@@ -19,7 +20,10 @@ LAYOUT_PERIOD = 1.0  # s between AnchorLayout publications
 
 
 class UwbService:
-    """Publishes ranges and the fix at cfg.rate_hz from the latest true position; applies AnchorCommands.
+    """Publishes ranges and the fix from the latest true position; applies AnchorCommands. Schedule
+    "all": every anchor's range in one RangeSet at cfg.rate_hz, with the fix. Schedule "slot": one
+    anchor's range per RangeSet every cfg.slot_period s, in turn, each with its own stamp, and the fix
+    of each completed cycle.
     Ticks at whole periods of mission time, and the occlusion schedule counts mission time, so a
     service restarted mid-mission keeps the mission's schedule."""
 
@@ -29,7 +33,12 @@ class UwbService:
         self.tag: np.ndarray | None = None
         bus.subscribe(Topic.TRUTH, TruthState, self._on_truth)
         bus.subscribe(Topic.ANCHOR_CMD, AnchorCommand, self._on_anchor_cmd)
-        bus.every(1.0 / cfg.rate_hz, self._tick, start=bus.mission_tick(1.0 / cfg.rate_hz))
+        if cfg.schedule == RangingSchedule.SLOT:
+            # One anchor per slot, each range with its own stamp; the fix once per cycle of the anchors.
+            slot = cfg.slot_period
+            bus.every(slot, self._tick_slot, start=bus.mission_tick(slot))
+        else:
+            bus.every(1.0 / cfg.rate_hz, self._tick, start=bus.mission_tick(1.0 / cfg.rate_hz))
         bus.every(LAYOUT_PERIOD, self._publish_layout, start=bus.now())
 
     def _on_truth(self, truth: TruthState) -> None:
@@ -49,7 +58,14 @@ class UwbService:
     def _tick(self, t: float) -> None:
         if self.tag is None:
             return  # no truth yet: nothing to range to
-        out = self.core.step(self.bus.mission_time(t), self.tag)
+        self._publish(t, self.core.step(self.bus.mission_time(t), self.tag))
+
+    def _tick_slot(self, t: float) -> None:
+        if self.tag is None:
+            return
+        self._publish(t, self.core.step_slot(self.bus.mission_time(t), self.tag))
+
+    def _publish(self, t: float, out: UwbOutput) -> None:
         self.bus.publish(Topic.RANGES, RangeSet(
             stamp=t, anchor_ids=list(out.anchor_ids), ranges=[float(r) for r in out.ranges],
             valid=[bool(v) for v in out.valid], nlos=[bool(v) for v in out.nlos]))
