@@ -19,7 +19,9 @@ from typing import Any, TypeVar
 
 from uwbquad.common.constraints import (
     COUNT,
+    FALSE_ALARM,
     FINITE,
+    KERNEL_EFFICIENCY,
     LINK_DELAY,
     LINK_JITTER,
     LINK_LOSS,
@@ -197,6 +199,14 @@ class EstimatorConfig:
     mcc_product_norm: bool = False         # eq. 13's ||v||_A read as ||A v|| (the paper's notation), not sqrt(v'Av)
     init_from_first_fix: bool = True       # start (and restart after reset) at two agreeing real fixes
     relock_after: int = 40                 # MCC-KF steps with L_k < 1e-3, then re-initialise at a validated fix; 0 off
+    # The range estimator (kind "range_mcc"; docs/RANGE_FILTER.md): each range fused at its stamp.
+    range_dim: int = 2                     # 2: x, y at range_altitude; 3: x, y, z
+    range_altitude: float = 1.0            # m, the tag's altitude in 2D (the plant holds its start altitude)
+    range_std: float = 0.05                # m, line-of-sight range noise (uwb.range_noise_std)
+    range_accel_noise: float = 0.5         # m/s^2/sqrt(Hz), white acceleration of the constant-velocity model
+    range_kernel_efficiency: float = 0.95  # Gaussian efficiency that sets the kernel size (1: no kernel)
+    range_gate_prob: float = 1e-4          # false-rejection probability of the chi-square gate (0: no gate)
+    range_estimate_biases: bool = True     # a bias state per anchor
 
     def __post_init__(self) -> None:
         _member("estimator.kind", EstimatorKind, self.kind)
@@ -218,6 +228,13 @@ class EstimatorConfig:
         FINITE.check_all("estimator.initial_state", self.initial_state)
         COUNT.check("estimator.relock_after", self.relock_after)
         OPEN_PROBABILITY.check("estimator.gate_probability", self.gate_probability)
+        if self.range_dim not in (2, 3):
+            raise ConfigError(f"estimator.range_dim must be 2 or 3, got {self.range_dim!r}")
+        FINITE.check("estimator.range_altitude", self.range_altitude)
+        POSITIVE.check("estimator.range_std", self.range_std)
+        POSITIVE.check("estimator.range_accel_noise", self.range_accel_noise)
+        KERNEL_EFFICIENCY.check("estimator.range_kernel_efficiency", self.range_kernel_efficiency)
+        FALSE_ALARM.check("estimator.range_gate_prob", self.range_gate_prob)
 
     @property
     def measurement_noise(self) -> tuple[float, float, float, float, float]:

@@ -109,6 +109,8 @@ PROBABILITY = Constraint("probability", ge=0.0, le=1.0, noun="a probability")
 OPEN_PROBABILITY = Constraint("probability strictly between 0 and 1", gt=0.0, lt=1.0, noun="a probability")
 
 COUNT = Constraint("count", ge=0, integer=True)
+FALSE_ALARM = Constraint("false-alarm probability", ge=0.0, lt=1.0, noun="a probability")
+KERNEL_EFFICIENCY = Constraint("Gaussian efficiency of a robust kernel", gt=0.0, le=1.0)
 
 # Physical quantities with their unit.
 RANGE = Constraint("two-way range", unit="m", ge=0.0)

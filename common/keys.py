@@ -21,6 +21,7 @@ class Topic(StrEnum):
     FIX = "uwb/fix"                 # uwb -> estimator, dashboard
     ANCHORS = "uwb/anchors"         # uwb -> dashboard
     ESTIMATE = "estimate"           # estimator -> controller, dashboard
+    ANCHOR_HEALTH = "estimate/anchors"  # estimator (range_mcc) -> dashboard: per-anchor weight, bias, NLOS
     CMD = "cmd"                     # controller -> plant, estimator
     SETPOINT = "control/setpoint"   # dashboard/launcher -> controller
     ANCHOR_CMD = "control/anchor"   # dashboard -> uwb

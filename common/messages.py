@@ -34,6 +34,8 @@ from uwbquad.common.constraints import (
     NLOS_BIAS,
     NLOS_DROPOUT,
     NLOS_SPREAD,
+    NON_NEGATIVE,
+    PROBABILITY,
     RANGE,
     SIGMA,
     Constraint,
@@ -128,6 +130,30 @@ class Estimate(Message, tag="estimate"):
     trace_p: Finite
     accepted: bool
     fix_stamp: Finite
+
+
+class AnchorHealthSet(Message, tag="anchor_health"):
+    """The range estimator's view of each anchor after an update (services/estimator/range_filter.py,
+    "Per-anchor health"): weight in [0, 1] of its last range and mean weight over its window (1 before
+    any range); bias m (excess path) and its std m; nlos flag and its causes (NlosCause values, ","
+    joined, "" when not flagged); updates: ranges of it fused so far."""
+
+    TYPE: ClassVar[str] = "anchor_health"
+    estimator: str
+    anchor_ids: list[int]
+    weight: list[Annotated[float, PROBABILITY.meta]]
+    mean_weight: list[Annotated[float, PROBABILITY.meta]]
+    bias: list[Finite]
+    bias_std: list[Annotated[float, NON_NEGATIVE.meta]]
+    nlos: list[bool]
+    causes: list[str]
+    updates: list[Seq]
+
+    def check(self) -> None:
+        n = len(self.anchor_ids)
+        if not (len(self.weight) == len(self.mean_weight) == len(self.bias) == len(self.bias_std)
+                == len(self.nlos) == len(self.causes) == len(self.updates) == n):
+            raise MessageError("bad_shape", "anchor_health: per-anchor lists differ in length")
 
 
 class Command(Message, tag="cmd"):

@@ -116,7 +116,15 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.stats
 
-from uwbquad.common.constraints import COUNT, NON_NEGATIVE, POSITIVE, PROBABILITY, Constraint
+from uwbquad.common.constraints import (
+    COUNT,
+    FALSE_ALARM,
+    KERNEL_EFFICIENCY,
+    NON_NEGATIVE,
+    POSITIVE,
+    PROBABILITY,
+    Constraint,
+)
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.vocabulary import FixVerdict, Inflation, NlosCause
 
@@ -150,8 +158,6 @@ def kernel_size_for_efficiency(efficiency: float) -> float:
 
 
 # The filter's own rules on numbers (the shared ones are in common/constraints.py).
-_EFFICIENCY = Constraint("Gaussian efficiency of the kernel", gt=0.0, le=1.0)
-_FALSE_ALARM = Constraint("false-alarm probability", ge=0.0, lt=1.0, noun="a probability")
 _AT_LEAST_ONE = Constraint("count of one or more", ge=1, integer=True)
 _GROWTH = Constraint("inflation factor", gt=1.0)
 
@@ -195,9 +201,9 @@ class RangeFilterParams:
                      "reacquire_std", "max_short_bias", "settle_time", "nlos_bias_threshold"):
             POSITIVE.check(f"range_filter.{name}", getattr(self, name))
         NON_NEGATIVE.check("range_filter.bias_walk", self.bias_walk)
-        _EFFICIENCY.check("range_filter.kernel_efficiency", self.kernel_efficiency)
+        KERNEL_EFFICIENCY.check("range_filter.kernel_efficiency", self.kernel_efficiency)
         for name in ("gate_prob", "fix_false_alarm"):
-            _FALSE_ALARM.check(f"range_filter.{name}", getattr(self, name))
+            FALSE_ALARM.check(f"range_filter.{name}", getattr(self, name))
         for name in ("reject_weight", "nlos_weight_threshold"):
             PROBABILITY.check(f"range_filter.{name}", getattr(self, name))
         if not isinstance(self.estimate_biases, bool):

@@ -1,55 +1,114 @@
-"""Estimator service: fuses the UWB fix with the IMU attitude, predicting with the applied command."""
+"""Estimator service: fuses the UWB fix with the IMU attitude, predicting with the applied command;
+or, as kind "range_mcc", each UWB range at its own stamp (services/estimator/range_core.py)."""
 
 from __future__ import annotations
 
 import logging
+import math
+from dataclasses import replace
 
 import numpy as np
 
 from uwbquad.common.bus.base import Bus
 from uwbquad.common.config import EstimatorConfig
+from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
-from uwbquad.common.messages import Command, Estimate, EstimatorCommand, ImuSample, UwbFix
-from uwbquad.common.model import VehicleParams
+from uwbquad.common.messages import (
+    AnchorHealthSet,
+    AnchorLayout,
+    Command,
+    Estimate,
+    EstimatorCommand,
+    ImuSample,
+    RangeSet,
+    UwbFix,
+)
+from uwbquad.common.model import N_MEAS, VehicleParams
+from uwbquad.common.vocabulary import EstimatorKind
 from uwbquad.services.estimator.core import EstimatorCore
+from uwbquad.services.estimator.range_core import RangeEstimatorCore, RangeStep
 
 log = logging.getLogger(__name__)
+
+# Period indices are taken with this slack (fraction of a period) so stamps k h computed in floating
+# point fall in period k.
+_PERIOD_SLACK = 1e-6
 
 
 class EstimatorService:
     """One predict+update per UWB fix (the paper runs at the UWB rate); publishes the estimate with
-    its covariance and diagnostics. Switchable at run time between KF, MCC-KF and gated KF. When it
-    starts and re-initialises is the core's start rule (EstimatorCore); the shell tells it which
-    fixes failed (n_used == 0)."""
+    its covariance and diagnostics. Switchable at run time between KF, MCC-KF, gated KF and the range
+    estimator. When it starts and re-initialises is the core's start rule (EstimatorCore); the shell
+    tells it which fixes failed (n_used == 0).
+
+    Kind "range_mcc": every RangeSet is fused at its stamp (RangeEstimatorCore), and the AnchorHealthSet
+    published after it; an Estimate is published after the first set of each estimator period
+    (1/rate_hz), stamped with that set's stamp, so the controller (one discrete step per estimate)
+    runs at its rate whatever the ranging schedule. Switching between the fix kinds and range_mcc
+    restarts the core that takes over at its next validated fix."""
 
     def __init__(self, bus: Bus, cfg: EstimatorConfig, vehicle: VehicleParams | None = None):
         self.bus = bus
-        self.core = EstimatorCore(cfg, vehicle)
+        # The fix core never runs range_mcc; it holds the MCC-KF meanwhile (a switch back names its kind).
+        fix_kind = EstimatorKind.MCC_KF if cfg.kind == EstimatorKind.RANGE_MCC else cfg.kind
+        self.core = EstimatorCore(replace(cfg, kind=fix_kind), vehicle)
+        self.range_core = RangeEstimatorCore(cfg)
+        self.kind = EstimatorKind(cfg.kind)
         self.attitude = np.zeros(3)
+        self.rates = np.zeros(3)
         self.u = np.zeros(3)  # the command the plant is applying (it holds the latest one)
+        self._period_index: int | None = None  # of the last range_mcc Estimate
         bus.subscribe(Topic.IMU, ImuSample, self._on_imu)
         bus.subscribe(Topic.CMD, Command, self._on_cmd)
         bus.subscribe(Topic.FIX, UwbFix, self._on_fix)
+        bus.subscribe(Topic.RANGES, RangeSet, self._on_ranges)
+        bus.subscribe(Topic.ANCHORS, AnchorLayout, self._on_layout)
         bus.subscribe(Topic.ESTIMATOR_CMD, EstimatorCommand, self._on_estimator_cmd)
         self._report_state()
 
+    @property
+    def relocks(self) -> int:
+        """Re-initialisations at a validated fix after a lock-out (fix kinds) or while lost (range_mcc)."""
+        return self.core.relocks + self.range_core.relocks
+
     def _report_state(self) -> None:
-        self.bus.set_state(f"{self.core.kind} sigma={self.core.sigma:g}")
+        if self.kind == EstimatorKind.RANGE_MCC:
+            self.bus.set_state(f"{self.kind} efficiency={self.range_core.params.kernel_efficiency:g}")
+        else:
+            self.bus.set_state(f"{self.core.kind} sigma={self.core.sigma:g}")
 
     def _on_imu(self, imu: ImuSample) -> None:
         self.attitude = np.asarray(imu.attitude)
+        self.rates = np.asarray(imu.rates)
 
     def _on_cmd(self, cmd: Command) -> None:
         self.u = np.asarray(cmd.u)
 
     def _on_estimator_cmd(self, cmd: EstimatorCommand) -> None:
-        self.core.set_kind(cmd.kind, cmd.sigma)
-        if cmd.reset:
-            self.core.reset()
+        was_range = self.kind == EstimatorKind.RANGE_MCC
+        if cmd.kind == EstimatorKind.RANGE_MCC:
+            if not was_range or cmd.reset:
+                self.range_core.reset()
+                self._period_index = None
+        else:
+            self.core.set_kind(cmd.kind, cmd.sigma)
+            if was_range or cmd.reset:
+                self.core.reset()
+        self.kind = EstimatorKind(cmd.kind)
         log.info("estimator now %s (sigma %g)%s", cmd.kind, cmd.sigma, ", reset" if cmd.reset else "")
         self._report_state()
 
+    def _on_layout(self, layout: AnchorLayout) -> None:
+        try:
+            self.range_core.set_layout(layout.anchor_ids, np.reshape(layout.positions, (-1, 3)))
+        except ConfigError as exc:
+            log.warning("refused anchor layout: %s", exc)
+
     def _on_fix(self, fix: UwbFix) -> None:
+        if self.kind == EstimatorKind.RANGE_MCC:
+            if self.range_core.on_fix(fix.stamp, fix.position, fix.n_used) and self._period_index is None:
+                self._period_index = self._period(fix.stamp)  # the estimates keep the period grid
+            return
         # y = [phi, theta, psi, x, y]: attitude from the IMU, horizontal position from the fix.
         y = np.array([self.attitude[0], self.attitude[1], self.attitude[2], fix.position[0], fix.position[1]])
         out = self.core.step(fix.stamp, self.u, y, failed=fix.n_used == 0)
@@ -61,3 +120,43 @@ class EstimatorService:
             covariance=out.covariance.ravel().tolist(), innovation=d.innovation.tolist(), nis=float(d.nis),
             mcc_weight=float(d.mcc_weight), trace_p=float(d.trace_p), accepted=bool(d.accepted),
             fix_stamp=fix.stamp))
+
+    def _on_ranges(self, ranges: RangeSet) -> None:
+        if self.kind != EstimatorKind.RANGE_MCC:
+            return
+        try:
+            step = self.range_core.on_ranges(ranges.stamp, ranges.anchor_ids, ranges.ranges, ranges.valid)
+        except ConfigError as exc:
+            log.warning("refused ranges: %s", exc)
+            return
+        if not step.running:
+            return
+        self._publish_health(step.t)
+        index = self._period(step.t)
+        if self._period_index is not None and index <= self._period_index:
+            return
+        self._period_index = index
+        self._publish_range_estimate(step)
+
+    def _period(self, t: float) -> int:
+        return math.floor(t * self.core.cfg.rate_hz + _PERIOD_SLACK)
+
+    def _publish_range_estimate(self, step: RangeStep) -> None:
+        state, cov = self.range_core.estimate(self.attitude, self.rates)
+        weights = [u.weight for u in step.updates]
+        self.bus.publish(Topic.ESTIMATE, Estimate(
+            stamp=step.t, estimator=str(EstimatorKind.RANGE_MCC), state=state.tolist(),
+            covariance=cov.ravel().tolist(), innovation=[0.0] * N_MEAS,
+            nis=float(sum(u.whitened**2 for u in step.updates)),
+            mcc_weight=float(np.mean(weights)) if weights else 1.0, trace_p=float(np.trace(cov)),
+            accepted=any(u.accepted for u in step.updates), fix_stamp=step.t))
+
+    def _publish_health(self, t: float) -> None:
+        health = self.range_core.health()
+        self.bus.publish(Topic.ANCHOR_HEALTH, AnchorHealthSet(
+            stamp=t, estimator=str(EstimatorKind.RANGE_MCC), anchor_ids=[h.anchor_id for h in health],
+            weight=[1.0 if math.isnan(h.weight) else float(h.weight) for h in health],
+            mean_weight=[1.0 if math.isnan(h.mean_weight) else float(h.mean_weight) for h in health],
+            bias=[float(h.bias) for h in health], bias_std=[float(h.bias_std) for h in health],
+            nlos=[bool(h.nlos) for h in health], causes=[",".join(str(c) for c in h.nlos_causes) for h in health],
+            updates=[int(h.n_updates) for h in health]))
