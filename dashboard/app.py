@@ -269,7 +269,7 @@ class Dashboard:
         label = state.estimator_to_show(now)
         if label is not None:
             _show(self.controls.estimator, label)
-        self.scene.update_labels(state.anchor_states())
+        self.scene.update_labels(state.anchor_states(), state.anchor_health_labels())
         gate = gate_note(state.gate_report())
         if gate != self._gate_text:
             self._gate_text = gate

@@ -226,7 +226,7 @@ class SceneView:
                                            viser.LineSegmentsHandle]] = {}
         self.anchor_positions: dict[int, np.ndarray] = {}
         self._anchor_shown: dict[int, AnchorState] = {}
-        self._anchor_labelled: dict[int, AnchorState] = {}
+        self._anchor_labelled: dict[int, str] = {}  # the label text shown
         self.truth = Quadrotor(scene, "/truth", TRUTH_COLOUR, None)
         self.ghost = Quadrotor(scene, "/estimate", GHOST_COLOUR, 0.35)
         self.truth.visible = False
@@ -317,13 +317,17 @@ class SceneView:
             self.fixes.visible = True
 
 
-    def update_labels(self, states: dict[int, AnchorState]) -> None:
-        """Name each anchor's state in its label (a DOM update, so the caller does it at a low rate)."""
+    def update_labels(self, states: dict[int, AnchorState], health: dict[int, str] | None = None) -> None:
+        """Name each anchor's state in its label, with the range estimator's view of it (`health`, by
+        anchor) beside it (a DOM update, so the caller does it at a low rate)."""
         for aid, state in states.items():
             nodes = self.anchor_nodes.get(aid)
-            if nodes is not None and self._anchor_labelled.get(aid) != state:
-                nodes[1].text = f"anchor {aid}: {state.value}"
-                self._anchor_labelled[aid] = state
+            text = f"anchor {aid}: {state.value}"
+            if health and health.get(aid):
+                text += f" | {health[aid]}"
+            if nodes is not None and self._anchor_labelled.get(aid) != text:
+                nodes[1].text = text
+                self._anchor_labelled[aid] = text
 
 
 def _set_segments(handle: viser.LineSegmentsHandle, points: np.ndarray, colours: np.ndarray | None) -> None:

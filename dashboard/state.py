@@ -29,6 +29,7 @@ from uwbquad.common.config import StackConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
 from uwbquad.common.messages import (
+    AnchorHealthSet,
     AnchorLayout,
     Estimate,
     Message,
@@ -225,6 +226,7 @@ class DashboardState:
         self.estimate: Estimate | None = None
         self.ranges: RangeSet | None = None
         self.layout: AnchorLayout | None = None
+        self.anchor_health: AnchorHealthSet | None = None  # the range estimator's, latest
         self.reference: tuple[float, float, float] = (
             float(cfg.controller.reference[0]), float(cfg.controller.reference[1]), float(cfg.controller.reference[2]))
         self.fixes: deque[tuple[list[float], bool]] = deque(maxlen=FIX_HISTORY)
@@ -265,6 +267,7 @@ class DashboardState:
         bus.subscribe(Topic.FIX, UwbFix, self.on_fix)
         bus.subscribe(Topic.RANGES, RangeSet, self.on_ranges)
         bus.subscribe(Topic.ANCHORS, AnchorLayout, self.on_layout)
+        bus.subscribe(Topic.ANCHOR_HEALTH, AnchorHealthSet, self.on_anchor_health)
         bus.subscribe(Topic.SETPOINT, Setpoint, self.on_setpoint)
         bus.subscribe(Topic.HEALTH, ServiceHealth, lambda m: self.on_health(m, bus.now()), service="*")
         bus.watch_liveliness(self.on_liveliness)
@@ -313,6 +316,24 @@ class DashboardState:
             self.bounds = room_bounds(p)
             self._room_changed = True
         self.layout_changed = True
+
+    def on_anchor_health(self, m: AnchorHealthSet) -> None:
+        self.anchor_health = m
+
+    def anchor_health_labels(self) -> dict[int, str]:
+        """Per anchor, the range estimator's view of it as shown beside the anchor: its last weight,
+        its estimated bias +- std (m), and "NLOS (causes)" when flagged. Empty unless the estimate
+        shown is the range estimator's (another kind's would be stale)."""
+        h, est = self.anchor_health, self.estimate
+        if h is None or est is None or est.estimator != EstimatorKind.RANGE_MCC:
+            return {}
+        out = {}
+        for i, aid in enumerate(h.anchor_ids):
+            text = f"w {h.weight[i]:.2f}, bias {h.bias[i]:+.2f} +- {h.bias_std[i]:.2f} m"
+            if h.nlos[i]:
+                text += f", NLOS ({h.causes[i]})" if h.causes[i] else ", NLOS"
+            out[aid] = text
+        return out
 
     def on_setpoint(self, m: Setpoint) -> None:
         self.reference = (m.reference[0], m.reference[1], m.reference[2])

@@ -367,3 +367,24 @@ def test_requests_are_safe_to_queue_from_other_threads() -> None:
         th.join()
     assert s.drain(m.bus) == [] and s.sent == 200 and not s.pending()
     assert all(s.held(anchor_widget(i), m.now) for i in range(4))
+
+
+def test_the_range_estimators_anchor_health_is_shown_beside_each_anchor_only_while_it_runs() -> None:
+    cfg = quiet_config()
+    cfg = replace(cfg, estimator=replace(cfg.estimator, kind=EstimatorKind.RANGE_MCC))
+    m = start_mission(cfg)
+    m.fly(1.0)
+    before = m.state.anchor_health_labels()
+    assert set(before) == {a.id for a in cfg.uwb.anchors} and not any("NLOS" in t for t in before.values())
+    m.bus.publish(Topic.ANCHOR_CMD, AnchorCommand(stamp=m.now, anchor_id=2, occluded=True, nlos_bias=0.6,
+                                                  nlos_spread=0.0, nlos_dropout=0.0))
+    wait_until(m, lambda: m.state.anchor_health is not None and m.state.anchor_health.nlos[2], 20.0)
+    labels = m.state.anchor_health_labels()
+    assert set(labels) == {a.id for a in cfg.uwb.anchors}
+    assert "NLOS" in labels[2] and not any("NLOS" in labels[a] for a in labels if a != 2)
+    assert labels[0].startswith("w ") and "bias" in labels[0]
+    # Another estimator's estimates make the range estimator's health stale: not shown.
+    m.bus.publish(Topic.ESTIMATOR_CMD, EstimatorCommand(stamp=m.now, kind=EstimatorKind.MCC_KF, sigma=3.0,
+                                                        reset=False))
+    wait_until(m, lambda: m.state.estimate is not None and m.state.estimate.estimator == "mcc_kf", 5.0)
+    assert m.state.anchor_health_labels() == {}
