@@ -255,6 +255,10 @@ def _cmd_bench(ns: argparse.Namespace) -> int:
         from uwbquad.bench.paper import main as paper_main
 
         return paper_main(ns)
+    if ns.bench == "nlos":
+        from uwbquad.bench.nlos import main as nlos_main
+
+        return nlos_main(ns)
     from uwbquad.bench.sigma import main as sigma_main
 
     return sigma_main(ns)
@@ -376,7 +380,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/sim", metavar="DIR", help="folder for flight.csv and summary.json")
     p.set_defaults(func=_cmd_sim)
 
-    p = command(sub, "bench", help="benchmarks: perf, paper, sigma")
+    p = command(sub, "bench", help="benchmarks: perf, paper, sigma, nlos")
     bench = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
     bp = command(bench, "perf", help="end-to-end speeds and latencies, with ratios measured in one run")
     bp.add_argument("--json", metavar="FILE", help="also write the figures to this file")
@@ -406,6 +410,14 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--seconds", type=positive_seconds, default=60.0, help="simulated time of each flight, s")
     bp.add_argument("--jobs", type=positive_int, default=None, help="worker processes (default: all cores)")
     bp.add_argument("--out", default="results/sigma", metavar="DIR", help="folder for the sweep's results")
+    bp = command(bench, "nlos", help="robust estimation: NLOS, outage, delay and ranging-schedule scenarios, "
+                                       "every estimator on the same noise (issue 12)")
+    _add_config_arg(bp)
+    bp.add_argument("--seeds", type=at_least_two, default=30, help="paired seeds 0..N-1")
+    bp.add_argument("--seconds", type=positive_seconds, default=60.0, help="simulated time of each flight, s")
+    bp.add_argument("--only", default=None, metavar="LIST", help="comma-separated scenarios (default: all)")
+    bp.add_argument("--jobs", type=positive_int, default=None, help="worker processes (default: all cores)")
+    bp.add_argument("--out", default="results/nlos", metavar="DIR", help="folder for results.json, table.md, figures")
     p.set_defaults(func=_cmd_bench)
     return parser
 

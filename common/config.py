@@ -43,6 +43,7 @@ from uwbquad.common.vocabulary import (
     EstimatorKind,
     FixMode,
     NodeName,
+    RangeMotion,
     RangingSchedule,
     choices,
 )
@@ -203,7 +204,9 @@ class EstimatorConfig:
     range_dim: int = 2                     # 2: x, y at range_altitude; 3: x, y, z
     range_altitude: float = 1.0            # m, the tag's altitude in 2D (the plant holds its start altitude)
     range_std: float = 0.05                # m, line-of-sight range noise (uwb.range_noise_std)
+    range_motion: RangeMotion = RangeMotion.HOVER  # "hover" (eq. 4 with the IMU attitude) or "constant_velocity"
     range_accel_noise: float = 0.5         # m/s^2/sqrt(Hz), white acceleration of the constant-velocity model
+    range_hover_accel_noise: float = 0.1   # m/s^2/sqrt(Hz), what the hover model's input leaves unexplained
     range_kernel_efficiency: float = 0.95  # Gaussian efficiency that sets the kernel size (1: no kernel)
     range_gate_prob: float = 1e-4          # false-rejection probability of the chi-square gate (0: no gate)
     range_estimate_biases: bool = True     # a bias state per anchor
@@ -233,6 +236,8 @@ class EstimatorConfig:
         FINITE.check("estimator.range_altitude", self.range_altitude)
         POSITIVE.check("estimator.range_std", self.range_std)
         POSITIVE.check("estimator.range_accel_noise", self.range_accel_noise)
+        POSITIVE.check("estimator.range_hover_accel_noise", self.range_hover_accel_noise)
+        _member("estimator.range_motion", RangeMotion, self.range_motion)
         KERNEL_EFFICIENCY.check("estimator.range_kernel_efficiency", self.range_kernel_efficiency)
         FALSE_ALARM.check("estimator.range_gate_prob", self.range_gate_prob)
 

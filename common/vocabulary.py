@@ -34,6 +34,13 @@ class RangingSchedule(StrEnum):
     SLOT = "slot"  # one anchor per slot in turn, each range with its own stamp (plain TWR radios)
 
 
+class RangeMotion(StrEnum):
+    """The range estimator's motion model (services/estimator/range_core.py)."""
+
+    CONSTANT_VELOCITY = "constant_velocity"  # generic: white acceleration, no inputs (recordings)
+    HOVER = "hover"  # the paper's translation (eq. 4, altitude held) driven by the IMU attitude
+
+
 class Inflation(StrEnum):
     """What a range update of the range filter inflated (range_filter.py, "No lock-out")."""
 

@@ -14,14 +14,23 @@ No I/O, no clock. Time comes in with each call (s, bus time). Positions m ENU.
 - Fusion: `on_ranges` predicts to the set's stamp and fuses its valid ranges in order. A set stamped
   before the last one (reordered by a link) is fused without predicting back (its dt is taken as 0)
   and counted in `late_sets`.
-- Motion model: the generic constant-velocity one of range_filter.py (2D at a known altitude, or 3D).
-  The paper's hover model with the IMU attitude and the applied command is not yet a motion model of
-  this filter; the attitude channels of the 10-state are the IMU's own (`estimate`).
+- Motion model (cfg.range_motion): "constant_velocity", the generic model of range_filter.py (white
+  acceleration of density range_accel_noise); or "hover", the paper's translation at held altitude
+  (eq. 4, thrust f_T = m g / (cos phi cos theta); eq. 5 is its linearisation) driven by the IMU
+  attitude: a = g [cos psi tan theta + sin psi tan phi / cos theta,
+                   sin psi tan theta - cos psi tan phi / cos theta] (m/s^2, ENU),
+  held from each ImuSample to the next (`on_imu` predicts to each IMU stamp), with white acceleration
+  of density range_hover_accel_noise for what it leaves out (disturbances, IMU noise). The inner-loop
+  model with the applied command (eq. 6) is not used: the IMU attitude is measured at 100 Hz.
+  The attitude channels of the 10-state are the IMU's own (`estimate`).
 """
 
 from __future__ import annotations
 
+import bisect
+import copy
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -29,7 +38,8 @@ import numpy as np
 
 from uwbquad.common.config import EstimatorConfig
 from uwbquad.common.errors import ConfigError
-from uwbquad.common.model import N_STATE, PHI, PSI, THETA, X, Y
+from uwbquad.common.model import GRAVITY, N_STATE, PHI, PSI, THETA, X, Y
+from uwbquad.common.vocabulary import RangeMotion
 from uwbquad.services.estimator.range_filter import (
     AnchorHealth,
     RangeFilter,
@@ -40,12 +50,23 @@ from uwbquad.services.estimator.range_filter import (
 # The window (in estimator periods, 1/rate_hz) of ranges a fix is checked against: a round of the
 # "all" schedule has the fix's own stamp, a cycle of the "slot" schedule spans one period before it.
 FIX_WINDOW = 1.5
+INPUT_HISTORY = 400  # IMU samples kept (4 s at 100 Hz): ranges later than that are fused with the oldest
 _RATE_INDICES = (PHI + 1, THETA + 1, PSI + 1)  # phi_dot, theta_dot, psi_dot follow their angles
+
+
+def hover_acceleration(attitude: np.ndarray, g: float = GRAVITY) -> np.ndarray:
+    """Horizontal acceleration (m/s^2, ENU x, y) of eq. 4 at held altitude for attitude [phi, theta,
+    psi] (rad, ZYX): the thrust m g / (cos phi cos theta) tilted by the attitude."""
+    phi, theta, psi = (float(v) for v in attitude[:3])
+    tp, tt, ct = math.tan(phi), math.tan(theta), math.cos(theta)
+    c, s = math.cos(psi), math.sin(psi)
+    return np.array([g * (c * tt + s * tp / ct), g * (s * tt - c * tp / ct)])
 
 
 def range_params(cfg: EstimatorConfig) -> RangeFilterParams:
     """The RangeFilter tuning that cfg selects (the rest are range_filter.py's documented defaults)."""
-    return RangeFilterParams(dim=cfg.range_dim, altitude=cfg.range_altitude, accel_noise=cfg.range_accel_noise,
+    q = cfg.range_hover_accel_noise if cfg.range_motion == RangeMotion.HOVER else cfg.range_accel_noise
+    return RangeFilterParams(dim=cfg.range_dim, altitude=cfg.range_altitude, accel_noise=q,
                              range_std=cfg.range_std, estimate_biases=cfg.range_estimate_biases,
                              kernel_efficiency=cfg.range_kernel_efficiency, gate_prob=cfg.range_gate_prob)
 
@@ -72,6 +93,9 @@ class RangeEstimatorCore:
         self._latest: dict[int, tuple[float, float]] = {}  # anchor -> (stamp s, range m), valid ranges only
         self._running = False
         self._t: float | None = None
+        # (stamp s, acceleration m/s^2 (2,)) of the hover model, each held until the next.
+        self._inputs: deque[tuple[float, np.ndarray]] = deque(maxlen=INPUT_HISTORY)
+        self.hover = cfg.range_motion == RangeMotion.HOVER
         self.relocks = 0
         self.late_sets = 0
 
@@ -109,6 +133,39 @@ class RangeEstimatorCore:
         self._t = None
         self._latest.clear()
 
+    def on_imu(self, t: float, attitude: np.ndarray, g: float = GRAVITY) -> None:
+        """An IMU attitude [phi, theta, psi] (rad) at t (s): with the hover model, its acceleration holds
+        from t until the next sample's stamp (kept for INPUT_HISTORY s, so late ranges are fused at their
+        own stamp with the inputs that applied then)."""
+        if not self.hover:
+            return
+        if self._inputs and t < self._inputs[-1][0]:
+            return  # out of order: the inputs stay sorted by stamp
+        self._inputs.append((t, hover_acceleration(attitude, g)))
+
+    def _advance(self, f: RangeFilter, t_from: float, t_to: float) -> None:
+        """Predict f from t_from to t_to (s), piecewise under the held inputs of the hover model."""
+        if not self.hover or not self._inputs:
+            f.predict(t_to - t_from)
+            return
+        d = self.params.dim
+        times = [ti for ti, _ in self._inputs]
+        k = max(bisect.bisect_right(times, t_from) - 1, 0)  # the input in force at t_from (or the oldest)
+        t = t_from
+        while t < t_to:
+            nxt = times[k + 1] if k + 1 < len(times) else math.inf
+            end = min(nxt, t_to)
+            a = self._inputs[k][1]
+            f.predict(end - t, a if d == 2 else np.append(a, 0.0))
+            t = end
+            if end == nxt:
+                k += 1
+
+    @property
+    def input_time(self) -> float | None:
+        """Stamp of the latest hover-model input (s), None without one."""
+        return self._inputs[-1][0] if self.hover and self._inputs else None
+
     def on_ranges(self, t: float, anchor_ids: Sequence[int], ranges: Sequence[float],
                   valid: Sequence[bool]) -> RangeStep:
         """Fuse one RangeSet taken at t (s): predict to t, then each valid range to a known anchor."""
@@ -125,7 +182,7 @@ class RangeEstimatorCore:
         if t < self._t:
             self.late_sets += 1
         else:
-            f.predict(t - self._t)
+            self._advance(f, self._t, t)
             self._t = t
         updates = tuple(f.update_range(a, r, self._positions[a]) for a, r in known)
         return RangeStep(t, updates, True)
@@ -154,13 +211,19 @@ class RangeEstimatorCore:
         self._t = t if self._t is None else max(self._t, t)
         return True
 
-    def estimate(self, attitude: np.ndarray, rates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def estimate(self, attitude: np.ndarray, rates: np.ndarray,
+                 ahead_to: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(state (10,), covariance (10, 10)) in common.model's order: x, x_dot, y, y_dot from the filter
         (position m, velocity m/s ENU, their covariance), phi, theta, psi and their rates from the IMU
-        (rad, rad/s) with variance r_attitude. Only while running."""
+        (rad, rad/s) with variance r_attitude. With `ahead_to` (s) later than the last range, the belief
+        predicted there under the hover model's inputs, the filter itself unchanged (ranges that come
+        late are still fused at their own stamps). Only while running."""
         f = self._filter
         if f is None or not self._running:
             raise ConfigError("the range estimator has not started (no validated fix yet)")
+        if ahead_to is not None and self._t is not None and ahead_to > self._t:
+            f = copy.deepcopy(f)
+            self._advance(f, self._t, ahead_to)
         e = f.estimate()
         d = self.params.dim
         x = np.zeros(N_STATE)

@@ -97,8 +97,10 @@ it is absorbed. After an outage of minutes the filter alone re-acquires in secon
 to 5.7 s, 3 seeds; a validated fix at once), but once its error passes the 20 m cap of its position
 std (an outage of tens of minutes) it cannot: `wants_fix` is up, and a validated fix restores it.
 
-Only the generic constant-velocity model is here; the paper's hover model with the IMU attitude and
-the applied command (common/model.py) as the motion model is not yet.
+The generic constant-velocity model is here; `predict` also takes a known acceleration, which is how
+the stack's shell (range_core.py) runs the paper's translation model with the IMU attitude as input
+(eq. 4 at held altitude). The inner-loop model with the applied command (eq. 6) is not used: the
+IMU's attitude at 100 Hz is fresher than a prediction of it.
 
 Pure: no I/O, no clock, no randomness. Inputs are validated at the edge (NaN, shape, unknown anchor ->
 ConfigError naming what); outputs are frozen dataclasses holding read-only arrays.
@@ -524,8 +526,11 @@ class RangeFilter:
                 f"unknown anchor {anchor_id!r}; this filter has anchors {list(self.anchor_ids)}") from None
 
     # ---- time update --------------------------------------------------------------------------
-    def predict(self, dt: float) -> None:
-        """Propagate by dt >= 0 s: constant velocity with white acceleration, biases random walks."""
+    def predict(self, dt: float, accel: object | None = None) -> None:
+        """Propagate by dt >= 0 s: constant velocity with white acceleration, biases random walks; with
+        `accel` (dim,) m/s^2 ENU, a known acceleration held over dt is added (p += v dt + a dt^2 / 2,
+        v += a dt: the hover model's input, e.g. eq. 4's thrust tilt from the IMU attitude); the
+        covariance is the same either way (the input is known)."""
         if isinstance(dt, bool) or not (isinstance(dt, numbers.Real) and math.isfinite(dt) and dt >= 0.0):
             raise ConfigError(f"dt must be a finite number of seconds >= 0, got {dt!r}")
         dt = float(dt)
@@ -533,6 +538,10 @@ class RangeFilter:
             return
         d, P = self._d, self._P
         self._x[:d] += dt * self._x[d:2 * d]
+        if accel is not None:
+            a = _as_position(accel, d, "acceleration")
+            self._x[:d] += 0.5 * dt * dt * a
+            self._x[d:2 * d] += dt * a
         # P <- F P F^T with F = [[I, dt I], [0, I]] on the motion block, by rows then columns.
         P[:d, :] += dt * P[d:2 * d, :]
         P[:, :d] += dt * P[:, d:2 * d]

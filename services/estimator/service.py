@@ -58,6 +58,7 @@ class EstimatorService:
         self.rates = np.zeros(3)
         self.u = np.zeros(3)  # the command the plant is applying (it holds the latest one)
         self._period_index: int | None = None  # of the last range_mcc Estimate
+        self._g = (vehicle or VehicleParams()).g
         bus.subscribe(Topic.IMU, ImuSample, self._on_imu)
         bus.subscribe(Topic.CMD, Command, self._on_cmd)
         bus.subscribe(Topic.FIX, UwbFix, self._on_fix)
@@ -80,6 +81,8 @@ class EstimatorService:
     def _on_imu(self, imu: ImuSample) -> None:
         self.attitude = np.asarray(imu.attitude)
         self.rates = np.asarray(imu.rates)
+        if self.kind == EstimatorKind.RANGE_MCC:
+            self.range_core.on_imu(imu.stamp, self.attitude, self._g)
 
     def _on_cmd(self, cmd: Command) -> None:
         self.u = np.asarray(cmd.u)
@@ -142,10 +145,13 @@ class EstimatorService:
         return math.floor(t * self.core.cfg.rate_hz + _PERIOD_SLACK)
 
     def _publish_range_estimate(self, step: RangeStep) -> None:
-        state, cov = self.range_core.estimate(self.attitude, self.rates)
+        # Predicted to the latest IMU sample: what the controller needs now when the ranges come late.
+        now = self.range_core.input_time
+        ahead = now if now is not None and now > step.t else step.t
+        state, cov = self.range_core.estimate(self.attitude, self.rates, ahead_to=ahead)
         weights = [u.weight for u in step.updates]
         self.bus.publish(Topic.ESTIMATE, Estimate(
-            stamp=step.t, estimator=str(EstimatorKind.RANGE_MCC), state=state.tolist(),
+            stamp=ahead, estimator=str(EstimatorKind.RANGE_MCC), state=state.tolist(),
             covariance=cov.ravel().tolist(), innovation=[0.0] * N_MEAS,
             nis=float(sum(u.whitened**2 for u in step.updates)),
             mcc_weight=float(np.mean(weights)) if weights else 1.0, trace_p=float(np.trace(cov)),
