@@ -267,7 +267,7 @@ def table_md(results: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def error_figure(outcomes: Sequence[Outcome], cells: Sequence[Scenario], path: Path) -> None:
+def error_figure(outcomes: Sequence[Outcome], cells: Sequence[Scenario], seconds: float, path: Path) -> None:
     """Median over seeds of the horizontal estimate error (m) against t (s), one panel per scenario."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -276,7 +276,7 @@ def error_figure(outcomes: Sequence[Outcome], cells: Sequence[Scenario], path: P
     cols = 2
     rows = math.ceil(len(cells) / cols)
     fig = Figure(figsize=(11.0, 2.4 * rows))
-    grid = np.arange(0.0, SECONDS, 0.05)
+    grid = np.arange(0.0, seconds, 0.05)
     for k, sc in enumerate(cells):
         ax = fig.add_subplot(rows, cols, k + 1)
         for est in ESTIMATORS:
@@ -286,7 +286,8 @@ def error_figure(outcomes: Sequence[Outcome], cells: Sequence[Scenario], path: P
             errs = np.stack([np.interp(grid, _col(r, "t"), np.hypot(_col(r, "est_x") - _col(r, "true_x"),
                                                                     _col(r, "est_y") - _col(r, "true_y")),
                                        left=np.nan, right=np.nan) for r in runs])
-            ax.plot(grid, np.nanmedian(errs, axis=0), lw=0.8, label=ESTIMATOR_LABEL[est])
+            seen = np.any(np.isfinite(errs), axis=0)  # before the first estimate: nothing to draw
+            ax.plot(grid[seen], np.nanmedian(errs[:, seen], axis=0), lw=0.8, label=ESTIMATOR_LABEL[est])
         if sc.interval is not None:
             ax.axvspan(*sc.interval, color="0.9")
         ax.set_yscale("log")
@@ -366,7 +367,7 @@ def run(base: StackConfig, seeds: Sequence[int], seconds: float, *, jobs: int, o
                                "range_mcc with kernel_efficiency 1 and no bias states"},
     }
     out.mkdir(parents=True, exist_ok=True)
-    error_figure(outcomes, cells, out / "error_over_time.png")
+    error_figure(outcomes, cells, seconds, out / "error_over_time.png")
     figures = ["error_over_time.png"]
     shown = next((sc for sc in cells if sc.name == "nlos1_b1_gauss"), None)
     if shown is not None:
