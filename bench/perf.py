@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from uwbquad.common.config import EstimatorConfig, StackConfig, UwbConfig
+from uwbquad.common.vocabulary import EstimatorKind
 
 GOAL_MCC_VS_FILTERPY = 0.3
 GOAL_MULTILATERATION_US = 50.0
@@ -61,7 +62,7 @@ def bench_estimators(number: int, repeat: int) -> dict[str, float]:
         MccKalmanFilter,
     )
 
-    cfg = EstimatorConfig()
+    cfg = EstimatorConfig(kind=EstimatorKind.MCC_KF)  # the paper's filters (the stack default is range_mcc)
     core = EstimatorCore(cfg)
     model: LinearModel = core.model
     u, y = _estimator_data(number, np.random.default_rng(0))

@@ -1,5 +1,7 @@
 """Configuration of every service and of the whole stack, with defaults that reproduce the paper's
-section VI-B experiment in SI units (see docs/FIDELITY.md for each conversion and choice).
+section VI-B experiment in SI units (see docs/FIDELITY.md for each conversion and choice), except the
+estimator kind: the stack flies the robust range estimator "range_mcc" (docs/RANGE_FILTER.md, measured
+by `bench nlos`); bench paper sets the paper's kinds explicitly.
 
 Load from JSON or TOML with `load_config(path)` or from a mapping with `from_dict(StackConfig, data)`:
 unknown keys, wrong types, wrong lengths and impossible values raise ConfigError naming the field.
@@ -186,7 +188,7 @@ GATED_PROCESS_NOISE = (1e-4, 1e-4, 1e-4, 1e-4, 5e-4, 2e-4, 5e-4, 2e-4, 5e-4, 2e-
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    kind: EstimatorKind = EstimatorKind.MCC_KF
+    kind: EstimatorKind = EstimatorKind.RANGE_MCC  # the stack's; bench paper flies the paper's kf and mcc_kf
     sigma: float = 3.0                     # MCC kernel size on the R^-1-weighted innovation norm
     mcc_denominator: Eq13Denominator = Eq13Denominator.IZANLOO
     rate_hz: float = 20.0                  # one predict+update per UWB fix (h = 0.05 s)

@@ -29,6 +29,7 @@ from uwbquad.common.messages import (
     Setpoint,
     TruthState,
 )
+from uwbquad.common.vocabulary import EstimatorKind
 from uwbquad.dashboard.app import Dashboard
 from uwbquad.dashboard.node import build_dashboard
 from uwbquad.flight.inprocess import InProcessStack, start_stack
@@ -104,7 +105,9 @@ def browser_config() -> StackConfig:
     """The default stack under a key root of its own, without the scheduled occlusion of anchor 2 at
     27 s (the tests occlude anchors themselves and must not see one they did not ask for)."""
     cfg = StackConfig()
-    return replace(cfg, root=f"test/browser/{uuid.uuid4().hex[:12]}", uwb=replace(cfg.uwb, occlusion_schedule=()))
+    # The paper's MCC-KF, as these tests were written for (the stack's default is range_mcc).
+    return replace(cfg, root=f"test/browser/{uuid.uuid4().hex[:12]}", uwb=replace(cfg.uwb, occlusion_schedule=()),
+                   estimator=replace(cfg.estimator, kind=EstimatorKind.MCC_KF))
 
 
 @pytest.fixture(scope="module")

@@ -39,3 +39,12 @@ def test_an_unknown_scenario_is_refused_in_one_line(tmp_path: Path, capsys: pyte
     assert main(["bench", "nlos", "--only", "fog", "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "fog" in err[0]
+
+
+def test_the_stack_defaults_to_range_mcc_while_bench_paper_flies_the_papers_estimators() -> None:
+    from uwbquad.bench import paper
+
+    assert StackConfig().estimator.kind == "range_mcc"
+    base = paper.paper_config(StackConfig())
+    flights = paper.build_flights(base, [paper.paper_row(base), *paper.extra_rows(base)], [0], 1.0)
+    assert {f.cfg.estimator.kind for f in flights} <= {"kf", "mcc_kf"}

@@ -49,9 +49,12 @@ COL = {name: i for i, name in enumerate(PLOT_COLUMNS)}
 
 
 def quiet_config(**uwb: object) -> StackConfig:
-    """The default stack without the scheduled occlusion of anchor 2 (tests occlude anchors themselves)."""
+    """The default stack without the scheduled occlusion of anchor 2 (tests occlude anchors themselves),
+    flying the paper's MCC-KF."""
     cfg = StackConfig()
-    return replace(cfg, uwb=replace(cfg.uwb, occlusion_schedule=(), **uwb))  # type: ignore[arg-type]
+    # The paper's MCC-KF, as these tests were written for (the stack's default is range_mcc).
+    return replace(cfg, uwb=replace(cfg.uwb, occlusion_schedule=(), **uwb),  # type: ignore[arg-type]
+                   estimator=replace(cfg.estimator, kind=EstimatorKind.MCC_KF))
 
 
 @dataclass

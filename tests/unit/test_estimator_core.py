@@ -18,7 +18,7 @@ from uwbquad.services.estimator.core import MAX_COAST_STEPS, EstimatorCore
 from uwbquad.services.estimator.filters import GatedKalmanFilter
 
 # Filtering from x0 on the first step, as the paper does, so the filter can be compared step by step.
-CFG = EstimatorConfig(init_from_first_fix=False)
+CFG = EstimatorConfig(kind="mcc_kf", init_from_first_fix=False)  # the paper's filters, not the stack default
 
 
 def filterpy_kf(x: np.ndarray = X0, P: np.ndarray = P0, R_used: np.ndarray = R) -> FilterpyKF:
