@@ -118,7 +118,10 @@ class Estimate(Message, tag="estimate"):
     """State estimate. state: the 10-state of common.model; covariance: 10x10 row-major;
     innovation: y - C x_pred over [phi, theta, psi, x, y]; nis: its R^-1-weighted squared norm for
     the MCC kernel (or S^-1 for the gate); mcc_weight: L_k (1 for the KF); accepted: the gate let
-    the fix in; fix_stamp: stamp of the fix this update used (for latency), -1 for none."""
+    the fix in; fix_stamp: stamp of the fix this update used (for latency), -1 for none. From the
+    range estimator (estimator "range_mcc"): innovation zeros (its innovations are per range),
+    nis the sum of the squared S-whitened innovations of the last RangeSet, mcc_weight their mean
+    correntropy weight, accepted: one of them was, fix_stamp: that set's stamp."""
 
     TYPE: ClassVar[str] = "estimate"
     estimator: str

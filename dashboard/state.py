@@ -302,7 +302,26 @@ class DashboardState:
         self.fixes.append((m.position, m.n_used == 0))
 
     def on_ranges(self, m: RangeSet) -> None:
-        self.ranges = m
+        """The latest range of each anchor: a set that names only some anchors (the "slot" schedule:
+        one anchor per set) updates theirs and keeps the others' last ones, so the anchors and rays do
+        not flicker to "no ranges yet" between slots."""
+        prev = self.ranges
+        if prev is None or set(m.anchor_ids) >= set(prev.anchor_ids):
+            self.ranges = m
+            return
+        ids, ranges = list(prev.anchor_ids), list(prev.ranges)
+        valid, nlos = list(prev.valid), list(prev.nlos)
+        where = {a: k for k, a in enumerate(ids)}
+        for i, a in enumerate(m.anchor_ids):
+            k = where.get(a)
+            if k is None:
+                ids.append(a)
+                ranges.append(m.ranges[i])
+                valid.append(m.valid[i])
+                nlos.append(m.nlos[i])
+            else:
+                ranges[k], valid[k], nlos[k] = m.ranges[i], m.valid[i], m.nlos[i]
+        self.ranges = RangeSet(stamp=m.stamp, anchor_ids=ids, ranges=ranges, valid=valid, nlos=nlos)
 
     def on_layout(self, m: AnchorLayout) -> None:
         """The UWB service's anchors are the truth: take their positions and occlusion."""

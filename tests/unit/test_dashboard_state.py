@@ -22,11 +22,12 @@ from uwbquad.common.messages import (
     Estimate,
     EstimatorCommand,
     LinkCommand,
+    RangeSet,
     ServiceHealth,
     Setpoint,
 )
 from uwbquad.common.model import N_MEAS
-from uwbquad.common.vocabulary import EstimatorKind, ServiceName
+from uwbquad.common.vocabulary import EstimatorKind, RangingSchedule, ServiceName
 from uwbquad.dashboard.panels import gate_note, services_table
 from uwbquad.dashboard.scene import AnchorState
 from uwbquad.dashboard.state import (
@@ -391,3 +392,16 @@ def test_the_range_estimators_anchor_health_is_shown_beside_each_anchor_only_whi
                                                         reset=False))
     wait_until(m, lambda: m.state.estimate is not None and m.state.estimate.estimator == "mcc_kf", 5.0)
     assert m.state.anchor_health_labels() == {}
+
+
+def test_one_range_per_slot_keeps_every_anchors_latest_range_on_the_page() -> None:
+    cfg = quiet_config(schedule=RangingSchedule.SLOT)
+    m = start_mission(cfg)
+    m.fly(1.0)
+    s = m.state
+    assert s.ranges is not None and sorted(s.ranges.anchor_ids) == sorted(a.id for a in cfg.uwb.anchors)
+    states = s.anchor_states()
+    assert set(states.values()) <= {AnchorState.LOS, AnchorState.DROPPED}  # never "no ranges yet" again
+    s.on_ranges(RangeSet(stamp=m.now, anchor_ids=[3], ranges=[0.0], valid=[False], nlos=[False]))
+    assert s.anchor_states()[3] == AnchorState.DROPPED
+    assert s.ranges is not None and len(s.ranges.anchor_ids) == len(cfg.uwb.anchors)
