@@ -385,6 +385,10 @@ def _cmd_bench(ns: argparse.Namespace) -> int:
                               config=config)
         print(paper.report(res, out))
         return 0
+    if ns.bench == "nlos":
+        from uwbquad.bench.nlos import main as nlos_main
+
+        return nlos_main(ns)
     from uwbquad.bench import sigma
 
     sweep = sigma.run_sigma(ns.seeds, out, jobs, sigmas=sigma.parse_grid(ns.sigmas, sigma.SIGMAS, "--sigmas"),
@@ -568,7 +572,7 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--out", required=True, metavar="DIR", help="the range-log folder to write")
     p.set_defaults(func=_cmd_convert)
 
-    p = command(sub, "bench", help="benchmarks: perf, paper, sigma")
+    p = command(sub, "bench", help="benchmarks: perf, paper, sigma, nlos")
     bench = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
     bp = command(bench, "perf", help="end-to-end speeds and latencies, with ratios measured in one run")
     bp.add_argument("--json", metavar="FILE", help="also write the figures to this file")
@@ -598,6 +602,14 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--seconds", type=positive_seconds, default=60.0, help="simulated time of each flight, s")
     bp.add_argument("--jobs", type=positive_int, default=None, help="worker processes (default: all cores)")
     bp.add_argument("--out", default="results/sigma", metavar="DIR", help="folder for the sweep's results")
+    bp = command(bench, "nlos", help="robust estimation: NLOS, outage, delay and ranging-schedule scenarios, "
+                                       "every estimator on the same noise")
+    _add_config_arg(bp)
+    bp.add_argument("--seeds", type=at_least_two, default=30, help="paired seeds 0..N-1")
+    bp.add_argument("--seconds", type=positive_seconds, default=60.0, help="simulated time of each flight, s")
+    bp.add_argument("--only", default=None, metavar="LIST", help="comma-separated scenarios (default: all)")
+    bp.add_argument("--jobs", type=positive_int, default=None, help="worker processes (default: all cores)")
+    bp.add_argument("--out", default="results/nlos", metavar="DIR", help="folder for results.json, table.md, figures")
     p.set_defaults(func=_cmd_bench)
     return parser
 

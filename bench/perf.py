@@ -37,6 +37,7 @@ import numpy as np
 from uwbquad.bench.montecarlo import check_output_dir
 from uwbquad.bench.paper import json_safe
 from uwbquad.common.config import EstimatorConfig, StackConfig, UwbConfig
+from uwbquad.common.vocabulary import EstimatorKind
 
 log = logging.getLogger(__name__)
 
@@ -213,7 +214,7 @@ def measure_filters(number: int, repeat: int) -> StepTimes:
     from uwbquad.services.estimator.core import EstimatorCore
     from uwbquad.services.estimator.filters import GatedKalmanFilter, KalmanFilter, LinearModel, MccKalmanFilter
 
-    cfg = EstimatorConfig()
+    cfg = EstimatorConfig(kind=EstimatorKind.MCC_KF)  # the paper's filters (the stack default is range_mcc)
     model: LinearModel = EstimatorCore(cfg).model
     u, y = _estimator_data(number, np.random.default_rng(0))
     x0 = np.array(cfg.initial_state)

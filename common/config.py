@@ -1,5 +1,7 @@
 """Configuration of every service and of the whole stack, with defaults that reproduce the paper's
-section VI-B experiment in SI units (see docs/FIDELITY.md for each conversion and choice).
+section VI-B experiment in SI units (see docs/FIDELITY.md for each conversion and choice), except the
+estimator kind: the stack flies the robust range estimator "range_mcc" (docs/RANGE_FILTER.md, measured
+by `bench nlos`); bench paper sets the paper's kinds explicitly.
 
 Load from JSON or TOML with `load_config(path)` or from a mapping with `from_dict(StackConfig, data)`:
 unknown keys, wrong types, wrong lengths and impossible values raise ConfigError naming the field.
@@ -19,7 +21,9 @@ from typing import Any, TypeVar
 
 from uwbquad.common.constraints import (
     COUNT,
+    FALSE_ALARM,
     FINITE,
+    KERNEL_EFFICIENCY,
     LINK_DELAY,
     LINK_JITTER,
     LINK_LOSS,
@@ -35,7 +39,16 @@ from uwbquad.common.constraints import (
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
 from uwbquad.common.model import VehicleParams
-from uwbquad.common.vocabulary import ControllerForm, Eq13Denominator, EstimatorKind, FixMode, NodeName, choices
+from uwbquad.common.vocabulary import (
+    ControllerForm,
+    Eq13Denominator,
+    EstimatorKind,
+    FixMode,
+    NodeName,
+    RangeMotion,
+    RangingSchedule,
+    choices,
+)
 
 T = TypeVar("T")
 
@@ -98,6 +111,8 @@ class UwbConfig:
     zero_on_failure: bool = True           # Pozyx publishes a failed fix as (0, 0, 0)
     median_window: int = 0                 # moving median over the last k fixes; 0 = off (paper: 5)
     max_residual: float = 1.0              # m, a fix whose residual RMS exceeds this failed
+    schedule: RangingSchedule = RangingSchedule.ALL  # "all" anchors per round, or one anchor per "slot"
+    slot_time: float = 0.0                 # s per slot of the "slot" schedule; 0: 1/rate_hz shared by the anchors
 
     def __post_init__(self) -> None:
         if len(self.anchors) == 0:
@@ -115,12 +130,20 @@ class UwbConfig:
         POSITIVE.check("uwb.max_residual", self.max_residual)
         _member("uwb.fix_mode", FixMode, self.fix_mode)
         COUNT.check("uwb.median_window", self.median_window)
+        _member("uwb.schedule", RangingSchedule, self.schedule)
+        NON_NEGATIVE.check("uwb.slot_time", self.slot_time)
         for a in self.occluded:
             if a not in ids:
                 raise ConfigError(f"uwb.occluded names anchor {a}, which is not among {ids}")
         for ev in self.occlusion_schedule:
             if ev.anchor_id not in ids:
                 raise ConfigError(f"uwb.occlusion_schedule names anchor {ev.anchor_id}, not among {ids}")
+
+    @property
+    def slot_period(self) -> float:
+        """s between two ranges of the "slot" schedule: slot_time, or 1/rate_hz over the anchors when 0
+        (a cycle through every anchor then lasts one round, and the fix keeps the round's rate)."""
+        return self.slot_time if self.slot_time > 0 else 1.0 / (self.rate_hz * len(self.anchors))
 
 
 @dataclass(frozen=True)
@@ -165,7 +188,7 @@ GATED_PROCESS_NOISE = (1e-4, 1e-4, 1e-4, 1e-4, 5e-4, 2e-4, 5e-4, 2e-4, 5e-4, 2e-
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    kind: EstimatorKind = EstimatorKind.MCC_KF
+    kind: EstimatorKind = EstimatorKind.RANGE_MCC  # the stack's; bench paper flies the paper's kf and mcc_kf
     sigma: float = 3.0                     # MCC kernel size on the R^-1-weighted innovation norm
     mcc_denominator: Eq13Denominator = Eq13Denominator.IZANLOO
     rate_hz: float = 20.0                  # one predict+update per UWB fix (h = 0.05 s)
@@ -181,6 +204,16 @@ class EstimatorConfig:
     relock_after: int = 40                 # MCC-KF steps with L_k < 1e-3, then re-initialise at a validated fix; 0 off
     position_timeout: float = 0.25         # s with no real fix (failed fixes only, no anchors): position lost; 0 off
     weight_timeout: float = 1.0            # s of real fixes all weighted or gated out: position lost; 0 off
+    # The range estimator (kind "range_mcc"; docs/RANGE_FILTER.md): each range fused at its stamp.
+    range_dim: int = 2                     # 2: x, y at range_altitude; 3: x, y, z
+    range_altitude: float = 1.0            # m, the tag's altitude in 2D (the plant holds its start altitude)
+    range_std: float = 0.05                # m, line-of-sight range noise (uwb.range_noise_std)
+    range_motion: RangeMotion = RangeMotion.HOVER  # "hover" (eq. 4 with the IMU attitude) or "constant_velocity"
+    range_accel_noise: float = 0.5         # m/s^2/sqrt(Hz), white acceleration of the constant-velocity model
+    range_hover_accel_noise: float = 0.1   # m/s^2/sqrt(Hz), what the hover model's input leaves unexplained
+    range_kernel_efficiency: float = 0.95  # Gaussian efficiency that sets the kernel size (1: no kernel)
+    range_gate_prob: float = 1e-4          # false-rejection probability of the chi-square gate (0: no gate)
+    range_estimate_biases: bool = True     # a bias state per anchor
 
     def __post_init__(self) -> None:
         _member("estimator.kind", EstimatorKind, self.kind)
@@ -204,6 +237,15 @@ class EstimatorConfig:
         NON_NEGATIVE.check("estimator.position_timeout", self.position_timeout)
         NON_NEGATIVE.check("estimator.weight_timeout", self.weight_timeout)
         OPEN_PROBABILITY.check("estimator.gate_probability", self.gate_probability)
+        if self.range_dim not in (2, 3):
+            raise ConfigError(f"estimator.range_dim must be 2 or 3, got {self.range_dim!r}")
+        FINITE.check("estimator.range_altitude", self.range_altitude)
+        POSITIVE.check("estimator.range_std", self.range_std)
+        POSITIVE.check("estimator.range_accel_noise", self.range_accel_noise)
+        POSITIVE.check("estimator.range_hover_accel_noise", self.range_hover_accel_noise)
+        _member("estimator.range_motion", RangeMotion, self.range_motion)
+        KERNEL_EFFICIENCY.check("estimator.range_kernel_efficiency", self.range_kernel_efficiency)
+        FALSE_ALARM.check("estimator.range_gate_prob", self.range_gate_prob)
 
     @property
     def measurement_noise(self) -> tuple[float, float, float, float, float]:

@@ -42,6 +42,7 @@ from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import (
     SCHEMA_VERSION,
     AnchorCommand,
+    AnchorHealthSet,
     AnchorLayout,
     Command,
     Estimate,
@@ -68,6 +69,7 @@ TOPIC_TYPES: dict[str, type[WireMessage]] = {
     Topic.TRUTH: TruthState, Topic.IMU: ImuSample, Topic.RANGES: RangeSet, Topic.FIX: UwbFix,
     Topic.ANCHORS: AnchorLayout, Topic.ESTIMATE: Estimate, Topic.CMD: Command, Topic.SETPOINT: Setpoint,
     Topic.ANCHOR_CMD: AnchorCommand, Topic.ESTIMATOR_CMD: EstimatorCommand, Topic.LINK_CMD: LinkCommand,
+    Topic.ANCHOR_HEALTH: AnchorHealthSet,
 }
 
 

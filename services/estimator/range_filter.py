@@ -97,8 +97,10 @@ it is absorbed. After an outage of minutes the filter alone re-acquires in secon
 to 5.7 s, 3 seeds; a validated fix at once), but once its error passes the 20 m cap of its position
 std (an outage of tens of minutes) it cannot: `wants_fix` is up, and a validated fix restores it.
 
-Only the generic constant-velocity model is here; the paper's hover model with the IMU attitude and
-the applied command (common/model.py) as the motion model is not yet.
+The generic constant-velocity model is here; `predict` also takes a known acceleration, which is how
+the stack's shell (range_core.py) runs the paper's translation model with the IMU attitude as input
+(eq. 4 at held altitude). The inner-loop model with the applied command (eq. 6) is not used: the
+IMU's attitude at 100 Hz is fresher than a prediction of it.
 
 Pure: no I/O, no clock, no randomness. Inputs are validated at the edge (NaN, shape, unknown anchor ->
 ConfigError naming what); outputs are frozen dataclasses holding read-only arrays.
@@ -112,40 +114,23 @@ import statistics
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import StrEnum
 
 import numpy as np
 import scipy.stats
 
+from uwbquad.common.constraints import (
+    COUNT,
+    FALSE_ALARM,
+    KERNEL_EFFICIENCY,
+    NON_NEGATIVE,
+    POSITIVE,
+    PROBABILITY,
+    Constraint,
+)
 from uwbquad.common.errors import ConfigError
+from uwbquad.common.vocabulary import FixVerdict, Inflation, NlosCause
 
 _WEIGHT_FLOOR = 1e-12  # R / w stays finite; below reject_weight anyway
-
-
-# The filter's name lists. They belong in common/vocabulary.py, which issue 11's helpers are rewriting
-# at the same time; they move there at merge (written once here meanwhile).
-class Inflation(StrEnum):
-    """What a range update inflated (module docstring, "No lock-out")."""
-
-    NONE = "none"
-    BIAS = "bias"      # this anchor's bias variance
-    MOTION = "motion"  # the position-velocity block of P
-
-
-class NlosCause(StrEnum):
-    """Why an anchor is flagged NLOS (module docstring, "Per-anchor health")."""
-
-    BIAS = "bias"      # b - 2 std(b) > nlos_bias_threshold
-    WEIGHT = "weight"  # windowed mean weight < nlos_weight_threshold
-    NOISE = "noise"    # its range noise is adapted
-
-
-class FixVerdict(StrEnum):
-    """validate_fix's verdict."""
-
-    OK = "ok"
-    TOO_FEW_RANGES = "too_few_ranges"
-    INCONSISTENT = "inconsistent"
 
 
 def welsch_efficiency(sigma: float) -> float:
@@ -174,14 +159,9 @@ def kernel_size_for_efficiency(efficiency: float) -> float:
     return math.sqrt(lo * hi)
 
 
-def _positive(name: str, value: float) -> None:
-    if not (math.isfinite(value) and value > 0):
-        raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
-
-
-def _nonneg(name: str, value: float) -> None:
-    if not (math.isfinite(value) and value >= 0):
-        raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
+# The filter's own rules on numbers (the shared ones are in common/constraints.py).
+_AT_LEAST_ONE = Constraint("count of one or more", ge=1, integer=True)
+_GROWTH = Constraint("inflation factor", gt=1.0)
 
 
 @dataclass(frozen=True)
@@ -221,29 +201,19 @@ class RangeFilterParams:
             raise ConfigError(f"range_filter.altitude must be finite, got {self.altitude!r}")
         for name in ("accel_noise", "range_std", "bias_prior_std", "velocity_prior_std", "max_position_std",
                      "reacquire_std", "max_short_bias", "settle_time", "nlos_bias_threshold"):
-            _positive(f"range_filter.{name}", getattr(self, name))
-        _nonneg("range_filter.bias_walk", self.bias_walk)
-        if not (0.0 < self.kernel_efficiency <= 1.0):
-            raise ConfigError(f"range_filter.kernel_efficiency must be in (0, 1], got {self.kernel_efficiency!r}")
+            POSITIVE.check(f"range_filter.{name}", getattr(self, name))
+        NON_NEGATIVE.check("range_filter.bias_walk", self.bias_walk)
+        KERNEL_EFFICIENCY.check("range_filter.kernel_efficiency", self.kernel_efficiency)
         for name in ("gate_prob", "fix_false_alarm"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and 0.0 <= v < 1.0):
-                raise ConfigError(f"range_filter.{name} must be in [0, 1), got {v!r}")
+            FALSE_ALARM.check(f"range_filter.{name}", getattr(self, name))
         for name in ("reject_weight", "nlos_weight_threshold"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and 0.0 <= v <= 1.0):
-                raise ConfigError(f"range_filter.{name} must be in [0, 1], got {v!r}")
+            PROBABILITY.check(f"range_filter.{name}", getattr(self, name))
         if not isinstance(self.estimate_biases, bool):
             raise ConfigError(f"range_filter.estimate_biases must be true or false, got {self.estimate_biases!r}")
         for name in ("irls_iterations", "bias_inflate_after", "motion_inflate_after", "nlos_window"):
-            v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 1):
-                raise ConfigError(f"range_filter.{name} must be an integer >= 1, got {v!r}")
-        if not (isinstance(self.max_nlos_anchors, int) and self.max_nlos_anchors >= 0):
-            raise ConfigError(f"range_filter.max_nlos_anchors must be an integer >= 0, got {self.max_nlos_anchors!r}")
-        if not (math.isfinite(self.motion_inflation) and self.motion_inflation > 1.0):
-            raise ConfigError(
-                f"range_filter.motion_inflation must be a finite number > 1, got {self.motion_inflation!r}")
+            _AT_LEAST_ONE.check(f"range_filter.{name}", getattr(self, name))
+        COUNT.check("range_filter.max_nlos_anchors", self.max_nlos_anchors)
+        _GROWTH.check("range_filter.motion_inflation", self.motion_inflation)
 
     @property
     def kernel_size(self) -> float:
@@ -556,8 +526,11 @@ class RangeFilter:
                 f"unknown anchor {anchor_id!r}; this filter has anchors {list(self.anchor_ids)}") from None
 
     # ---- time update --------------------------------------------------------------------------
-    def predict(self, dt: float) -> None:
-        """Propagate by dt >= 0 s: constant velocity with white acceleration, biases random walks."""
+    def predict(self, dt: float, accel: object | None = None) -> None:
+        """Propagate by dt >= 0 s: constant velocity with white acceleration, biases random walks; with
+        `accel` (dim,) m/s^2 ENU, a known acceleration held over dt is added (p += v dt + a dt^2 / 2,
+        v += a dt: the hover model's input, e.g. eq. 4's thrust tilt from the IMU attitude); the
+        covariance is the same either way (the input is known)."""
         if isinstance(dt, bool) or not (isinstance(dt, numbers.Real) and math.isfinite(dt) and dt >= 0.0):
             raise ConfigError(f"dt must be a finite number of seconds >= 0, got {dt!r}")
         dt = float(dt)
@@ -565,6 +538,10 @@ class RangeFilter:
             return
         d, P = self._d, self._P
         self._x[:d] += dt * self._x[d:2 * d]
+        if accel is not None:
+            a = _as_position(accel, d, "acceleration")
+            self._x[:d] += 0.5 * dt * dt * a
+            self._x[d:2 * d] += dt * a
         # P <- F P F^T with F = [[I, dt I], [0, I]] on the motion block, by rows then columns.
         P[:d, :] += dt * P[d:2 * d, :]
         P[:, :d] += dt * P[:, d:2 * d]

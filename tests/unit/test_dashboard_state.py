@@ -22,11 +22,12 @@ from uwbquad.common.messages import (
     Estimate,
     EstimatorCommand,
     LinkCommand,
+    RangeSet,
     ServiceHealth,
     Setpoint,
 )
 from uwbquad.common.model import N_MEAS
-from uwbquad.common.vocabulary import EstimatorKind, ServiceName
+from uwbquad.common.vocabulary import EstimatorKind, RangingSchedule, ServiceName
 from uwbquad.dashboard.panels import gate_note, services_table
 from uwbquad.dashboard.scene import AnchorState
 from uwbquad.dashboard.state import (
@@ -49,9 +50,12 @@ COL = {name: i for i, name in enumerate(PLOT_COLUMNS)}
 
 
 def quiet_config(**uwb: object) -> StackConfig:
-    """The default stack without the scheduled occlusion of anchor 2 (tests occlude anchors themselves)."""
+    """The default stack without the scheduled occlusion of anchor 2 (tests occlude anchors themselves),
+    flying the paper's MCC-KF."""
     cfg = StackConfig()
-    return replace(cfg, uwb=replace(cfg.uwb, occlusion_schedule=(), **uwb))  # type: ignore[arg-type]
+    # The paper's MCC-KF, as these tests were written for (the stack's default is range_mcc).
+    return replace(cfg, uwb=replace(cfg.uwb, occlusion_schedule=(), **uwb),  # type: ignore[arg-type]
+                   estimator=replace(cfg.estimator, kind=EstimatorKind.MCC_KF))
 
 
 @dataclass
@@ -382,3 +386,37 @@ def test_a_lost_position_is_the_first_line_of_the_header_in_red_and_the_estimato
     wait_until(m, lambda: m.state.position_alarm() is not None, 2.0)
     assert m.state.status_lines(m.now)[0].startswith(f"{POSITION_LOST_MARK} **POSITION LOST**")
     wait_until(m, lambda: "POSITION LOST" in getattr(m.state.health.get("estimator"), "state", ""), 3.0)
+
+
+def test_the_range_estimators_anchor_health_is_shown_beside_each_anchor_only_while_it_runs() -> None:
+    cfg = quiet_config()
+    cfg = replace(cfg, estimator=replace(cfg.estimator, kind=EstimatorKind.RANGE_MCC))
+    m = start_mission(cfg)
+    m.fly(1.0)
+    before = m.state.anchor_health_labels()
+    assert set(before) == {a.id for a in cfg.uwb.anchors} and not any("NLOS" in t for t in before.values())
+    m.bus.publish(Topic.ANCHOR_CMD, AnchorCommand(stamp=m.now, anchor_id=2, occluded=True, nlos_bias=0.6,
+                                                  nlos_spread=0.0, nlos_dropout=0.0))
+    wait_until(m, lambda: m.state.anchor_health is not None and m.state.anchor_health.nlos[2], 20.0)
+    labels = m.state.anchor_health_labels()
+    assert set(labels) == {a.id for a in cfg.uwb.anchors}
+    assert "NLOS" in labels[2] and not any("NLOS" in labels[a] for a in labels if a != 2)
+    assert labels[0].startswith("w ") and "bias" in labels[0]
+    # Another estimator's estimates make the range estimator's health stale: not shown.
+    m.bus.publish(Topic.ESTIMATOR_CMD, EstimatorCommand(stamp=m.now, kind=EstimatorKind.MCC_KF, sigma=3.0,
+                                                        reset=False))
+    wait_until(m, lambda: m.state.estimate is not None and m.state.estimate.estimator == "mcc_kf", 5.0)
+    assert m.state.anchor_health_labels() == {}
+
+
+def test_one_range_per_slot_keeps_every_anchors_latest_range_on_the_page() -> None:
+    cfg = quiet_config(schedule=RangingSchedule.SLOT)
+    m = start_mission(cfg)
+    m.fly(1.0)
+    s = m.state
+    assert s.ranges is not None and sorted(s.ranges.anchor_ids) == sorted(a.id for a in cfg.uwb.anchors)
+    states = s.anchor_states()
+    assert set(states.values()) <= {AnchorState.LOS, AnchorState.DROPPED}  # never "no ranges yet" again
+    s.on_ranges(RangeSet(stamp=m.now, anchor_ids=[3], ranges=[0.0], valid=[False], nlos=[False]))
+    assert s.anchor_states()[3] == AnchorState.DROPPED
+    assert s.ranges is not None and len(s.ranges.anchor_ids) == len(cfg.uwb.anchors)

@@ -66,7 +66,7 @@ def test_a_robust_filter_ends_the_5_s_loss_within_half_a_metre_of_where_it_began
 
 
 def test_failed_fixes_past_the_timeout_lose_the_position_and_only_a_validated_fix_takes_it_back() -> None:
-    cfg = StackConfig().estimator
+    cfg = replace(StackConfig().estimator, kind=EstimatorKind.MCC_KF)  # the fix estimators' core
     core = EstimatorCore(cfg)
     h, u, here = core.period, np.zeros(3), np.array([0.0, 0.0, 0.0, 2.0, 4.0])
     zeros = np.zeros(5)

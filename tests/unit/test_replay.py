@@ -59,7 +59,7 @@ def _cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str,
 def test_replay_with_the_recorded_estimator_reproduces_the_recorded_estimates(flight: Path) -> None:
     recorded = [decode(m.data, Estimate) for m in read_recording(flight).on("uwbquad/uav0/estimate")]
     result = replay(flight)
-    assert result.estimator == "mcc_kf"
+    assert result.estimator == StackConfig().estimator.kind
     assert len(result.estimates) == len(recorded) > 100
     for row, est in zip(result.estimates.tolist(), recorded, strict=True):
         assert row[0] == est.stamp
@@ -75,7 +75,7 @@ def test_replay_with_another_estimator_is_a_different_evaluated_run(flight: Path
     code, out, _ = _cli(["replay", str(flight), "--fast", "--estimator", "kf", "--out", str(tmp_path)], capsys)
     assert code == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["estimator"] == "kf" and summary["recorded_estimator"] == "mcc_kf"
+    assert summary["estimator"] == "kf" and summary["recorded_estimator"] == StackConfig().estimator.kind
     assert summary["vs_recorded"]["max_abs_diff_m"] > 0.01
     err = summary["horizontal_error"]
     assert err["n"] > 100 and 0 < err["median_m"] <= err["p95_m"] and err["rmse_m"] > 0
@@ -252,6 +252,9 @@ def test_a_node_following_the_replay_hears_what_a_dashboard_shows(which: str, fl
                                 (Topic.ESTIMATE, Estimate)):
             bus.subscribe(topic, msg_type, lambda m, t=topic: heard.__setitem__(t, heard.get(t, 0) + 1))
 
-    result = replay(flight if which == "mcap" else lias_log, observe=observe)
+    # The range log with the paper's MCC-KF: range_mcc does not start on this recording yet (its fix check
+    # expects calibrated ranges; the LIAS links read 0.16-0.31 m long).
+    result = (replay(flight, observe=observe) if which == "mcap"
+              else replay(lias_log, estimator="mcc_kf", observe=observe))
     assert heard[Topic.ESTIMATE] == result.summary["estimates"]
     assert heard[Topic.TRUTH] > 100 and heard[Topic.RANGES] > 100 and heard[Topic.ANCHORS] >= 1
