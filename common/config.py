@@ -20,9 +20,11 @@ from typing import Any, TypeVar
 from uwbquad.common.constraints import (
     COUNT,
     FINITE,
+    HEALTH_PERIOD,
     LINK_DELAY,
     LINK_JITTER,
     LINK_LOSS,
+    MAX_ANCHORS,
     NLOS_BIAS,
     NLOS_DROPOUT,
     NLOS_SPREAD,
@@ -30,7 +32,12 @@ from uwbquad.common.constraints import (
     OPEN_PROBABILITY,
     POSITIVE,
     PROBABILITY,
+    PROCESS_VARIANCE,
+    RATE,
     SIGMA,
+    STAMP_WINDOW,
+    SUBSTEPS,
+    VARIANCE,
 )
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
@@ -80,6 +87,10 @@ class OcclusionEvent:
         NON_NEGATIVE.check("occlusion event t", self.t)
 
 
+# A fix's residual RMS is about the ranging noise: a residual limit below 3 noise stds fails good fixes.
+RESIDUAL_NOISE_RATIO = 3.0
+
+
 @dataclass(frozen=True)
 class UwbConfig:
     anchors: tuple[AnchorConfig, ...] = field(default_factory=_default_anchors)
@@ -100,12 +111,12 @@ class UwbConfig:
     max_residual: float = 1.0              # m, a fix whose residual RMS exceeds this failed
 
     def __post_init__(self) -> None:
-        if len(self.anchors) == 0:
-            raise ConfigError("uwb.anchors must list at least one anchor")
+        if not 1 <= len(self.anchors) <= MAX_ANCHORS:
+            raise ConfigError(f"uwb.anchors must list 1 to {MAX_ANCHORS} anchors, got {len(self.anchors)}")
         ids = [a.id for a in self.anchors]
         if len(set(ids)) != len(ids):
             raise ConfigError(f"uwb.anchors has duplicate ids {ids}")
-        POSITIVE.check("uwb.rate_hz", self.rate_hz)
+        RATE.check("uwb.rate_hz", self.rate_hz)
         NON_NEGATIVE.check("uwb.range_noise_std", self.range_noise_std)
         PROBABILITY.check("uwb.range_dropout", self.range_dropout)
         NLOS_BIAS.check("uwb.nlos_bias", self.nlos_bias)
@@ -113,6 +124,10 @@ class UwbConfig:
         NLOS_DROPOUT.check("uwb.nlos_dropout", self.nlos_dropout)
         PROBABILITY.check("uwb.fix_fail_prob", self.fix_fail_prob)
         POSITIVE.check("uwb.max_residual", self.max_residual)
+        if self.max_residual < RESIDUAL_NOISE_RATIO * self.range_noise_std:
+            raise ConfigError(
+                f"uwb.max_residual ({self.max_residual:g} m) must be at least {RESIDUAL_NOISE_RATIO:g} x "
+                f"uwb.range_noise_std ({self.range_noise_std:g} m), or line-of-sight fixes fail")
         _member("uwb.fix_mode", FixMode, self.fix_mode)
         COUNT.check("uwb.median_window", self.median_window)
         for a in self.occluded:
@@ -151,9 +166,8 @@ class PlantConfig:
         POSITIVE.check("plant.cmd_timeout", self.cmd_timeout)
         FINITE.check_all("plant.initial_position", self.initial_position)
         FINITE.check("plant.initial_yaw", self.initial_yaw)
-        POSITIVE.check("plant.rate_hz", self.rate_hz)
-        if self.substeps < 1:
-            raise ConfigError(f"plant.substeps must be >= 1, got {self.substeps}")
+        RATE.check("plant.rate_hz", self.rate_hz)
+        SUBSTEPS.check("plant.substeps", self.substeps)
         NON_NEGATIVE.check("plant.accel_noise_std", self.accel_noise_std)
         NON_NEGATIVE.check("plant.attitude_noise_std", self.attitude_noise_std)
 
@@ -184,17 +198,17 @@ class EstimatorConfig:
         _member("estimator.kind", EstimatorKind, self.kind)
         _member("estimator.mcc_denominator", Eq13Denominator, self.mcc_denominator)
         SIGMA.check("estimator.sigma", self.sigma)
-        POSITIVE.check("estimator.rate_hz", self.rate_hz)
+        RATE.check("estimator.rate_hz", self.rate_hz)
         if len(self.process_noise) != 10:
             raise ConfigError(f"estimator.process_noise must have 10 entries, got {len(self.process_noise)}")
-        NON_NEGATIVE.check_all("estimator.process_noise", self.process_noise)
+        PROCESS_VARIANCE.check_all("estimator.process_noise", self.process_noise)
         if len(self.gated_process_noise) != 10:
             raise ConfigError(
                 f"estimator.gated_process_noise must have 10 entries, got {len(self.gated_process_noise)}")
-        NON_NEGATIVE.check_all("estimator.gated_process_noise", self.gated_process_noise)
-        POSITIVE.check("estimator.r_xy", self.r_xy)
-        POSITIVE.check("estimator.r_attitude", self.r_attitude)
-        POSITIVE.check("estimator.p0", self.p0)
+        PROCESS_VARIANCE.check_all("estimator.gated_process_noise", self.gated_process_noise)
+        VARIANCE.check("estimator.r_xy", self.r_xy)
+        VARIANCE.check("estimator.r_attitude", self.r_attitude)
+        VARIANCE.check("estimator.p0", self.p0)
         if len(self.initial_state) != 10:
             raise ConfigError(f"estimator.initial_state must have 10 entries, got {len(self.initial_state)}")
         FINITE.check_all("estimator.initial_state", self.initial_state)
@@ -223,7 +237,7 @@ class ControllerConfig:
     reference: tuple[float, float, float] = (2.0, 4.0, 0.0)   # x m, y m, psi rad
 
     def __post_init__(self) -> None:
-        POSITIVE.check("controller.rate_hz", self.rate_hz)
+        RATE.check("controller.rate_hz", self.rate_hz)
         if len(self.q_state) != 10:
             raise ConfigError(f"controller.q_state must have 10 entries, got {len(self.q_state)}")
         NON_NEGATIVE.check_all("controller.q_state", self.q_state)
@@ -236,6 +250,12 @@ class ControllerConfig:
 
 # Topics a link may name: every topic of messages (ALIVE holds liveliness tokens, which no link delays).
 LINK_TOPICS = frozenset(t.value for t in Topic if t is not Topic.ALIVE)
+CONTROL_PREFIX = "control/"
+
+
+def is_control_topic(topic: str) -> bool:
+    """Whether `topic` (a Topic value) carries commands (control/*): never subject to link emulation."""
+    return topic.startswith(CONTROL_PREFIX)
 
 
 @dataclass(frozen=True)
@@ -254,6 +274,9 @@ class LinkConfig:
         # Refused here, at load, rather than by the bus of a service once the stack runs.
         if self.topic not in LINK_TOPICS:
             raise ConfigError(f"{name}: topic must be one of {sorted(LINK_TOPICS)}, got {self.topic!r}")
+        if is_control_topic(self.topic):
+            raise ConfigError(f"{name}: control topics (control/*) are never emulated: a lossy one "
+                              "would lose the command that undoes it")
         LINK_DELAY.check(f"{name}.delay", self.delay)
         LINK_JITTER.check(f"{name}.jitter", self.jitter)
         LINK_LOSS.check(f"{name}.loss", self.loss)
@@ -266,9 +289,40 @@ class BusConfig:
     health_period: float = 1.0  # s between ServiceHealth publications
 
     def __post_init__(self) -> None:
-        POSITIVE.check("bus.max_future", self.max_future)
-        POSITIVE.check("bus.max_age", self.max_age)
-        POSITIVE.check("bus.health_period", self.health_period)
+        STAMP_WINDOW.check("bus.max_future", self.max_future)
+        STAMP_WINDOW.check("bus.max_age", self.max_age)
+        HEALTH_PERIOD.check("bus.health_period", self.health_period)
+
+
+@dataclass(frozen=True)
+class RoomConfig:
+    """The horizontal box (m, ENU) that setpoints and the reference must lie in. Left empty, x and y
+    are the anchors' bounding box grown by `margin` m (as the dashboard draws the room)."""
+
+    x: tuple[float, ...] = ()   # (min, max) m, or empty
+    y: tuple[float, ...] = ()   # (min, max) m, or empty
+    margin: float = 0.5         # m beyond the anchors, for an empty x or y
+
+    def __post_init__(self) -> None:
+        NON_NEGATIVE.check("room.margin", self.margin)
+        for name, pair in (("room.x", self.x), ("room.y", self.y)):
+            if len(pair) not in (0, 2):
+                raise ConfigError(f"{name} must be [min, max] in m or left out, got {list(pair)}")
+            FINITE.check_all(name, pair)
+            if len(pair) == 2 and not pair[0] < pair[1]:
+                raise ConfigError(f"{name} must be [min, max] with min < max, got {list(pair)}")
+
+    def box(self, anchors: tuple[AnchorConfig, ...]) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) m of the room of a vehicle with `anchors`."""
+        xs = [a.position[0] for a in anchors]
+        ys = [a.position[1] for a in anchors]
+        x = self.x if self.x else (min(xs) - self.margin, max(xs) + self.margin)
+        y = self.y if self.y else (min(ys) - self.margin, max(ys) + self.margin)
+        return (float(x[0]), float(x[1]), float(y[0]), float(y[1]))
+
+
+# The estimator steps once per fix: its model step h = 1 / estimator.rate_hz must be the fix period.
+RATE_TOLERANCE = 0.01
 
 
 @dataclass(frozen=True)
@@ -282,9 +336,33 @@ class StackConfig:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     links: tuple[LinkConfig, ...] = ()
     bus: BusConfig = field(default_factory=BusConfig)
+    room: RoomConfig = field(default_factory=RoomConfig)
 
     def __post_init__(self) -> None:
         COUNT.check("seed", self.seed)
+        # Fields each valid alone, impossible together.
+        est, uwb = self.estimator.rate_hz, self.uwb.rate_hz
+        if abs(est - uwb) > RATE_TOLERANCE * uwb:
+            raise ConfigError(f"estimator.rate_hz ({est:g} Hz) must equal uwb.rate_hz ({uwb:g} Hz): "
+                              "the estimator steps once per fix")
+        x_min, x_max, y_min, y_max = self.room_box
+        rx, ry = self.controller.reference[0], self.controller.reference[1]
+        if not (x_min <= rx <= x_max and y_min <= ry <= y_max):
+            raise ConfigError(f"controller.reference ({rx:g}, {ry:g}) m is outside the room (room: x in "
+                              f"[{x_min:g}, {x_max:g}] m, y in [{y_min:g}, {y_max:g}] m)")
+        if self.bus.health_period > self.bus.max_age:
+            raise ConfigError(f"bus.health_period ({self.bus.health_period:g} s) must not exceed bus.max_age "
+                              f"({self.bus.max_age:g} s): health would arrive stale")
+        for link in self.links:
+            if link.delay + 3.0 * link.jitter >= self.bus.max_age:
+                raise ConfigError(f"link {link.service}<-{link.topic}.delay + 3 x jitter "
+                                  f"({link.delay + 3.0 * link.jitter:g} s) must be below bus.max_age "
+                                  f"({self.bus.max_age:g} s): its messages would arrive stale")
+
+    @property
+    def room_box(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) m: where setpoints are accepted (room, from uwb.anchors)."""
+        return self.room.box(self.uwb.anchors)
 
 
 def _convert(tp: Any, value: Any, path: str) -> Any:

@@ -109,14 +109,30 @@ PROBABILITY = Constraint("probability", ge=0.0, le=1.0, noun="a probability")
 OPEN_PROBABILITY = Constraint("probability strictly between 0 and 1", gt=0.0, lt=1.0, noun="a probability")
 
 COUNT = Constraint("count", ge=0, integer=True)
+BOOT = Constraint("boot id of a publishing instance", ge=0, lt=2**31, integer=True)
+
+# Sizes: the most anchors one layout (or one round of ranges) may list; a real installation has a
+# handful, and the dashboard draws each one.
+MAX_ANCHORS = 64
 
 # Physical quantities with their unit.
 RANGE = Constraint("two-way range", unit="m", ge=0.0)
-SIGMA = Constraint("MCC kernel size sigma", gt=0.0)
-LINK_DELAY = Constraint("link delay", unit="s", ge=0.0)
-LINK_JITTER = Constraint("link jitter (std of the delay)", unit="s", ge=0.0)
+# sigma 1e9 is the KF limit the bench uses; 1e-300 made every weight exactly 0 (eq. 13).
+SIGMA = Constraint("MCC kernel size sigma", ge=1e-6, le=1e12)
+# Emulated links stay well inside the default bus.max_age (10 s), so a delayed message still counts.
+LINK_DELAY = Constraint("link delay", unit="s", ge=0.0, le=5.0)
+LINK_JITTER = Constraint("link jitter (std of the delay)", unit="s", ge=0.0, le=1.0)
 LINK_LOSS = Constraint("link loss probability", ge=0.0, le=1.0, noun="a probability")
 NLOS_BIAS = Constraint("NLOS bias (excess path when occluded)", unit="m", ge=0.0)
 NLOS_SPREAD = Constraint("NLOS spread (extra std when occluded)", unit="m", ge=0.0)
 NLOS_DROPOUT = Constraint("NLOS dropout (extra probability of a missing range)", ge=0.0, le=1.0,
                           noun="a probability")
+
+# Tunables of configuration (SI): outside these the services are dead or hang, not merely untuned.
+RATE = Constraint("rate", unit="Hz", gt=0.0, le=1000.0)
+VARIANCE = Constraint("variance (a diagonal covariance entry)", ge=1e-12, le=1e6)
+PROCESS_VARIANCE = Constraint("process noise variance", ge=0.0, le=1e6)
+# The propagation matrices grow as substeps squared (20000: 89 GiB); 200 is 20x the default 1 kHz.
+SUBSTEPS = Constraint("integration substeps per publication", ge=1, le=200, integer=True)
+HEALTH_PERIOD = Constraint("health period", unit="s", ge=0.01, le=60.0)
+STAMP_WINDOW = Constraint("stamp window", unit="s", gt=0.0, le=3600.0)

@@ -25,11 +25,13 @@ import msgspec
 from msgspec import inspect as mi
 
 from uwbquad.common.constraints import (
+    BOOT,
     COUNT,
     FINITE,
     LINK_DELAY,
     LINK_JITTER,
     LINK_LOSS,
+    MAX_ANCHORS,
     META_KEY,
     NLOS_BIAS,
     NLOS_DROPOUT,
@@ -51,15 +53,22 @@ Vec3 = Annotated[list[Finite], msgspec.Meta(min_length=3, max_length=3)]
 Vec5 = Annotated[list[Finite], msgspec.Meta(min_length=5, max_length=5)]
 Vec10 = Annotated[list[Finite], msgspec.Meta(min_length=10, max_length=10)]
 Vec100 = Annotated[list[Finite], msgspec.Meta(min_length=100, max_length=100)]
+Boot = Annotated[int, BOOT.meta]
+# Per-anchor lists hold at most MAX_ANCHORS entries (AnchorLayout.positions: 3 per anchor).
+PerAnchor = msgspec.Meta(max_length=MAX_ANCHORS)
+Name = Annotated[str, msgspec.Meta(max_length=64)]  # a service or topic name
 
 
 class Message(msgspec.Struct, kw_only=True, tag_field="t", forbid_unknown_fields=True):
     """Base of every message. `v` is the schema version of the sender."""
 
     TYPE: ClassVar[str] = ""
+    # The largest payload (bytes) a receiver decodes: a few times the largest valid message of the
+    # type (fields at their longest), so anything bigger is refused unread ("oversize").
+    MAX_BYTES: ClassVar[int] = 2048
     stamp: Finite
     seq: Seq = 0
-    boot: int = 0
+    boot: Boot = 0
     v: int = SCHEMA_VERSION
 
     def check(self) -> None:
@@ -90,10 +99,11 @@ class RangeSet(Message, tag="ranges"):
     nlos: the emulator's ground truth that the anchor is occluded (for display and evaluation only)."""
 
     TYPE: ClassVar[str] = "ranges"
-    anchor_ids: list[int]
-    ranges: list[Range]
-    valid: list[bool]
-    nlos: list[bool]
+    MAX_BYTES: ClassVar[int] = 4096
+    anchor_ids: Annotated[list[int], PerAnchor]
+    ranges: Annotated[list[Range], PerAnchor]
+    valid: Annotated[list[bool], PerAnchor]
+    nlos: Annotated[list[bool], PerAnchor]
 
     def check(self) -> None:
         n = len(self.anchor_ids)
@@ -119,7 +129,8 @@ class Estimate(Message, tag="estimate"):
     the fix in; fix_stamp: stamp of the fix this update used (for latency), -1 for none."""
 
     TYPE: ClassVar[str] = "estimate"
-    estimator: str
+    MAX_BYTES: ClassVar[int] = 4096
+    estimator: Name
     state: Vec10
     covariance: Vec100
     innovation: Vec5
@@ -174,8 +185,8 @@ class LinkCommand(Message, tag="link_cmd"):
     std of a truncated Gaussian added to the delay), loss probability in [0, 1]."""
 
     TYPE: ClassVar[str] = "link_cmd"
-    service: str
-    topic: str
+    service: Name
+    topic: Name
     delay: Annotated[float, LINK_DELAY.meta]
     jitter: Annotated[float, LINK_JITTER.meta]
     loss: Annotated[float, LINK_LOSS.meta]
@@ -186,13 +197,14 @@ class AnchorLayout(Message, tag="anchors"):
     flattened), and each anchor's NLOS settings (as in AnchorCommand)."""
 
     TYPE: ClassVar[str] = "anchors"
-    anchor_ids: list[int]
-    positions: list[Finite]
-    occluded: list[bool]
-    nlos_bias: list[Annotated[float, NLOS_BIAS.meta]]
-    nlos_spread: list[Annotated[float, NLOS_SPREAD.meta]]
-    nlos_dropout: list[Annotated[float, NLOS_DROPOUT.meta]]
-    heavy_tail: list[bool]
+    MAX_BYTES: ClassVar[int] = 16384
+    anchor_ids: Annotated[list[int], PerAnchor]
+    positions: Annotated[list[Finite], msgspec.Meta(max_length=3 * MAX_ANCHORS)]
+    occluded: Annotated[list[bool], PerAnchor]
+    nlos_bias: Annotated[list[Annotated[float, NLOS_BIAS.meta]], PerAnchor]
+    nlos_spread: Annotated[list[Annotated[float, NLOS_SPREAD.meta]], PerAnchor]
+    nlos_dropout: Annotated[list[Annotated[float, NLOS_DROPOUT.meta]], PerAnchor]
+    heavy_tail: Annotated[list[bool], PerAnchor]
 
     def check(self) -> None:
         n = len(self.anchor_ids)
@@ -208,11 +220,12 @@ class ServiceHealth(Message, tag="health"):
     "topic/reason"; plus a free-form state string (the estimator's kind, say)."""
 
     TYPE: ClassVar[str] = "health"
-    service: str
+    MAX_BYTES: ClassVar[int] = 32768
+    service: Name
     received: int
     published: int
-    dropped: dict[str, int]
-    state: str
+    dropped: Annotated[dict[Annotated[str, msgspec.Meta(max_length=96)], int], msgspec.Meta(max_length=512)]
+    state: Annotated[str, msgspec.Meta(max_length=256)]
 
 
 M = TypeVar("M", bound=Message)

@@ -22,7 +22,14 @@ Counters (published in ServiceHealth every `BusConfig.health_period` s):
 - dropped: "topic/reason" -> count, reason one of MessageError's reasons (garbage, wrong_type,
   wrong_version, missing_field, unknown_field, bad_type, bad_shape, non_finite, bad_value) or
   future_stamp, stale_stamp, duplicate_seq, out_of_order, callback_error, link_loss (emulated,
-  not an error), unknown_topic (a LinkCommand naming no topic), bus_closed (publish after close).
+  not an error), unknown_topic (a LinkCommand naming no topic), bus_closed (publish after close);
+  oversize (a payload beyond its type's Message.MAX_BYTES, refused unread), seq_jump (a seq beyond
+  SEQ_WINDOW of its publisher's high-water mark), seq_resync (a second message confirmed such a jump:
+  delivered, counted), publisher_expired / publisher_evicted (sequence state forgotten after
+  bus.max_age of silence / to keep MAX_PUBLISHERS per subscription; the message is delivered),
+  control_link (a LinkCommand on a control/* topic), queue_full (ZenohBus: its receive queue was
+  full); and what services refuse or bound after delivery (Bus.refuse), e.g. cmd/clipped,
+  control/setpoint/outside_room.
 """
 
 from __future__ import annotations
@@ -35,7 +42,7 @@ from collections.abc import Callable, Iterable
 from typing import Any, Self, TypeVar
 
 from uwbquad.common.bus.links import LinkTable
-from uwbquad.common.config import BusConfig, LinkConfig
+from uwbquad.common.config import BusConfig, LinkConfig, is_control_topic
 from uwbquad.common.errors import ConfigError, MessageError
 from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import LinkCommand, Message, ServiceHealth, decode, encode
@@ -50,6 +57,11 @@ log = logging.getLogger(__name__)
 LOG_INTERVAL = 5.0  # s of wall time between two log lines of one "topic/reason"
 TIMER = "timer"     # the "topic" under which failing timer callbacks are counted
 CALL = "call_soon"  # ... and failing call_soon functions
+# Sequence tracking per subscription: a seq more than SEQ_WINDOW from its publisher's high-water mark
+# is a jump (at 100 Hz, 41 s of messages: longer than any stamp survives bus.max_age); at most
+# MAX_PUBLISHERS (key, boot) pairs are remembered (a topic has one publisher, plus its restarts).
+SEQ_WINDOW = 4096
+MAX_PUBLISHERS = 16
 
 
 class Bus(ABC):
@@ -81,6 +93,11 @@ class Bus(ABC):
     @abstractmethod
     def drop_counts(self) -> dict[str, int]:
         """Dropped messages so far, keyed "topic/reason"."""
+
+    @abstractmethod
+    def refuse(self, topic: Topic | str, reason: str, detail: str) -> None:
+        """Count (under "topic/reason", with the drops) and log, rate-limited, a message that a
+        service refused or bounded after the bus delivered it (a command out of range, say)."""
 
     @abstractmethod
     def call_soon(self, fn: Callable[[], None]) -> None:
@@ -133,22 +150,43 @@ class Bus(ABC):
         self.state = state
 
 
+class Publisher:
+    """What a subscription remembers of one publisher (key, boot): its high-water mark `last` (the
+    highest sequence number accepted), the bus time it was last heard from, and a sequence number
+    beyond the window that a second message has yet to confirm (None: none pending)."""
+
+    __slots__ = ("candidate", "heard", "last")
+
+    def __init__(self, last: int, heard: float) -> None:
+        self.last = last
+        self.heard = heard
+        self.candidate: int | None = None
+
+
 class Subscription:
     """One subscription of one bus: its key expression, message type, callback and link, and the
-    last sequence number seen per (key, boot) of each publisher."""
+    sequence state of each publisher (key, boot) heard from lately (at most MAX_PUBLISHERS)."""
 
-    __slots__ = ("active", "callback", "handle", "key", "last_seq", "link", "msg_type", "topic")
+    __slots__ = ("active", "callback", "handle", "key", "link", "max_bytes", "msg_type", "publishers",
+                 "topic")
 
     def __init__(self, topic: Topic, key: str, msg_type: type[Message], callback: Callback,
                  link: Any) -> None:
         self.topic = topic.value
         self.key = key
         self.msg_type = msg_type
+        self.max_bytes = msg_type.MAX_BYTES
         self.callback = callback
         self.link = link
-        self.last_seq: dict[tuple[str, int], int] = {}
+        # Insertion order is recency order: an accepted message moves its publisher to the end.
+        self.publishers: dict[tuple[str, int], Publisher] = {}
         self.active = True
         self.handle: Any = None  # the transport's own subscriber object
+
+    @property
+    def last_seq(self) -> dict[tuple[str, int], int]:
+        """The high-water mark of each remembered publisher (key, boot)."""
+        return {p: s.last for p, s in self.publishers.items()}
 
 
 def check_time(name: str, value: float) -> None:
@@ -264,6 +302,9 @@ class BusCore(Bus):
         """Decode, validate and check `payload`, then call the callback. Never raises."""
         if not sub.active:
             return
+        if len(payload) > sub.max_bytes:  # refused before decoding: a huge payload costs nothing
+            self._drop(sub.topic, "oversize", f"{key}: {len(payload)} bytes, limit {sub.max_bytes}")
+            return
         try:
             msg = decode(payload, sub.msg_type)
         except MessageError as exc:
@@ -277,18 +318,78 @@ class BusCore(Bus):
         if stamp < now - self._max_age:
             self._drop(sub.topic, "stale_stamp", f"{key}: stamp {stamp:.6f} s, now {now:.6f} s")
             return
-        publisher = (key, msg.boot)
-        last = sub.last_seq.get(publisher)
-        if last is not None and msg.seq <= last:
-            reason = "duplicate_seq" if msg.seq == last else "out_of_order"
-            self._drop(sub.topic, reason, f"{key}: seq {msg.seq} after {last} (boot {msg.boot})")
+        if not self._sequence_ok(sub, key, msg, now):
             return
-        sub.last_seq[publisher] = msg.seq
         self.delivered += 1
         try:
             sub.callback(msg)
         except Exception as exc:  # a failing service callback is counted and logged, never fatal
             self._drop(sub.topic, "callback_error", f"{key}: {type(exc).__name__}: {exc}", exc=exc)
+
+    def _sequence_ok(self, sub: Subscription, key: str, msg: Message, now: float) -> bool:
+        """Whether `msg` comes next from its publisher (key, boot); counts the drop if not.
+
+        Within SEQ_WINDOW above the high-water mark a message is accepted and raises it. A jump
+        further (up or down) is dropped ("seq_jump") and kept as a candidate: only a second message
+        just above it (a publisher that really jumped, or the real publisher after a forged pair)
+        moves the mark there ("seq_resync"), so one forged seq never blinds the subscription.
+        A publisher not heard for bus.max_age s is forgotten (any message it sent before that is
+        stale by its stamp anyway); at most MAX_PUBLISHERS are remembered, the least recently
+        heard evicted first.
+        """
+        publisher = (key, msg.boot)
+        table = sub.publishers
+        seq = msg.seq
+        state = table.get(publisher)
+        if state is not None and now - state.heard > self._max_age:
+            del table[publisher]
+            self._drop(sub.topic, "publisher_expired", f"{key}: boot {msg.boot} silent since "
+                       f"{state.heard:.3f} s", level=logging.DEBUG)
+            state = None
+        if state is None:
+            self._remember(sub, publisher, Publisher(seq, now), now)
+            return True
+        last = state.last
+        gap = seq - last
+        if 0 < gap <= SEQ_WINDOW:
+            state.candidate = None
+        elif state.candidate is not None and 0 < seq - state.candidate <= SEQ_WINDOW:
+            self._drop(sub.topic, "seq_resync", f"{key}: seq {last} -> {seq} confirmed (boot {msg.boot})")
+            state.candidate = None
+        elif -SEQ_WINDOW <= gap <= 0:
+            reason = "duplicate_seq" if gap == 0 else "out_of_order"
+            self._drop(sub.topic, reason, f"{key}: seq {seq} after {last} (boot {msg.boot})")
+            return False
+        else:
+            state.candidate = seq
+            self._drop(sub.topic, "seq_jump", f"{key}: seq {seq} after {last} (boot {msg.boot}), "
+                       f"beyond the window of {SEQ_WINDOW}")
+            return False
+        state.last = seq
+        state.heard = now
+        del table[publisher]  # re-inserted last: the dict's order is recency
+        table[publisher] = state
+        return True
+
+    def _remember(self, sub: Subscription, publisher: tuple[str, int], state: Publisher, now: float) -> None:
+        table = sub.publishers
+        while table:
+            oldest = next(iter(table))
+            old = table[oldest]
+            if now - old.heard > self._max_age:
+                del table[oldest]
+                self._drop(sub.topic, "publisher_expired", f"{oldest[0]}: boot {oldest[1]} forgotten",
+                           level=logging.DEBUG)
+            elif len(table) >= MAX_PUBLISHERS:
+                del table[oldest]
+                self._drop(sub.topic, "publisher_evicted", f"{oldest[0]}: boot {oldest[1]} evicted by "
+                           f"boot {publisher[1]} ({MAX_PUBLISHERS} publishers remembered)")
+            else:
+                break
+        table[publisher] = state
+
+    def refuse(self, topic: Topic | str, reason: str, detail: str) -> None:
+        self._drop(str(topic), reason, detail)
 
     def _call(self, what: str, fn: Callable[..., object], args: tuple[Any, ...] = ()) -> None:
         try:
@@ -327,7 +428,8 @@ class BusCore(Bus):
         try:
             applied = self.links.apply(cmd)
         except ConfigError as exc:
-            self._drop(Topic.LINK_CMD.value, "unknown_topic", str(exc))
+            reason = "control_link" if is_control_topic(cmd.topic) else "unknown_topic"
+            self._drop(Topic.LINK_CMD.value, reason, str(exc))
             return
         if applied:
             log.info("%s: link %s set to delay %.4f s, jitter %.4f s, loss %.3f",

@@ -1,5 +1,8 @@
 """Link emulation: delay, jitter and loss of one service's subscription to one topic.
 
+Links that carry commands (control/*) are never emulated; delay and jitter are bounded
+(common.constraints.LINK_DELAY, LINK_JITTER) so an emulated message still arrives within bus.max_age.
+
 A link acts at receipt, in bus time: a message received at t is delivered at
 t + max(0, delay + jitter * z), z ~ N(0, 1), unless a uniform draw u < loss drops it. Every non-ideal
 link draws exactly two numbers per message (u, then z) whatever its settings, so two runs that
@@ -14,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from uwbquad.common.config import LinkConfig
+from uwbquad.common.config import LinkConfig, is_control_topic
 from uwbquad.common.constraints import LINK_DELAY, LINK_JITTER, LINK_LOSS
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
@@ -116,6 +119,10 @@ class LinkTable:
         return link
 
     def set(self, topic: str, settings: LinkSettings) -> Link:
+        """Set the link of `topic`; ConfigError for a control topic (control/*), whose links stay
+        ideal: a lossy control/link would lose the very command that undoes it."""
+        if is_control_topic(topic) and not settings.ideal:
+            raise ConfigError(f"link topic {topic!r} carries commands (control/*): never emulated")
         link = self.link(topic)
         link.set(settings)
         return link

@@ -89,9 +89,9 @@ def test_nlos_settings_alone_keep_the_occlusion() -> None:
 
 
 @pytest.mark.parametrize(("build", "words"), [
-    (lambda: commands.link_command(-0.01, 0.0, 0.0), "link delay must be >= 0 s, got -0.01 s"),
+    (lambda: commands.link_command(-0.01, 0.0, 0.0), "link delay must be in [0, 5] s, got -0.01 s"),
     (lambda: commands.link_command(0.0, math.nan, 0.0), "link jitter must be a finite number, got nan"),
-    (lambda: commands.estimator_command("mcc_kf", 0.0), "estimator sigma must be > 0, got 0"),
+    (lambda: commands.estimator_command("mcc_kf", 0.0), "estimator sigma must be in [1e-06, 1e+12], got 0"),
     (lambda: commands.estimator_command("ukf", 1.0),
      "estimator kind must be one of 'kf', 'mcc_kf' or 'gated_kf', got 'ukf'"),
     (lambda: commands.anchor_command(0, nlos_dropout=1.2), "NLOS dropout must be a probability in [0, 1], got 1.2"),

@@ -208,12 +208,13 @@ def test_impossible_requests_are_refused_with_the_reason_and_nothing_is_publishe
     s.request(EstimatorRequest(EstimatorKind.KF, 0.0, "sigma"), origin="page A", now=m.now)
     refusals = s.drain(m.bus)
     assert [(r.origin, r.restore) for r in refusals] == [("page A", None), ("page B", None), ("page A", "estimator")]
-    assert refusals[0].reason.startswith("link delay must be >= 0 s")
-    assert "outside the room" in refusals[1].reason and "estimator sigma must be > 0" in refusals[2].reason
+    assert refusals[0].reason.startswith("link delay must be in [0, 5] s")
+    assert "outside the room" in refusals[1].reason
+    assert "estimator sigma must be in [1e-06, 1e+12]" in refusals[2].reason
     # The refused estimator request leaves the dropdown to show what the service runs, at once.
     assert s.estimator_to_show(m.now) == "MCC-KF"
     text = s.status_text()
-    assert text.count("**Refused:**") == 3 and "link delay must be >= 0 s" in text
+    assert text.count("**Refused:**") == 3 and "link delay must be in [0, 5] s" in text
     # A valid command afterwards is the only one anyone hears.
     s.request(LinkRequest(0.02, 0.0, 0.0))
     assert s.drain(m.bus) == []

@@ -126,7 +126,9 @@ def test_too_few_ranges_and_a_large_residual_fail_the_fix() -> None:
     out = core.step(0.0, TAG)
     assert out.reason == "too_few_anchors" and out.n_used == 0 and out.valid.sum() == 3
     np.testing.assert_array_equal(out.fix, np.zeros(3))
-    core = make(range_noise_std=0.05, max_residual=1e-4)
+    # About the tightest limit the configuration allows (3 noise stds), against one anchor 3 m long.
+    core = make(range_noise_std=0.05, max_residual=0.2)
+    core.set_anchor(0, occluded=True, nlos_dropout=0.0, nlos_bias=3.0, nlos_spread=0.0)
     assert core.step(0.0, TAG).reason == "residual"
 
 
