@@ -35,7 +35,6 @@ from uwbquad.common.constraints import (
     PROCESS_VARIANCE,
     RATE,
     SIGMA,
-    STAMP_WINDOW,
     SUBSTEPS,
     VARIANCE,
 )
@@ -221,6 +220,7 @@ class EstimatorConfig:
         return (self.r_attitude, self.r_attitude, self.r_attitude, self.r_xy, self.r_xy)
 
 
+DEFAULT_U_MAX = (0.1, 0.1, 2.0)  # rad, rad, rad/s: the controller's saturation, applied again where cmd acts
 PAPER_STATE_WEIGHTS = (1e-5, 1e-3, 1e-5, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3)
 
 
@@ -230,7 +230,7 @@ class ControllerConfig:
     q_state: tuple[float, ...] = PAPER_STATE_WEIGHTS          # diag of Q on the 10 states (eq. 18)
     q_integral: tuple[float, float, float] = (1e-4, 1e-4, 1e-4)  # not in the paper: chosen by sweep
     r_input: tuple[float, float, float] = (10.0, 10.0, 1.0)   # diag R (eq. 18)
-    u_max: tuple[float, float, float] = (0.1, 0.1, 2.0)       # rad, rad, rad/s
+    u_max: tuple[float, float, float] = DEFAULT_U_MAX         # rad, rad, rad/s
     anti_windup: bool = True                                  # off reproduces the paper (bench paper sets it)
     form: ControllerForm = ControllerForm.DEVIATION           # how eq. 17 is read
     prior_estimate: bool = False                              # eq. 17 on x_{k|k-1} (eq. 11), not x_{k|k}
@@ -289,8 +289,8 @@ class BusConfig:
     health_period: float = 1.0  # s between ServiceHealth publications
 
     def __post_init__(self) -> None:
-        STAMP_WINDOW.check("bus.max_future", self.max_future)
-        STAMP_WINDOW.check("bus.max_age", self.max_age)
+        POSITIVE.check("bus.max_future", self.max_future)
+        POSITIVE.check("bus.max_age", self.max_age)
         HEALTH_PERIOD.check("bus.health_period", self.health_period)
 
 

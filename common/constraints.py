@@ -135,4 +135,3 @@ PROCESS_VARIANCE = Constraint("process noise variance", ge=0.0, le=1e6)
 # The propagation matrices grow as substeps squared (20000: 89 GiB); 200 is 20x the default 1 kHz.
 SUBSTEPS = Constraint("integration substeps per publication", ge=1, le=200, integer=True)
 HEALTH_PERIOD = Constraint("health period", unit="s", ge=0.01, le=60.0)
-STAMP_WINDOW = Constraint("stamp window", unit="s", gt=0.0, le=3600.0)

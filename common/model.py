@@ -151,3 +151,9 @@ def tracked_matrix() -> np.ndarray:
     for row, idx in enumerate(TRACKED):
         E[row, idx] = 1.0
     return E
+
+
+def saturate(u: np.ndarray, u_max: np.ndarray) -> np.ndarray:
+    """u = [u_phi rad, u_theta rad, u_psidot rad/s] clipped to |u_i| <= u_max_i: the controller's
+    saturation, applied again by whoever acts on a command (plant, estimator's prediction)."""
+    return np.minimum(np.maximum(np.asarray(u, dtype=float), -u_max), u_max)

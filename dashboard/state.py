@@ -59,7 +59,10 @@ PLOT_ROWS = 2000     # at most this many plot samples kept
 WIDGET_HOLD = 2.0    # s (wall) a widget a person changed is not overwritten by reported state
 HEALTH_SLACK = 1.0   # s (wall) beyond 3 health periods before a service without liveliness is "silent"
 STATUS_LINES = 4     # command results shown under "Messages"
-NOT_COUNTED_AS_REJECTED = ("link_loss",)  # emulated link loss is not a rejected message
+# Counters that are no rejected message: emulated link loss, and sequence bookkeeping (the message
+# itself was delivered).
+NOT_COUNTED_AS_REJECTED = ("link_loss", "seq_resync", "publisher_expired", "publisher_evicted")
+MAX_PENDING = 256    # commands waiting for the bus thread; more are refused at once (a flood of clicks)
 MAX_REASONS = 4      # "topic/reason" counters listed per service
 SERVICE_ORDER = tuple(NodeName)
 # Plot row columns: [t mission s, ref x, truth x, est x, ref y, truth y, est y, |error| m, L_k, nis].
@@ -242,7 +245,8 @@ class DashboardState:
         self._room_changed = False
 
         self._lock = threading.Lock()  # guards what other threads touch: holds and liveliness
-        self._requests: queue.SimpleQueue[_Queued] = queue.SimpleQueue()
+        self._requests: queue.Queue[_Queued] = queue.Queue(maxsize=MAX_PENDING)
+        self._overflow = 0  # requests refused because MAX_PENDING were waiting (under _lock)
         self._held: dict[Widget, float] = {}  # widget -> bus time until which reports do not overwrite it
         self.alive: dict[str, bool] = {}
         self._status: deque[str] = deque(maxlen=STATUS_LINES)
@@ -330,9 +334,14 @@ class DashboardState:
     def request(self, req: Request, *, origin: object | None = None, now: float | None = None) -> None:
         """Queue a person's command (any thread). A change of the estimator or of an occlusion holds
         its widget from bus time `now` (default: from the drain) so reports do not undo it meanwhile."""
+        try:
+            self._requests.put_nowait(_Queued(req, origin))
+        except queue.Full:
+            with self._lock:
+                self._overflow += 1
+            return
         if now is not None:
             self._hold_for(req, now)
-        self._requests.put(_Queued(req, origin))
 
     def _hold_for(self, req: Request, now: float) -> None:
         widget = self._widget_of(req)
@@ -349,12 +358,19 @@ class DashboardState:
         return None
 
     def pending(self) -> bool:
-        return not self._requests.empty()
+        return not self._requests.empty() or self._overflow > 0
 
     def drain(self, bus: Bus) -> list[Refusal]:
         """Build, check and publish every queued request (bus thread), stamped bus.now(); a request
         that fails its check publishes nothing and comes back as a Refusal (also under the status)."""
         refusals: list[Refusal] = []
+        with self._lock:
+            overflow, self._overflow = self._overflow, 0
+        if overflow:
+            now = bus.now()
+            self.refused += overflow
+            self._say(now, f"**Refused:** {overflow} commands: more than {MAX_PENDING} were waiting")
+            bus.refuse("dashboard", "queue_full", f"{overflow} commands refused: {MAX_PENDING} waiting")
         while True:
             try:
                 queued = self._requests.get_nowait()
@@ -368,6 +384,7 @@ class DashboardState:
                 out = self._build(req)
             except ConfigError as exc:
                 refusals.append(self._refuse(req, str(exc), queued.origin, now))
+                bus.refuse("dashboard", "refused_command", f"{req.describe()}: {exc}")
                 continue
             for topic, msg in out:
                 msg.stamp = now

@@ -33,7 +33,8 @@ def build_service(name: str, bus: Bus, cfg: StackConfig) -> Any:
     if name == "plant":
         from uwbquad.services.plant.service import PlantService
 
-        return PlantService(bus, cfg.plant, stream(cfg.seed, "plant"), stream(cfg.seed, "imu"))
+        return PlantService(bus, cfg.plant, stream(cfg.seed, "plant"), stream(cfg.seed, "imu"),
+                            u_max=cfg.controller.u_max)
     if name == "uwb":
         from uwbquad.services.uwb.service import UwbService
 
@@ -41,9 +42,9 @@ def build_service(name: str, bus: Bus, cfg: StackConfig) -> Any:
     if name == "estimator":
         from uwbquad.services.estimator.service import EstimatorService
 
-        return EstimatorService(bus, cfg.estimator, cfg.plant.vehicle)
+        return EstimatorService(bus, cfg.estimator, cfg.plant.vehicle, u_max=cfg.controller.u_max)
     if name == "controller":
         from uwbquad.services.controller.service import ControllerService
 
-        return ControllerService(bus, cfg.controller, cfg.plant.vehicle)
+        return ControllerService(bus, cfg.controller, cfg.plant.vehicle, room=cfg.room_box)
     raise ConfigError(f"unknown service {name!r}; services are {SERVICE_NAMES}")

@@ -404,10 +404,10 @@ class BusCore(Bus):
             self._drop(TIMER, "callback_error", f"{callback!r}: {type(exc).__name__}: {exc}", exc=exc)
 
     def _drop(self, topic: str, reason: str, detail: str, *, level: int = logging.WARNING,
-              exc: BaseException | None = None) -> None:
-        """Count a drop under "topic/reason"; log it at most once per LOG_INTERVAL s with the count."""
+              exc: BaseException | None = None, n: int = 1) -> None:
+        """Count `n` drops under "topic/reason"; log at most once per LOG_INTERVAL s with the count."""
         name = f"{topic}/{reason}"
-        count = self._drops.get(name, 0) + 1
+        count = self._drops.get(name, 0) + n
         self._drops[name] = count
         if not log.isEnabledFor(level):
             return

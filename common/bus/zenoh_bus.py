@@ -3,7 +3,9 @@
 Bus time is now() = (time.time() - epoch) * time_scale, s; the mission starts at bus time
 `mission_start` (default: the bus time at which the bus is built; a stack passes every node the same
 value). zenoh calls subscriber callbacks on its
-own threads; they only put (receipt time, key, payload) on a queue. The service's thread runs
+own threads; they only put (receipt time, key, payload) on a queue, bounded in samples and bytes
+(MAX_QUEUE, MAX_QUEUE_BYTES; a payload beyond its type's MAX_BYTES is not queued at all, and either
+refusal is counted). The service's thread runs
 `spin()`, which sleeps until the next sample or the next due event (timer tick or delayed delivery),
 and does all decoding, callbacks and publishing, so service code is single-threaded. `publish` and
 `stop` are also safe from other threads; use `call_soon` to run anything else in the service thread.
@@ -34,12 +36,16 @@ from uwbquad.common.bus.zenoh_config import make_config
 from uwbquad.common.config import BusConfig, LinkConfig, StackConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Keys, Topic
-from uwbquad.common.messages import Message
+from uwbquad.common.messages import Message, ServiceHealth
 
 log = logging.getLogger(__name__)
 
 MAX_WAIT = 0.1     # s of wall time: spin re-checks its stop event at least this often
 DRAIN_BATCH = 256  # samples handled between two looks at the timers
+# The receive queue's bounds: beyond them zenoh's threads drop a sample at once and count it
+# ("topic/queue_full"), so a flood costs at most this much memory and delay, not the service.
+MAX_QUEUE = 4096              # samples waiting for the service thread
+MAX_QUEUE_BYTES = 16 * 2**20  # their payload bytes
 LIVELINESS = "alive"
 
 # Queue items: (subscription, receipt bus time, key, payload) for samples; (None, what, fn, args) for
@@ -83,6 +89,12 @@ class ZenohBus(BusCore):
         self.epoch = float(epoch)
         self._mission_start = self.now() if mission_start is None else float(mission_start)
         self._queue: queue.SimpleQueue[_Item] = queue.SimpleQueue()
+        # Samples and bytes on the queue, and refusals by zenoh's threads ("topic/reason" -> n), folded
+        # into the drop counts by the service thread; all under _backlog_lock.
+        self._backlog = 0
+        self._backlog_bytes = 0
+        self._refused: dict[str, int] = {}
+        self._backlog_lock = threading.Lock()
         self._heap: list[tuple[float, int, Callable[..., None], tuple[Any, ...]]] = []
         self._counter = itertools.count()
         self._lock = threading.Lock()
@@ -169,7 +181,24 @@ class ZenohBus(BusCore):
         put = self._queue.put
         now = self.now
 
+        lock = self._backlog_lock
+        refused = self._refused
+        name = sub.topic
+
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh's thread: enqueue only
+            size = len(sample.payload)
+            with lock:
+                if size > sub.max_bytes:
+                    reason = f"{name}/oversize"
+                elif self._backlog >= MAX_QUEUE or self._backlog_bytes + size > MAX_QUEUE_BYTES:
+                    reason = f"{name}/queue_full"
+                else:
+                    self._backlog += 1
+                    self._backlog_bytes += size
+                    reason = ""
+                if reason:
+                    refused[reason] = refused.get(reason, 0) + 1
+                    return
             put((sub, now(), str(sample.key_expr), sample.payload.to_bytes()))
 
         sub.handle = self.session.declare_subscriber(sub.key, on_sample)
@@ -256,6 +285,11 @@ class ZenohBus(BusCore):
         if sub is None:
             self._call(t, key, payload)
             return
+        with self._backlog_lock:
+            self._backlog -= 1
+            self._backlog_bytes -= len(payload)
+        if self._refused:
+            self._fold_refused()
         delay = self._arrive(sub)
         if delay is None:
             return
@@ -263,6 +297,21 @@ class ZenohBus(BusCore):
             self._deliver(sub, key, payload)
         else:
             self._push(t + delay, self._deliver, sub, key, payload)
+
+    def _fold_refused(self) -> None:
+        """Count, in this thread, what zenoh's threads refused to queue."""
+        with self._backlog_lock:
+            refused = dict(self._refused)
+            self._refused.clear()
+        for name, n in refused.items():
+            topic, reason = name.rsplit("/", 1)
+            self.received += n
+            self._drop(topic, reason, f"{n} samples not queued ({self._backlog} waiting)", n=n)
+
+    def health(self) -> ServiceHealth:
+        if self._refused:
+            self._fold_refused()
+        return super().health()
 
     def stop(self) -> None:
         """Make spin() return within about MAX_WAIT s; safe from any thread or a signal handler."""

@@ -7,10 +7,10 @@ import logging
 import numpy as np
 
 from uwbquad.common.bus.base import Bus
-from uwbquad.common.config import EstimatorConfig
+from uwbquad.common.config import DEFAULT_U_MAX, EstimatorConfig
 from uwbquad.common.keys import Topic
 from uwbquad.common.messages import Command, Estimate, EstimatorCommand, ImuSample, UwbFix
-from uwbquad.common.model import VehicleParams
+from uwbquad.common.model import VehicleParams, saturate
 from uwbquad.services.estimator.core import EstimatorCore
 
 log = logging.getLogger(__name__)
@@ -22,11 +22,13 @@ class EstimatorService:
     starts and re-initialises is the core's start rule (EstimatorCore); the shell tells it which
     fixes failed (n_used == 0)."""
 
-    def __init__(self, bus: Bus, cfg: EstimatorConfig, vehicle: VehicleParams | None = None):
+    def __init__(self, bus: Bus, cfg: EstimatorConfig, vehicle: VehicleParams | None = None,
+                 *, u_max: tuple[float, float, float] = DEFAULT_U_MAX):
         self.bus = bus
         self.core = EstimatorCore(cfg, vehicle)
         self.attitude = np.zeros(3)
         self.u = np.zeros(3)  # the command the plant is applying (it holds the latest one)
+        self.u_max = np.asarray(u_max, dtype=float)  # ... clipped as the plant clips it
         bus.subscribe(Topic.IMU, ImuSample, self._on_imu)
         bus.subscribe(Topic.CMD, Command, self._on_cmd)
         bus.subscribe(Topic.FIX, UwbFix, self._on_fix)
@@ -40,7 +42,9 @@ class EstimatorService:
         self.attitude = np.asarray(imu.attitude)
 
     def _on_cmd(self, cmd: Command) -> None:
-        self.u = np.asarray(cmd.u)
+        self.u = saturate(np.asarray(cmd.u), self.u_max)
+        if (self.u != cmd.u).any():
+            self.bus.refuse(Topic.CMD, "clipped", f"u {cmd.u} beyond u_max {self.u_max.tolist()} (boot {cmd.boot})")
 
     def _on_estimator_cmd(self, cmd: EstimatorCommand) -> None:
         self.core.set_kind(cmd.kind, cmd.sigma)

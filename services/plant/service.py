@@ -7,23 +7,29 @@ import logging
 import numpy as np
 
 from uwbquad.common.bus.base import Bus
-from uwbquad.common.config import PlantConfig
+from uwbquad.common.config import DEFAULT_U_MAX, PlantConfig
 from uwbquad.common.keys import Topic
 from uwbquad.common.messages import Command, ImuSample, TruthState
+from uwbquad.common.model import saturate
 from uwbquad.services.plant.core import PlantCore
 
 log = logging.getLogger(__name__)
+
 
 
 class PlantService:
     """Publishes truth and IMU at cfg.rate_hz, the core holding the latest command; the core's
     failsafe (PlantCore) levels off after cfg.cmd_timeout without a command. The truth starts at rest
     at the mission start (built later, e.g. restarted: at the last whole period of mission time) and
-    ticks at whole periods of mission time."""
+    ticks at whole periods of mission time. A command beyond `u_max` (the controller's saturation,
+    [rad, rad, rad/s]) is clipped to it and counted ("cmd/clipped"): only the controller may command,
+    and it never exceeds its own limit."""
 
-    def __init__(self, bus: Bus, cfg: PlantConfig, rng: np.random.Generator, imu_rng: np.random.Generator):
+    def __init__(self, bus: Bus, cfg: PlantConfig, rng: np.random.Generator, imu_rng: np.random.Generator,
+                 *, u_max: tuple[float, float, float] = DEFAULT_U_MAX):
         self.bus = bus
         self.cfg = cfg
+        self.u_max = np.asarray(u_max, dtype=float)
         period = 1.0 / cfg.rate_hz
         first = bus.mission_tick(period)
         self.core = PlantCore(cfg, rng, imu_rng=imu_rng, t0=first - period)
@@ -31,7 +37,10 @@ class PlantService:
         bus.every(period, self._tick, start=first)
 
     def _on_cmd(self, cmd: Command) -> None:
-        self.core.command(self.bus.now(), np.asarray(cmd.u))
+        u = saturate(np.asarray(cmd.u), self.u_max)
+        if (u != cmd.u).any():
+            self.bus.refuse(Topic.CMD, "clipped", f"u {cmd.u} beyond u_max {self.u_max.tolist()} (boot {cmd.boot})")
+        self.core.command(self.bus.now(), u)
 
     def _tick(self, t: float) -> None:
         self.core.advance(t)
