@@ -370,7 +370,8 @@ class DashboardState:
             now = bus.now()
             self.refused += overflow
             self._say(now, f"**Refused:** {overflow} commands: more than {MAX_PENDING} were waiting")
-            bus.refuse("dashboard", "queue_full", f"{overflow} commands refused: {MAX_PENDING} waiting")
+            bus.refuse("dashboard", "queue_full", f"{overflow} commands refused: {MAX_PENDING} waiting",
+                       n=overflow)
         while True:
             try:
                 queued = self._requests.get_nowait()

@@ -95,8 +95,8 @@ class Bus(ABC):
         """Dropped messages so far, keyed "topic/reason"."""
 
     @abstractmethod
-    def refuse(self, topic: Topic | str, reason: str, detail: str) -> None:
-        """Count (under "topic/reason", with the drops) and log, rate-limited, a message that a
+    def refuse(self, topic: Topic | str, reason: str, detail: str, *, n: int = 1) -> None:
+        """Count `n` (under "topic/reason", with the drops) and log, rate-limited, a message that a
         service refused or bounded after the bus delivered it (a command out of range, say)."""
 
     @abstractmethod
@@ -388,8 +388,8 @@ class BusCore(Bus):
                 break
         table[publisher] = state
 
-    def refuse(self, topic: Topic | str, reason: str, detail: str) -> None:
-        self._drop(str(topic), reason, detail)
+    def refuse(self, topic: Topic | str, reason: str, detail: str, *, n: int = 1) -> None:
+        self._drop(str(topic), reason, detail, n=n)
 
     def _call(self, what: str, fn: Callable[..., object], args: tuple[Any, ...] = ()) -> None:
         try:
