@@ -32,3 +32,38 @@ def test_a_link_no_bus_could_apply_is_refused_at_load(tmp_path: Path, service: s
     path = _write(tmp_path, f'[[links]]\nservice = "{service}"\ntopic = "{topic}"\ndelay = 0.05\n')
     with pytest.raises(ConfigError, match=match):
         load_config(path)
+
+
+# Issue 9, reproduction 8: fields each valid alone but nonsensical together (or beyond any sane
+# range) were accepted; each is now a one-line ConfigError naming the fields.
+
+@pytest.mark.parametrize(("toml", "match"), [
+    ("[estimator]\nrate_hz = 5.0\n", r"^estimator\.rate_hz \(5 Hz\) must equal uwb\.rate_hz \(20 Hz\)"),
+    ("[estimator]\np0 = 1e308\n", r"^estimator\.p0 must be in \[1e-12, 1e\+06\]"),
+    ("[estimator]\nr_xy = 1e-300\n", r"^estimator\.r_xy must be in \[1e-12, 1e\+06\]"),
+    ("[estimator]\nprocess_noise = [1e9, 1, 1, 1, 5, 2, 5, 2, 5, 2]\n", r"^estimator\.process_noise\[0\] must be"),
+    ("[uwb]\nmax_residual = 1e-9\n",
+     r"^uwb\.max_residual \(1e-09 m\) must be at least 3 x uwb\.range_noise_std \(0\.05 m\)"),
+    ("[controller]\nreference = [1e6, 4.0, 0.0]\n",
+     r"^controller\.reference \(1e\+06, 4\) m is outside the room \(room: x in \[-0\.5, 6\.5\] m"),
+    ("[room]\nx = [0.0, 1.0]\n", r"^controller\.reference \(2, 4\) m is outside the room"),
+    ("[bus]\nhealth_period = 1e-9\n", r"^bus\.health_period must be in \[0\.01, 60\] s"),
+    ("[bus]\nhealth_period = 30.0\n", r"^bus\.health_period \(30 s\) must not exceed bus\.max_age \(10 s\)"),
+    ("[plant]\nsubsteps = 20000\n", r"^plant\.substeps must be in \[1, 200\], got 20000"),
+    ("[plant]\nrate_hz = 1e9\n", r"^plant\.rate_hz must be in \(0, 1000\] Hz"),
+    ("[room]\nx = [3.0, 1.0]\n", r"^room\.x must be \[min, max\] with min < max"),
+    ("[bus]\nmax_age = 5.0\n[[links]]\nservice = \"estimator\"\ntopic = \"uwb/fix\"\ndelay = 4.0\njitter = 1.0\n",
+     r"^link estimator<-uwb/fix\.delay \+ 3 x jitter \(7 s\) must be below bus\.max_age \(5 s\)"),
+])
+def test_a_configuration_nonsensical_across_fields_is_one_line_naming_them(
+        tmp_path: Path, toml: str, match: str) -> None:
+    with pytest.raises(ConfigError, match=match) as err:
+        load_config(_write(tmp_path, toml))
+    assert "\n" not in str(err.value)
+
+
+def test_the_defaults_and_a_room_given_explicitly_load(tmp_path: Path) -> None:
+    cfg = load_config(_write(tmp_path, "[room]\nx = [-10.0, 10.0]\ny = [-10.0, 10.0]\n"
+                                       "[controller]\nreference = [9.0, -9.0, 0.0]\n"))
+    assert cfg.room_box == (-10.0, 10.0, -10.0, 10.0)
+    assert load_config(_write(tmp_path, "")).room_box == (-0.5, 6.5, -1.0, 7.0)  # anchors + 0.5 m
