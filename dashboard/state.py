@@ -62,6 +62,7 @@ STATUS_LINES = 4     # command results shown under "Messages"
 # Counters that are no rejected message: emulated link loss, and sequence bookkeeping (the message
 # itself was delivered).
 NOT_COUNTED_AS_REJECTED = ("link_loss", "seq_resync", "publisher_expired", "publisher_evicted")
+MAX_NODES = 32       # services whose health and liveliness are kept; a stranger's beyond are not
 MAX_PENDING = 256    # commands waiting for the bus thread; more are refused at once (a flood of clicks)
 MAX_REASONS = 4      # "topic/reason" counters listed per service
 SERVICE_ORDER = tuple(NodeName)
@@ -270,7 +271,11 @@ class DashboardState:
         bus.subscribe(Topic.RANGES, RangeSet, self.on_ranges)
         bus.subscribe(Topic.ANCHORS, AnchorLayout, self.on_layout)
         bus.subscribe(Topic.SETPOINT, Setpoint, self.on_setpoint)
-        bus.subscribe(Topic.HEALTH, ServiceHealth, lambda m: self.on_health(m, bus.now()), service="*")
+        def on_health(m: ServiceHealth) -> None:
+            if not self.on_health(m, bus.now()):
+                bus.refuse(Topic.HEALTH, "too_many_nodes", f"health of {m.service!r}: {MAX_NODES} nodes known")
+
+        bus.subscribe(Topic.HEALTH, ServiceHealth, on_health, service="*")
         bus.watch_liveliness(self.on_liveliness)
 
     # Bus callbacks.
@@ -321,13 +326,18 @@ class DashboardState:
     def on_setpoint(self, m: Setpoint) -> None:
         self.reference = (m.reference[0], m.reference[1], m.reference[2])
 
-    def on_health(self, m: ServiceHealth, now: float) -> None:
+    def on_health(self, m: ServiceHealth, now: float) -> bool:
+        """Keep m as its service's latest health; False (not kept) for a new service beyond MAX_NODES."""
+        if m.service not in self.health and len(self.health) >= MAX_NODES:
+            return False
         self.health[m.service] = m
         self._health_at[m.service] = now
+        return True
 
     def on_liveliness(self, service: str, alive: bool) -> None:
         with self._lock:
-            self.alive[service] = alive
+            if service in self.alive or len(self.alive) < MAX_NODES:
+                self.alive[service] = alive
 
     # Commands.
 

@@ -59,9 +59,10 @@ TIMER = "timer"     # the "topic" under which failing timer callbacks are counte
 CALL = "call_soon"  # ... and failing call_soon functions
 # Sequence tracking per subscription: a seq more than SEQ_WINDOW from its publisher's high-water mark
 # is a jump (at 100 Hz, 41 s of messages: longer than any stamp survives bus.max_age); at most
-# MAX_PUBLISHERS (key, boot) pairs are remembered (a topic has one publisher, plus its restarts).
+# MAX_PUBLISHERS (key, boot) pairs are remembered (a topic has one publisher, plus its restarts; the
+# dashboard's health/* subscription one per node).
 SEQ_WINDOW = 4096
-MAX_PUBLISHERS = 16
+MAX_PUBLISHERS = 32
 
 
 class Bus(ABC):

@@ -46,6 +46,7 @@ DRAIN_BATCH = 256  # samples handled between two looks at the timers
 # ("topic/queue_full"), so a flood costs at most this much memory and delay, not the service.
 MAX_QUEUE = 4096              # samples waiting for the service thread
 MAX_QUEUE_BYTES = 16 * 2**20  # their payload bytes
+MAX_DELAYED = 65536           # deliveries held back by link delays (a flood on a delayed link)
 LIVELINESS = "alive"
 
 # Queue items: (subscription, receipt bus time, key, payload) for samples; (None, what, fn, args) for
@@ -295,6 +296,8 @@ class ZenohBus(BusCore):
             return
         if delay == 0.0:
             self._deliver(sub, key, payload)
+        elif len(self._heap) >= MAX_DELAYED:
+            self._drop(sub.topic, "queue_full", f"{key}: {MAX_DELAYED} deliveries already delayed")
         else:
             self._push(t + delay, self._deliver, sub, key, payload)
 

@@ -23,12 +23,13 @@ from uwbquad.common.messages import (
     Command,
     EstimatorCommand,
     Message,
+    ServiceHealth,
     Setpoint,
     TruthState,
     UwbFix,
     encode,
 )
-from uwbquad.dashboard.state import MAX_PENDING, DashboardState, SetpointRequest
+from uwbquad.dashboard.state import MAX_NODES, MAX_PENDING, DashboardState, SetpointRequest
 from uwbquad.services.graph import SERVICE_NAMES, build_service
 
 KEYS = Keys("test", "uav0")
@@ -194,6 +195,22 @@ def test_the_dashboards_command_queue_is_bounded_and_its_refusals_counted() -> N
     state.request(SetpointRequest(99.0, 4.0, 0.0))  # outside the room: refused by the page, counted too
     assert len(state.drain(bus)) == 1
     assert bus.drop_counts() == {"dashboard/queue_full": extra, "dashboard/refused_command": 1}
+
+
+def test_the_dashboard_keeps_the_health_of_at_most_max_nodes_services_and_counts_the_rest() -> None:
+    loop = SimLoop(0)
+    bus = loop.bus("dashboard", KEYS)
+    state = DashboardState(StackConfig(), mission_start=0.0)
+    state.attach(bus)
+    n = 3 * MAX_NODES
+    for i in range(n):
+        name = f"stranger{i}"
+        health = ServiceHealth(stamp=0.0, service=name, received=0, published=0, dropped={}, state="")
+        loop.inject(Topic.HEALTH, encode(health), keys=KEYS, service=name)
+    loop.run_until(0.0)
+    assert len(state.health) == MAX_NODES
+    assert bus.drop_counts() == {"health/too_many_nodes": n - MAX_NODES,
+                                 "health/publisher_evicted": n - MAX_PUBLISHERS}
 
 
 # Reproduction 3: any bus member could fly the vehicle.
