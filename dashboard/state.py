@@ -241,7 +241,7 @@ class DashboardState:
         self.anchor_positions: dict[int, np.ndarray] = {
             a.id: np.asarray(a.position, dtype=float) for a in cfg.uwb.anchors}
         self.anchor_occluded: dict[int, bool] = {a.id: a.id in cfg.uwb.occluded for a in cfg.uwb.anchors}
-        self.bounds: RoomBounds = room_bounds(np.array(list(self.anchor_positions.values())))
+        self.bounds: RoomBounds = self._room(np.array(list(self.anchor_positions.values())))
         self.layout_changed = False
         self._room_changed = False
 
@@ -319,9 +319,16 @@ class DashboardState:
         if positions.keys() != self.anchor_positions.keys() or any(
                 not np.array_equal(positions[k], self.anchor_positions[k]) for k in positions):
             self.anchor_positions = positions
-            self.bounds = room_bounds(p)
+            self.bounds = self._room(p)
             self._room_changed = True
         self.layout_changed = True
+
+    def _room(self, positions: np.ndarray) -> RoomBounds:
+        """The room the controller accepts setpoints in: cfg.room where given, else the anchors'
+        bounding box plus cfg.room.margin (as StackConfig.room_box)."""
+        room = self.cfg.room
+        box = room_bounds(positions, margin=room.margin)
+        return RoomBounds(*(room.x or (box.x_min, box.x_max)), *(room.y or (box.y_min, box.y_max)))
 
     def on_setpoint(self, m: Setpoint) -> None:
         self.reference = (m.reference[0], m.reference[1], m.reference[2])

@@ -6,6 +6,7 @@ bounded where it acts, counted, and the flight goes on."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 import msgpack
@@ -257,6 +258,14 @@ def test_a_setpoint_inside_the_configured_room_is_taken() -> None:
     loop.inject(Topic.SETPOINT, encode(Setpoint(stamp=0.0, reference=[15.0, -15.0, 0.0])))
     loop.run_until(0.0)
     np.testing.assert_array_equal(ctl.core.reference, [15.0, -15.0, 0.0])
+
+
+def test_the_dashboard_checks_setpoints_against_the_same_room_as_the_controller() -> None:
+    for cfg in (StackConfig(), StackConfig(room=RoomConfig(x=(-20.0, 20.0), y=(-1.0, 1.0)), controller=replace(
+            StackConfig().controller, reference=(0.0, 0.0, 0.0)))):
+        state = DashboardState(cfg, mission_start=0.0)
+        b = state.bounds
+        assert (b.x_min, b.x_max, b.y_min, b.y_max) == cfg.room_box
 
 
 def link_body(topic: str, delay: float = 0.0, loss: float = 0.0, service: str = "estimator", seq: int = 0) -> bytes:
