@@ -24,10 +24,13 @@ from uwbquad.common.constraints import (
     LINK_DELAY,
     LINK_JITTER,
     LINK_LOSS,
+    LQR_INPUT_WEIGHT,
+    LQR_WEIGHT,
     MAX_ANCHORS,
     NLOS_BIAS,
     NLOS_DROPOUT,
     NLOS_SPREAD,
+    NOISE_STD,
     NON_NEGATIVE,
     OPEN_PROBABILITY,
     POSITIVE,
@@ -36,7 +39,11 @@ from uwbquad.common.constraints import (
     RATE,
     SIGMA,
     SUBSTEPS,
+    TILT_LIMIT,
+    TIMEOUT,
     VARIANCE,
+    WINDOW,
+    YAW_RATE_LIMIT,
 )
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
@@ -116,7 +123,7 @@ class UwbConfig:
         if len(set(ids)) != len(ids):
             raise ConfigError(f"uwb.anchors has duplicate ids {ids}")
         RATE.check("uwb.rate_hz", self.rate_hz)
-        NON_NEGATIVE.check("uwb.range_noise_std", self.range_noise_std)
+        NOISE_STD.check("uwb.range_noise_std", self.range_noise_std)
         PROBABILITY.check("uwb.range_dropout", self.range_dropout)
         NLOS_BIAS.check("uwb.nlos_bias", self.nlos_bias)
         NLOS_SPREAD.check("uwb.nlos_spread", self.nlos_spread)
@@ -128,7 +135,7 @@ class UwbConfig:
                 f"uwb.max_residual ({self.max_residual:g} m) must be at least {RESIDUAL_NOISE_RATIO:g} x "
                 f"uwb.range_noise_std ({self.range_noise_std:g} m), or line-of-sight fixes fail")
         _member("uwb.fix_mode", FixMode, self.fix_mode)
-        COUNT.check("uwb.median_window", self.median_window)
+        WINDOW.check("uwb.median_window", self.median_window)
         for a in self.occluded:
             if a not in ids:
                 raise ConfigError(f"uwb.occluded names anchor {a}, which is not among {ids}")
@@ -144,8 +151,8 @@ class ImuConfig:
     attitude_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rad
 
     def __post_init__(self) -> None:
-        NON_NEGATIVE.check("imu.attitude_noise_std", self.attitude_noise_std)
-        NON_NEGATIVE.check("imu.rate_noise_std", self.rate_noise_std)
+        NOISE_STD.check("imu.attitude_noise_std", self.attitude_noise_std)
+        NOISE_STD.check("imu.rate_noise_std", self.rate_noise_std)
         FINITE.check_all("imu.attitude_bias", self.attitude_bias)
 
 
@@ -162,13 +169,13 @@ class PlantConfig:
     cmd_timeout: float = 1.0               # s without a command before the autopilot levels off (u = 0)
 
     def __post_init__(self) -> None:
-        POSITIVE.check("plant.cmd_timeout", self.cmd_timeout)
+        TIMEOUT.check("plant.cmd_timeout", self.cmd_timeout)
         FINITE.check_all("plant.initial_position", self.initial_position)
         FINITE.check("plant.initial_yaw", self.initial_yaw)
         RATE.check("plant.rate_hz", self.rate_hz)
         SUBSTEPS.check("plant.substeps", self.substeps)
-        NON_NEGATIVE.check("plant.accel_noise_std", self.accel_noise_std)
-        NON_NEGATIVE.check("plant.attitude_noise_std", self.attitude_noise_std)
+        NOISE_STD.check("plant.accel_noise_std", self.accel_noise_std)
+        NOISE_STD.check("plant.attitude_noise_std", self.attitude_noise_std)
 
 
 PAPER_PROCESS_NOISE = (1.0, 1.0, 1.0, 1.0, 5.0, 2.0, 5.0, 2.0, 5.0, 2.0)
@@ -240,10 +247,11 @@ class ControllerConfig:
         RATE.check("controller.rate_hz", self.rate_hz)
         if len(self.q_state) != 10:
             raise ConfigError(f"controller.q_state must have 10 entries, got {len(self.q_state)}")
-        NON_NEGATIVE.check_all("controller.q_state", self.q_state)
-        NON_NEGATIVE.check_all("controller.q_integral", self.q_integral)
-        POSITIVE.check_all("controller.r_input", self.r_input)
-        POSITIVE.check_all("controller.u_max", self.u_max)
+        LQR_WEIGHT.check_all("controller.q_state", self.q_state)
+        LQR_WEIGHT.check_all("controller.q_integral", self.q_integral)
+        LQR_INPUT_WEIGHT.check_all("controller.r_input", self.r_input)
+        TILT_LIMIT.check_all("controller.u_max", self.u_max[:2])
+        YAW_RATE_LIMIT.check("controller.u_max[2]", self.u_max[2])
         FINITE.check_all("controller.reference", self.reference)
         _member("controller.form", ControllerForm, self.form)
 

@@ -123,8 +123,8 @@ SIGMA = Constraint("MCC kernel size sigma", ge=1e-6, le=1e12)
 LINK_DELAY = Constraint("link delay", unit="s", ge=0.0, le=5.0)
 LINK_JITTER = Constraint("link jitter (std of the delay)", unit="s", ge=0.0, le=1.0)
 LINK_LOSS = Constraint("link loss probability", ge=0.0, le=1.0, noun="a probability")
-NLOS_BIAS = Constraint("NLOS bias (excess path when occluded)", unit="m", ge=0.0)
-NLOS_SPREAD = Constraint("NLOS spread (extra std when occluded)", unit="m", ge=0.0)
+NLOS_BIAS = Constraint("NLOS bias (excess path when occluded)", unit="m", ge=0.0, le=100.0)
+NLOS_SPREAD = Constraint("NLOS spread (extra std when occluded)", unit="m", ge=0.0, le=100.0)
 NLOS_DROPOUT = Constraint("NLOS dropout (extra probability of a missing range)", ge=0.0, le=1.0,
                           noun="a probability")
 
@@ -135,3 +135,12 @@ PROCESS_VARIANCE = Constraint("process noise variance", ge=0.0, le=1e6)
 # The propagation matrices grow as substeps squared (20000: 89 GiB); 200 is 20x the default 1 kHz.
 SUBSTEPS = Constraint("integration substeps per publication", ge=1, le=200, integer=True)
 HEALTH_PERIOD = Constraint("health period", unit="s", ge=0.01, le=60.0)
+NOISE_STD = Constraint("noise standard deviation", ge=0.0, le=100.0)
+TIMEOUT = Constraint("timeout", unit="s", gt=0.0, le=60.0)
+WINDOW = Constraint("window length (samples)", ge=0, le=99, integer=True)
+LQR_WEIGHT = Constraint("LQR weight", ge=0.0, le=1e9)
+LQR_INPUT_WEIGHT = Constraint("LQR input weight", ge=1e-9, le=1e9)
+# The controller's saturation may not exceed the autopilot's own limits (DJI Matrice 100, see
+# services/plant/core.py): 35 deg of tilt, 150 deg/s of yaw rate.
+TILT_LIMIT = Constraint("tilt set-point limit", unit="rad", gt=0.0, le=math.radians(35.0))
+YAW_RATE_LIMIT = Constraint("yaw-rate set-point limit", unit="rad/s", gt=0.0, le=math.radians(150.0))

@@ -52,6 +52,10 @@ def test_a_link_no_bus_could_apply_is_refused_at_load(tmp_path: Path, service: s
     ("[plant]\nsubsteps = 20000\n", r"^plant\.substeps must be in \[1, 200\], got 20000"),
     ("[plant]\nrate_hz = 1e9\n", r"^plant\.rate_hz must be in \(0, 1000\] Hz"),
     ("[room]\nx = [3.0, 1.0]\n", r"^room\.x must be \[min, max\] with min < max"),
+    ("[controller]\nu_max = [1.0, 0.1, 2.0]\n", r"^controller\.u_max\[0\] must be in \(0, 0\.610865\] rad"),
+    ("[controller]\nr_input = [0.0, 10.0, 1.0]\n", r"^controller\.r_input\[0\] must be in \[1e-09, 1e\+09\]"),
+    ("[uwb]\nmedian_window = 1000000000\n", r"^uwb\.median_window must be in \[0, 99\]"),
+    ("[plant]\ncmd_timeout = 1e9\n", r"^plant\.cmd_timeout must be in \(0, 60\] s"),
     ("[bus]\nmax_age = 5.0\n[[links]]\nservice = \"estimator\"\ntopic = \"uwb/fix\"\ndelay = 4.0\njitter = 1.0\n",
      r"^link estimator<-uwb/fix\.delay \+ 3 x jitter \(7 s\) must be below bus\.max_age \(5 s\)"),
 ])

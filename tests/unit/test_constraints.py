@@ -130,7 +130,7 @@ def test_each_rule_holds_for_its_good_values_only(rule: Constraint, good: list[f
 
 def test_the_words_carry_the_rule_and_the_unit() -> None:
     assert LINK_DELAY.problem(-0.01) == "must be in [0, 5] s, got -0.01 s"
-    assert NLOS_BIAS.problem(-0.1) == "must be >= 0 m, got -0.1 m"
+    assert NLOS_BIAS.problem(-0.1) == "must be in [0, 100] m, got -0.1 m"
     assert LINK_LOSS.problem(1.5) == "must be a probability in [0, 1], got 1.5"
     assert OPEN_PROBABILITY.problem(1.0) == "must be a probability in (0, 1), got 1"
     assert SIGMA.problem(0.0) == "must be in [1e-06, 1e+12], got 0"
