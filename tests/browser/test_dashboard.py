@@ -119,7 +119,7 @@ def test_impossible_commands_are_refused_on_the_page_and_never_published(live: L
     rec = live.recorder
     _number(page, "link delay (s)", -0.05)
     page.get_by_role("button", name="Apply link").click(timeout=UI_TIMEOUT)
-    expect(page.get_by_text(re.compile(r"Refused: link delay must be >= 0 s"))).to_be_visible(timeout=UI_TIMEOUT)
+    expect(page.get_by_text(re.compile(r"Refused: link delay must be in \[0, 5\] s"))).to_be_visible(timeout=UI_TIMEOUT)
 
     bounds = live.dashboard.bounds
     _number(page, "setpoint x (m)", bounds.x_max + 1.0)
@@ -129,7 +129,8 @@ def test_impossible_commands_are_refused_on_the_page_and_never_published(live: L
 
     _number(page, "MCC sigma", 0.0)
     page.get_by_role("button", name="Apply sigma").click(timeout=UI_TIMEOUT)
-    expect(page.get_by_text(re.compile(r"Refused: estimator sigma must be > 0"))).to_be_visible(timeout=UI_TIMEOUT)
+    expect(page.get_by_text(re.compile(r"Refused: estimator sigma must be in \[1e-06, 1e\+12\]"))).to_be_visible(
+        timeout=UI_TIMEOUT)
     page.screenshot(path=str(artifacts / "dashboard-refused.png"))
 
     # A valid link command afterwards: the dashboard publishes in order from one thread on one zenoh
