@@ -60,7 +60,11 @@ PLOT_ROWS = 2000     # at most this many plot samples kept
 WIDGET_HOLD = 2.0    # s (wall) a widget a person changed is not overwritten by reported state
 HEALTH_SLACK = 1.0   # s (wall) beyond 3 health periods before a service without liveliness is "silent"
 STATUS_LINES = 4     # command results shown under "Messages"
-NOT_COUNTED_AS_REJECTED = ("link_loss",)  # emulated link loss is not a rejected message
+# Counters that are no rejected message: emulated link loss, and sequence bookkeeping (the message
+# itself was delivered).
+NOT_COUNTED_AS_REJECTED = ("link_loss", "seq_resync", "publisher_expired", "publisher_evicted")
+MAX_NODES = 32       # services whose health and liveliness are kept; a stranger's beyond are not
+MAX_PENDING = 256    # commands waiting for the bus thread; more are refused at once (a flood of clicks)
 MAX_REASONS = 4      # "topic/reason" counters listed per service
 SERVICE_ORDER = tuple(NodeName)
 # Plot row columns: [t mission s, ref x, truth x, est x, ref y, truth y, est y, |error| m, L_k, nis].
@@ -242,12 +246,13 @@ class DashboardState:
         self.anchor_positions: dict[int, np.ndarray] = {
             a.id: np.asarray(a.position, dtype=float) for a in cfg.uwb.anchors}
         self.anchor_occluded: dict[int, bool] = {a.id: a.id in cfg.uwb.occluded for a in cfg.uwb.anchors}
-        self.bounds: RoomBounds = room_bounds(np.array(list(self.anchor_positions.values())))
+        self.bounds: RoomBounds = self._room(np.array(list(self.anchor_positions.values())))
         self.layout_changed = False
         self._room_changed = False
 
         self._lock = threading.Lock()  # guards what other threads touch: holds and liveliness
-        self._requests: queue.SimpleQueue[_Queued] = queue.SimpleQueue()
+        self._requests: queue.Queue[_Queued] = queue.Queue(maxsize=MAX_PENDING)
+        self._overflow = 0  # requests refused because MAX_PENDING were waiting (under _lock)
         self._held: dict[Widget, float] = {}  # widget -> bus time until which reports do not overwrite it
         self.alive: dict[str, bool] = {}
         self._status: deque[str] = deque(maxlen=STATUS_LINES)
@@ -272,7 +277,11 @@ class DashboardState:
         bus.subscribe(Topic.ANCHORS, AnchorLayout, self.on_layout)
         bus.subscribe(Topic.ANCHOR_HEALTH, AnchorHealthSet, self.on_anchor_health)
         bus.subscribe(Topic.SETPOINT, Setpoint, self.on_setpoint)
-        bus.subscribe(Topic.HEALTH, ServiceHealth, lambda m: self.on_health(m, bus.now()), service="*")
+        def on_health(m: ServiceHealth) -> None:
+            if not self.on_health(m, bus.now()):
+                bus.refuse(Topic.HEALTH, "too_many_nodes", f"health of {m.service!r}: {MAX_NODES} nodes known")
+
+        bus.subscribe(Topic.HEALTH, ServiceHealth, on_health, service="*")
         bus.watch_liveliness(self.on_liveliness)
 
     # Bus callbacks.
@@ -335,7 +344,7 @@ class DashboardState:
         if positions.keys() != self.anchor_positions.keys() or any(
                 not np.array_equal(positions[k], self.anchor_positions[k]) for k in positions):
             self.anchor_positions = positions
-            self.bounds = room_bounds(p)
+            self.bounds = self._room(p)
             self._room_changed = True
         self.layout_changed = True
 
@@ -357,25 +366,42 @@ class DashboardState:
             out[aid] = text
         return out
 
+    def _room(self, positions: np.ndarray) -> RoomBounds:
+        """The room the controller accepts setpoints in: cfg.room where given, else the anchors'
+        bounding box plus cfg.room.margin (as StackConfig.room_box)."""
+        room = self.cfg.room
+        box = room_bounds(positions, margin=room.margin)
+        return RoomBounds(*(room.x or (box.x_min, box.x_max)), *(room.y or (box.y_min, box.y_max)))
+
     def on_setpoint(self, m: Setpoint) -> None:
         self.reference = (m.reference[0], m.reference[1], m.reference[2])
 
-    def on_health(self, m: ServiceHealth, now: float) -> None:
+    def on_health(self, m: ServiceHealth, now: float) -> bool:
+        """Keep m as its service's latest health; False (not kept) for a new service beyond MAX_NODES."""
+        if m.service not in self.health and len(self.health) >= MAX_NODES:
+            return False
         self.health[m.service] = m
         self._health_at[m.service] = now
+        return True
 
     def on_liveliness(self, service: str, alive: bool) -> None:
         with self._lock:
-            self.alive[service] = alive
+            if service in self.alive or len(self.alive) < MAX_NODES:
+                self.alive[service] = alive
 
     # Commands.
 
     def request(self, req: Request, *, origin: object | None = None, now: float | None = None) -> None:
         """Queue a person's command (any thread). A change of the estimator or of an occlusion holds
         its widget from bus time `now` (default: from the drain) so reports do not undo it meanwhile."""
+        try:
+            self._requests.put_nowait(_Queued(req, origin))
+        except queue.Full:
+            with self._lock:
+                self._overflow += 1
+            return
         if now is not None:
             self._hold_for(req, now)
-        self._requests.put(_Queued(req, origin))
 
     def _hold_for(self, req: Request, now: float) -> None:
         widget = self._widget_of(req)
@@ -392,12 +418,20 @@ class DashboardState:
         return None
 
     def pending(self) -> bool:
-        return not self._requests.empty()
+        return not self._requests.empty() or self._overflow > 0
 
     def drain(self, bus: Bus) -> list[Refusal]:
         """Build, check and publish every queued request (bus thread), stamped bus.now(); a request
         that fails its check publishes nothing and comes back as a Refusal (also under the status)."""
         refusals: list[Refusal] = []
+        with self._lock:
+            overflow, self._overflow = self._overflow, 0
+        if overflow:
+            now = bus.now()
+            self.refused += overflow
+            self._say(now, f"**Refused:** {overflow} commands: more than {MAX_PENDING} were waiting")
+            bus.refuse("dashboard", "queue_full", f"{overflow} commands refused: {MAX_PENDING} waiting",
+                       n=overflow)
         while True:
             try:
                 queued = self._requests.get_nowait()
@@ -411,6 +445,7 @@ class DashboardState:
                 out = self._build(req)
             except ConfigError as exc:
                 refusals.append(self._refuse(req, str(exc), queued.origin, now))
+                bus.refuse("dashboard", "refused_command", f"{req.describe()}: {exc}")
                 continue
             for topic, msg in out:
                 msg.stamp = now

@@ -10,7 +10,7 @@ from dataclasses import replace
 import numpy as np
 
 from uwbquad.common.bus.base import Bus
-from uwbquad.common.config import EstimatorConfig
+from uwbquad.common.config import DEFAULT_U_MAX, EstimatorConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
 from uwbquad.common.messages import (
@@ -23,7 +23,7 @@ from uwbquad.common.messages import (
     RangeSet,
     UwbFix,
 )
-from uwbquad.common.model import N_MEAS, N_STATE, VehicleParams
+from uwbquad.common.model import N_MEAS, N_STATE, VehicleParams, saturate
 from uwbquad.common.vocabulary import EstimatorKind
 from uwbquad.services.estimator.core import EstimatorCore
 from uwbquad.services.estimator.range_core import RangeEstimatorCore, RangeStep
@@ -47,7 +47,8 @@ class EstimatorService:
     runs at its rate whatever the ranging schedule. Switching between the fix kinds and range_mcc
     restarts the core that takes over at its next validated fix."""
 
-    def __init__(self, bus: Bus, cfg: EstimatorConfig, vehicle: VehicleParams | None = None):
+    def __init__(self, bus: Bus, cfg: EstimatorConfig, vehicle: VehicleParams | None = None,
+                 *, u_max: tuple[float, float, float] = DEFAULT_U_MAX):
         self.bus = bus
         # The fix core never runs range_mcc; it holds the MCC-KF meanwhile (a switch back names its kind).
         fix_kind = EstimatorKind.MCC_KF if cfg.kind == EstimatorKind.RANGE_MCC else cfg.kind
@@ -57,6 +58,7 @@ class EstimatorService:
         self.attitude = np.zeros(3)
         self.rates = np.zeros(3)
         self.u = np.zeros(3)  # the command the plant is applying (it holds the latest one)
+        self.u_max = np.asarray(u_max, dtype=float)  # ... clipped as the plant clips it
         self._lost_reported = False
         self._period_index: int | None = None  # of the last range_mcc Estimate
         self._g = (vehicle or VehicleParams()).g
@@ -98,7 +100,9 @@ class EstimatorService:
             self.range_core.on_imu(imu.stamp, self.attitude, self._g)
 
     def _on_cmd(self, cmd: Command) -> None:
-        self.u = np.asarray(cmd.u)
+        self.u = saturate(np.asarray(cmd.u), self.u_max)
+        if (self.u != cmd.u).any():
+            self.bus.refuse(Topic.CMD, "clipped", f"u {cmd.u} beyond u_max {self.u_max.tolist()} (boot {cmd.boot})")
 
     def _on_estimator_cmd(self, cmd: EstimatorCommand) -> None:
         was_range = self.kind == EstimatorKind.RANGE_MCC
