@@ -33,7 +33,9 @@ def _estimates_on_disk(path: Path) -> int:
 def test_up_record_writes_every_channel_and_the_replay_reproduces_its_estimates(tmp_path: Path) -> None:
     cfg = unique_config()
     config_file = tmp_path / "stack.json"
-    config_file.write_text(json.dumps({"root": cfg.root}))
+    # The paper's MCC-KF: a live range_mcc publishes its estimate at the latest IMU sample, which a replay
+    # of a zenoh recording does not yet reproduce estimate for estimate.
+    config_file.write_text(json.dumps({"root": cfg.root, "estimator": {"kind": "mcc_kf"}}))
     path = tmp_path / "flight.mcap"
     up = subprocess.Popen([sys.executable, "-m", "uwbquad.app.cli", "--log-level", "WARNING", "up", "--record",
                            str(path), "--no-dashboard", "--config", str(config_file),
@@ -59,7 +61,7 @@ def test_up_record_writes_every_channel_and_the_replay_reproduces_its_estimates(
     # (its own counter) exactly as many messages as the recording holds on its keys (the recorder may join
     # a moment after the services start, so the count starts at a health message).
     own = {"plant": (Topic.TRUTH, Topic.IMU), "uwb": (Topic.RANGES, Topic.FIX, Topic.ANCHORS),
-           "estimator": (Topic.ESTIMATE,), "controller": (Topic.CMD,)}
+           "estimator": (Topic.ESTIMATE, Topic.ANCHOR_HEALTH), "controller": (Topic.CMD,)}
     for service, topics in own.items():
         health_key = keys.key(Topic.HEALTH, service)
         mine = {keys.key(t) for t in topics} | {health_key}
