@@ -40,7 +40,7 @@ from uwbquad.common.bus.zenoh_config import make_config
 from uwbquad.common.config import StackConfig
 from uwbquad.common.errors import ConfigError, MessageError
 from uwbquad.common.keys import Keys, Topic
-from uwbquad.common.messages import Estimate, Message, TruthState, decode
+from uwbquad.common.messages import TOPIC_MESSAGES, decode
 from uwbquad.common.vocabulary import NodeName, ServiceName
 from uwbquad.flight.nodes import build_node, check_port_free
 
@@ -53,8 +53,7 @@ MAX_RETRY = 5.0       # s
 REPORT_EVERY = 10.0   # s between two "still waiting" lines
 # What a restarted node continues from: the newest message of this topic the stack published.
 RESUMES_FROM = {NodeName.PLANT: Topic.TRUTH, NodeName.ESTIMATOR: Topic.ESTIMATE}
-_RESUME_TYPES: dict[Topic, type[Message]] = {Topic.TRUTH: TruthState, Topic.ESTIMATE: Estimate}
-RESTART_DELAY = 0.2      # s from a child's death to its restart: far under the drift budget (issue 9: 2 s)
+RESTART_DELAY = 0.2      # s from a child's death to its restart: far under a 2 s gap's drift budget
 MAX_RESTART_DELAY = 5.0  # s, the backoff's ceiling for a child that keeps dying
 STABLE_RUN = 10.0        # s a restarted child must live for its backoff to start again from RESTART_DELAY
 # How a child that was asked to stop may end: cleanly, or killed by the stop signal before its
@@ -196,7 +195,7 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
             if topic is None:
                 raise ConfigError(f"--resume is for {', '.join(RESUMES_FROM)}, not the {node_name}")
             try:
-                node.resume(decode(resume, _RESUME_TYPES[topic]))
+                node.resume(decode(resume, TOPIC_MESSAGES[topic]))
             except MessageError as exc:
                 raise ConfigError(f"--resume: not a {topic} message: {exc}") from None
         url = ""

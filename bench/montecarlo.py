@@ -256,6 +256,16 @@ def default_jobs() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
+def check_run(seeds: int, seconds: float, jobs: int) -> None:
+    """Refuse, before anything flies, a Monte Carlo run that cannot give an interval or cannot run."""
+    if seeds < 2:
+        raise ConfigError(f"--seeds must be >= 2 for an interval over seeds, got {seeds}")
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise ConfigError(f"--seconds must be a finite number > 0, got {seconds}")
+    if jobs < 1:
+        raise ConfigError(f"--jobs must be >= 1, got {jobs}")
+
+
 def run_flights(flights: Sequence[Flight], jobs: int | None = None, *, label: str = "flights",
                 progress: bool = True) -> list[Outcome]:
     """Fly every flight, in worker processes when jobs > 1 (default: one per core); results in the

@@ -1,4 +1,4 @@
-"""`uwbquad bench nlos`: the robust-estimation benchmark of issue 12, a paired Monte Carlo over seeds
+"""`uwbquad bench nlos`: the robust-estimation benchmark, a paired Monte Carlo over seeds
 on the deterministic transport: a matrix of UWB scenarios (line of sight, one or two anchors NLOS,
 failed fixes as zeros, one anchor per slot, every anchor lost for 5 s, 100 ms delay) flown with every
 estimator on the same noise (one seed: one noise, whatever the estimator; services/uwb/core.py).
@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from uwbquad.bench import stats
-from uwbquad.bench.montecarlo import SERIES, Flight, Outcome, default_jobs, group, timed_run, versions
+from uwbquad.bench.montecarlo import SERIES, Flight, Outcome, check_run, default_jobs, group, timed_run, versions
 from uwbquad.bench.paper import json_safe
 from uwbquad.common.config import LinkConfig, OcclusionEvent, StackConfig, load_config
 from uwbquad.common.errors import ConfigError
@@ -381,14 +381,13 @@ def run(base: StackConfig, seeds: Sequence[int], seconds: float, *, jobs: int, o
 
 def main(ns: argparse.Namespace) -> int:
     base = load_config(ns.config) if getattr(ns, "config", None) else StackConfig()
-    if ns.seeds < 2:
-        raise ConfigError(f"--seeds must be >= 2 for an interval over seeds, got {ns.seeds}")
     known = [sc.name for sc in scenarios()]
     only = [s for s in (ns.only or "").split(",") if s]
     unknown = [s for s in only if s not in known]
     if unknown:
         raise ConfigError(f"--only names unknown scenarios {unknown}; scenarios are {known}")
     jobs = ns.jobs if ns.jobs is not None else default_jobs()
+    check_run(ns.seeds, ns.seconds, jobs)
     out = Path(ns.out)
     results = run(base, list(range(ns.seeds)), ns.seconds, jobs=jobs, out=out, only=only)
     print((out / "table.md").read_text())

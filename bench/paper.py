@@ -31,6 +31,7 @@ from uwbquad.bench.montecarlo import (
     Timing,
     Transport,
     check_output_dir,
+    check_run,
     group,
     occlusion_time,
     timed_run,
@@ -479,12 +480,7 @@ def run_paper(seeds: int, transport: Transport, extra: bool, out: Path | None, j
     (the folder is checked before anything flies). `config` (default: the defaults) is flown as the
     paper did (paper_config); `time_scale` is zenoh's bus time per wall time."""
     transport = Transport(transport)
-    if seeds < 2:
-        raise ConfigError(f"--seeds must be >= 2 for an interval over seeds, got {seeds}")
-    if not (math.isfinite(seconds) and seconds > 0):
-        raise ConfigError(f"--seconds must be a finite number > 0, got {seconds}")
-    if jobs < 1:
-        raise ConfigError(f"--jobs must be >= 1, got {jobs}")
+    check_run(seeds, seconds, jobs)
     if out is not None:
         check_output_dir(out)
     base = paper_config(config if config is not None else StackConfig())

@@ -37,6 +37,7 @@ from uwbquad.bench.montecarlo import (
     Outcome,
     Timing,
     check_output_dir,
+    check_run,
     group,
     timed_run,
     values,
@@ -360,12 +361,7 @@ def run_sigma(seeds: int, out: Path | None, jobs: int, *, sigmas: Sequence[float
     """Sweep on seeds SWEEP_SEED0..SWEEP_SEED0+seeds-1 with `jobs` worker processes, on `config`
     (default: the defaults) flown as the paper did; when `out` is given (checked before anything
     flies) write results.json, sweep.md and the plots there."""
-    if seeds < 2:
-        raise ConfigError(f"--seeds must be >= 2 for an interval over seeds, got {seeds}")
-    if not (math.isfinite(seconds) and seconds > 0):
-        raise ConfigError(f"--seconds must be a finite number > 0, got {seconds}")
-    if jobs < 1:
-        raise ConfigError(f"--jobs must be >= 1, got {jobs}")
+    check_run(seeds, seconds, jobs)
     for name, grid in (("--sigmas", sigmas), ("--q-integrals", q_integrals)):
         if not grid or any(not (math.isfinite(v) and v > 0) for v in grid):
             raise ConfigError(f"{name} must list positive numbers, got {list(grid)}")

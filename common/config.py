@@ -14,6 +14,7 @@ import math
 import tomllib
 import types
 import typing
+from collections.abc import Iterable, Sequence
 from dataclasses import MISSING, dataclass, field, fields, is_dataclass, replace
 from enum import StrEnum
 from pathlib import Path
@@ -368,8 +369,13 @@ class RoomConfig:
 
     def box(self, anchors: tuple[AnchorConfig, ...]) -> tuple[float, float, float, float]:
         """(x_min, x_max, y_min, y_max) m of the room of a vehicle with `anchors`."""
-        xs = [a.position[0] for a in anchors]
-        ys = [a.position[1] for a in anchors]
+        return self.box_around([a.position for a in anchors])
+
+    def box_around(self, positions: Iterable[Sequence[float]]) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) m of the room around anchors at `positions` (m, ENU)."""
+        points = list(positions)
+        xs = [float(p[0]) for p in points]
+        ys = [float(p[1]) for p in points]
         x = self.x if self.x else (min(xs) - self.margin, max(xs) + self.margin)
         y = self.y if self.y else (min(ys) - self.margin, max(ys) + self.margin)
         return (float(x[0]), float(x[1]), float(y[0]), float(y[1]))

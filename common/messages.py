@@ -43,6 +43,7 @@ from uwbquad.common.constraints import (
     Constraint,
 )
 from uwbquad.common.errors import MessageError
+from uwbquad.common.keys import Topic
 from uwbquad.common.vocabulary import EstimatorKind, choices
 
 # 2: every field required on the wire; AnchorLayout.heavy_tail; AnchorCommand a partial update.
@@ -291,6 +292,14 @@ class _Codec:
 
 _encoder = msgspec.msgpack.Encoder()
 _codecs: dict[type[Message], _Codec] = {}
+
+# What each topic carries (HEALTH keys, "health/<service>", carry ServiceHealth; ALIVE is liveliness).
+TOPIC_MESSAGES: dict[Topic, type[Message]] = {
+    Topic.TRUTH: TruthState, Topic.IMU: ImuSample, Topic.RANGES: RangeSet, Topic.FIX: UwbFix,
+    Topic.ANCHORS: AnchorLayout, Topic.ESTIMATE: Estimate, Topic.ANCHOR_HEALTH: AnchorHealthSet,
+    Topic.CMD: Command, Topic.SETPOINT: Setpoint, Topic.ANCHOR_CMD: AnchorCommand,
+    Topic.ESTIMATOR_CMD: EstimatorCommand, Topic.LINK_CMD: LinkCommand, Topic.HEALTH: ServiceHealth,
+}
 
 
 def encode(msg: Message) -> bytes:

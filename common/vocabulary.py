@@ -12,7 +12,7 @@ class EstimatorKind(StrEnum):
     KF = "kf"              # the Kalman filter of eqs. 11-16 with L = 1
     MCC_KF = "mcc_kf"      # the paper's MCC-KF (eqs. 11-16)
     GATED_KF = "gated_kf"  # the KF with a chi-square gate on the normalised innovation
-    RANGE_MCC = "range_mcc"  # the robust range-domain filter (services/estimator/range_filter.py, issue 12)
+    RANGE_MCC = "range_mcc"  # the robust range-domain filter (services/estimator/range_filter.py)
 
     @property
     def label(self) -> str:

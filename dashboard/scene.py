@@ -19,9 +19,10 @@ from enum import StrEnum
 import numpy as np
 import viser
 
+from uwbquad.common.config import RoomConfig
 from uwbquad.common.messages import AnchorLayout, RangeSet
 
-ROOM_MARGIN = 0.5  # m: setpoints and the floor grid extend this far beyond the anchors' bounding box
+ROOM_MARGIN = RoomConfig().margin  # m: setpoints and the floor grid extend this far beyond the anchors' box
 
 Rgb = tuple[int, int, int]
 

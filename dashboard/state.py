@@ -48,7 +48,6 @@ from uwbquad.dashboard.scene import (
     SceneFrame,
     classify_anchors,
     ray_segments,
-    room_bounds,
 )
 
 log = logging.getLogger(__name__)
@@ -369,9 +368,7 @@ class DashboardState:
     def _room(self, positions: np.ndarray) -> RoomBounds:
         """The room the controller accepts setpoints in: cfg.room where given, else the anchors'
         bounding box plus cfg.room.margin (as StackConfig.room_box)."""
-        room = self.cfg.room
-        box = room_bounds(positions, margin=room.margin)
-        return RoomBounds(*(room.x or (box.x_min, box.x_max)), *(room.y or (box.y_min, box.y_max)))
+        return RoomBounds(*self.cfg.room.box_around(positions.reshape(-1, 3)))
 
     def on_setpoint(self, m: Setpoint) -> None:
         self.reference = (m.reference[0], m.reference[1], m.reference[2])

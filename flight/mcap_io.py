@@ -41,19 +41,8 @@ from uwbquad.common.errors import ConfigError, MessageError
 from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import (
     SCHEMA_VERSION,
-    AnchorCommand,
-    AnchorHealthSet,
-    AnchorLayout,
-    Command,
-    Estimate,
-    EstimatorCommand,
-    ImuSample,
-    LinkCommand,
-    RangeSet,
+    TOPIC_MESSAGES,
     ServiceHealth,
-    Setpoint,
-    TruthState,
-    UwbFix,
     decode,
 )
 from uwbquad.common.messages import Message as WireMessage
@@ -65,12 +54,6 @@ WIRE_ENCODING = "msgpack"
 METADATA_NAME = "uwbquad"
 PROFILE = ""  # no MCAP profile: the raw channels are this project's own
 
-TOPIC_TYPES: dict[str, type[WireMessage]] = {
-    Topic.TRUTH: TruthState, Topic.IMU: ImuSample, Topic.RANGES: RangeSet, Topic.FIX: UwbFix,
-    Topic.ANCHORS: AnchorLayout, Topic.ESTIMATE: Estimate, Topic.CMD: Command, Topic.SETPOINT: Setpoint,
-    Topic.ANCHOR_CMD: AnchorCommand, Topic.ESTIMATOR_CMD: EstimatorCommand, Topic.LINK_CMD: LinkCommand,
-    Topic.ANCHOR_HEALTH: AnchorHealthSet,
-}
 
 
 def topic_of(keys: Keys, key: str) -> tuple[str, type[WireMessage] | None]:
@@ -80,7 +63,7 @@ def topic_of(keys: Keys, key: str) -> tuple[str, type[WireMessage] | None]:
     topic = key[len(prefix):] if key.startswith(prefix) else key
     if topic.startswith(Topic.HEALTH.value + "/"):
         return topic, ServiceHealth
-    return topic, TOPIC_TYPES.get(topic)
+    return topic, TOPIC_MESSAGES.get(Topic(topic)) if topic in set(Topic) else None
 
 
 _STOP = object()

@@ -1,4 +1,4 @@
-"""The range estimator's pure core (estimator kind "range_mcc", issue 12): the RangeFilter of
+"""The range estimator's pure core (estimator kind "range_mcc"): the RangeFilter of
 range_filter.py fed with each RangeSet at its own stamp, started and re-started only at a validated
 fix, and its belief written as the 10-state of common.model so the controller and dashboard read it
 like the paper's estimates.

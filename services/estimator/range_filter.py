@@ -1,5 +1,5 @@
 """A tightly coupled, robust range-domain filter: each two-way range is fused on its own, at its own
-stamp, with a per-anchor range bias in the state (issue 12). The paper's filters (filters.py) fuse the
+stamp, with a per-anchor range bias in the state. The paper's filters (filters.py) fuse the
 multilaterated fix; this one sees which anchor disagrees.
 
 State (SI, world ENU), dim = 2 or 3:

@@ -19,7 +19,7 @@ log = logging.getLogger(__name__)
 
 LAYOUT_PERIOD = 1.0  # s between AnchorLayout publications
 # s without a truth message (25 of the plant's 100 Hz periods) before the emulator stops ranging: the
-# plant is gone, e.g. restarting (issue 9), and fixes of a frozen tag would pin the estimate.
+# plant is gone, e.g. restarting, and fixes of a frozen tag would pin the estimate.
 TRUTH_TIMEOUT = 0.25
 
 

@@ -77,7 +77,7 @@ def test_make_certs_refuses_a_machine_name_the_acl_cannot_hold(tmp_path: Path) -
 def test_systemd_units_restart_well_under_the_drift_budget(unit: str) -> None:
     text = (DEPLOY / unit).read_text()
     (delay,) = re.findall(r"^RestartSec=(\d+)ms$", text, flags=re.M)
-    assert int(delay) <= 500  # ms; a hovering vehicle may go 2 s without a service (issue 9)
+    assert int(delay) <= 500  # ms; a hovering vehicle may go 2 s without a service
     assert "StartLimitIntervalSec=0" in text  # never gives up restarting
 
 

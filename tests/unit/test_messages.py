@@ -79,6 +79,12 @@ def test_every_message_type_round_trips_as_itself(msg: Message) -> None:
     assert body_of(msg)["v"] == SCHEMA_VERSION
 
 
+def test_every_topic_but_liveliness_names_the_message_it_carries() -> None:
+    # The recorder, the replay and the launcher read a key's type from this table: a topic left out
+    # would be recorded without its type.
+    assert set(messages.TOPIC_MESSAGES) == set(Topic) - {Topic.ALIVE}
+
+
 def test_an_anchor_layout_carries_each_anchors_heavy_tail() -> None:
     layout = next(m for m in SAMPLES if isinstance(m, AnchorLayout))
     assert decode(encode(layout), AnchorLayout).heavy_tail == [False, True]

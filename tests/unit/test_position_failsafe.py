@@ -1,4 +1,4 @@
-"""All anchors lost for 5 s (issue 9, reproduction 1): the estimator says the position is lost, the
+"""All anchors lost for 5 s: the estimator says the position is lost, the
 controller holds level attitude and zero yaw rate, and the loop re-acquires at validated fixes."""
 
 from __future__ import annotations

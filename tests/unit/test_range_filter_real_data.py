@@ -111,7 +111,7 @@ def test_range_filter_beats_the_per_epoch_fix_on_the_recording(recording: dict[s
     assert rmse(err) < 0.10                      # measured 0.081 m
     assert np.median(err) < 0.08                 # measured 0.063 m
     assert np.percentile(err, 95) < 0.155        # measured 0.123 m
-    assert rmse(err) < 0.5 * rmse(fix_err)       # measured 0.40 x (fix RMSE 0.201 m); issue 12's goal is 0.6 x
+    assert rmse(err) < 0.5 * rmse(fix_err)       # measured 0.40 x (fix RMSE 0.201 m); the goal is 0.6 x
     assert track.rejected < 0.01 * track.updates  # measured 26 of 9598
     assert not track.lost.any()
 
