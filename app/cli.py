@@ -386,9 +386,12 @@ def _cmd_bench(ns: argparse.Namespace) -> int:
         print(paper.report(res, out))
         return 0
     if ns.bench == "nlos":
-        from uwbquad.bench.nlos import main as nlos_main
+        from uwbquad.bench import nlos
 
-        return nlos_main(ns)
+        only = [s for s in (ns.only or "").split(",") if s]
+        results = nlos.run_nlos(ns.seeds, out, jobs, seconds=ns.seconds, only=only, config=config)
+        print(nlos.report(results, out))
+        return 0
     from uwbquad.bench import sigma
 
     sweep = sigma.run_sigma(ns.seeds, out, jobs, sigmas=sigma.parse_grid(ns.sigmas, sigma.SIGMAS, "--sigmas"),

@@ -21,7 +21,6 @@ Intervals: 95 % Student t over seeds (bench/stats.py).
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
@@ -33,9 +32,9 @@ from typing import Any
 import numpy as np
 
 from uwbquad.bench import stats
-from uwbquad.bench.montecarlo import SERIES, Flight, Outcome, check_run, default_jobs, group, timed_run, versions
+from uwbquad.bench.montecarlo import SERIES, Flight, Outcome, check_run, group, timed_run, versions
 from uwbquad.bench.paper import json_safe
-from uwbquad.common.config import LinkConfig, OcclusionEvent, StackConfig, load_config
+from uwbquad.common.config import LinkConfig, OcclusionEvent, StackConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
 from uwbquad.common.vocabulary import EstimatorKind, RangingSchedule
@@ -379,19 +378,21 @@ def run(base: StackConfig, seeds: Sequence[int], seconds: float, *, jobs: int, o
     return results
 
 
-def main(ns: argparse.Namespace) -> int:
-    base = load_config(ns.config) if getattr(ns, "config", None) else StackConfig()
+def run_nlos(seeds: int, out: Path, jobs: int, *, seconds: float = 60.0, only: Sequence[str] = (),
+             config: StackConfig | None = None, progress: bool = True) -> dict[str, Any]:
+    """Fly seeds 0..seeds-1 of every scenario (or those named in `only`) with every estimator on `jobs`
+    worker processes, and write results.json, table.md and the figures to `out`; checked first."""
     known = [sc.name for sc in scenarios()]
-    only = [s for s in (ns.only or "").split(",") if s]
     unknown = [s for s in only if s not in known]
     if unknown:
         raise ConfigError(f"--only names unknown scenarios {unknown}; scenarios are {known}")
-    jobs = ns.jobs if ns.jobs is not None else default_jobs()
-    check_run(ns.seeds, ns.seconds, jobs)
-    out = Path(ns.out)
-    results = run(base, list(range(ns.seeds)), ns.seconds, jobs=jobs, out=out, only=only)
-    print((out / "table.md").read_text())
+    check_run(seeds, seconds, jobs)
+    return run(config if config is not None else StackConfig(), list(range(seeds)), seconds, jobs=jobs, out=out,
+               only=only, progress=progress)
+
+
+def report(results: dict[str, Any], out: Path) -> str:
     t = results["timing"]
-    print(f"wall time {t['wall_s']:.1f} s for {t['flights']} flights on {jobs} worker(s)")
-    print(f"wrote {out / 'results.json'}, {out / 'table.md'} and {', '.join(results['figures'])}")
-    return 0
+    return "\n".join([table_md(results).rstrip("\n"),
+                      f"wall time {t['wall_s']:.1f} s for {t['flights']} flights on {results['jobs']} worker(s)",
+                      f"wrote {out / 'results.json'}, {out / 'table.md'} and {', '.join(results['figures'])}"])
