@@ -111,8 +111,8 @@ def writable_dir(path: str | Path, flag: str) -> Path:
 def writable_file(path: str | Path, flag: str) -> Path:
     """As writable_dir, for a file to be written (its folder is created now)."""
     p = Path(path)
-    if p.is_dir():
-        raise ConfigError(f"{flag} {str(p)!r} is a folder, not a file")
+    if p.is_dir() or str(path).endswith(("/", os.sep)):
+        raise ConfigError(f"{flag} {str(path)!r} is a folder, not a file")
     reason = _unwritable(p.parent) or (None if not p.exists() or os.access(p, os.W_OK) else "permission denied")
     if reason is not None:
         raise ConfigError(f"{flag} {str(p)!r} cannot be written: {reason}")

@@ -220,3 +220,8 @@ def test_a_node_given_no_endpoint_reaches_the_router_on_this_machine() -> None:
     assert endpoints_of(given, "connect/endpoints") == ["tcp/10.0.0.2:7447"]
     peer = cli._zenoh_conf(build_parser().parse_args(["run", "plant", "--mode", "peer"]))
     assert endpoints_of(peer, "connect/endpoints") == []
+
+def test_bench_perf_refuses_a_json_path_that_names_a_folder_to_be(tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    code, err = _run(["bench", "perf", "--json", f"{tmp_path / 'new'}/"], capsys)
+    assert code == 2 and "is a folder" in err and not (tmp_path / "new").exists()
