@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from uwbquad.common.constraints import (
+    CLOCK_SKEW,
     COUNT,
     FALSE_ALARM,
     FINITE,
@@ -61,6 +62,7 @@ from uwbquad.common.vocabulary import (
     NodeName,
     RangeMotion,
     RangingSchedule,
+    UwbMode,
     choices,
 )
 
@@ -131,6 +133,10 @@ class UwbConfig:
     max_residual: float = 1.0              # m, a fix whose residual RMS exceeds this failed
     schedule: RangingSchedule = RangingSchedule.ALL  # "all" anchors per round, or one anchor per "slot"
     slot_time: float = 0.0                 # s per slot of the "slot" schedule; 0: 1/rate_hz shared by the anchors
+    # TDoA (services/uwb/tdoa.py): anchors transmit in turn, one per slot_period; the tag measures d_j - d_i.
+    mode: UwbMode = UwbMode.TWR            # "twr" (two-way ranging) or "tdoa"
+    tdoa_clock_offset_std: float = 0.0     # m, std of each anchor's constant synchronisation error (drawn once)
+    tdoa_clock_skew: float = 0.0           # ppm, the tag's clock rate error over each slot interval
 
     def __post_init__(self) -> None:
         if not 1 <= len(self.anchors) <= MAX_ANCHORS:
@@ -154,6 +160,9 @@ class UwbConfig:
         WINDOW.check("uwb.median_window", self.median_window)
         _member("uwb.schedule", RangingSchedule, self.schedule)
         NON_NEGATIVE.check("uwb.slot_time", self.slot_time)
+        _member("uwb.mode", UwbMode, self.mode)
+        NOISE_STD.check("uwb.tdoa_clock_offset_std", self.tdoa_clock_offset_std)
+        CLOCK_SKEW.check("uwb.tdoa_clock_skew", self.tdoa_clock_skew)
         for a in self.occluded:
             if a not in ids:
                 raise ConfigError(f"uwb.occluded names anchor {a}, which is not among {ids}")
@@ -163,8 +172,9 @@ class UwbConfig:
 
     @property
     def slot_period(self) -> float:
-        """s between two ranges of the "slot" schedule: slot_time, or 1/rate_hz over the anchors when 0
-        (a cycle through every anchor then lasts one round, and the fix keeps the round's rate)."""
+        """s between two ranges of the "slot" schedule (and two transmissions in TDoA mode): slot_time,
+        or 1/rate_hz over the anchors when 0 (a cycle through every anchor then lasts one round, and the
+        fix keeps the round's rate)."""
         return self.slot_time if self.slot_time > 0 else 1.0 / (self.rate_hz * len(self.anchors))
 
 

@@ -127,6 +127,8 @@ LINK_JITTER = Constraint("link jitter (std of the delay)", unit="s", ge=0.0, le=
 LINK_LOSS = Constraint("link loss probability", ge=0.0, le=1.0, noun="a probability")
 NLOS_BIAS = Constraint("NLOS bias (excess path when occluded)", unit="m", ge=0.0, le=100.0)
 NLOS_SPREAD = Constraint("NLOS spread (extra std when occluded)", unit="m", ge=0.0, le=100.0)
+# A quartz of a UWB radio is rated at 10 to 20 ppm; 1000 ppm is far beyond any working clock.
+CLOCK_SKEW = Constraint("clock rate error", unit="ppm", ge=-1000.0, le=1000.0)
 NLOS_DROPOUT = Constraint("NLOS dropout (extra probability of a missing range)", ge=0.0, le=1.0,
                           noun="a probability")
 

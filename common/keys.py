@@ -18,6 +18,7 @@ class Topic(StrEnum):
     TRUTH = "truth"                 # plant -> uwb, dashboard
     IMU = "imu"                     # plant -> estimator
     RANGES = "uwb/ranges"           # uwb -> dashboard
+    TDOA = "uwb/tdoa"               # uwb (TDoA mode) -> estimator, dashboard
     FIX = "uwb/fix"                 # uwb -> estimator, dashboard
     ANCHORS = "uwb/anchors"         # uwb -> dashboard
     ESTIMATE = "estimate"           # estimator -> controller, dashboard

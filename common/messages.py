@@ -48,7 +48,8 @@ from uwbquad.common.vocabulary import EstimatorKind, choices
 
 # 2: every field required on the wire; AnchorLayout.heavy_tail; AnchorCommand a partial update.
 # 3: Estimate.position_lost.
-SCHEMA_VERSION = 3
+# 4: TdoaSet (TDoA mode).
+SCHEMA_VERSION = 4
 
 Finite = Annotated[float, FINITE.meta]
 Range = Annotated[float, RANGE.meta]
@@ -113,6 +114,28 @@ class RangeSet(Message, tag="ranges"):
         n = len(self.anchor_ids)
         if not (len(self.ranges) == len(self.valid) == len(self.nlos) == n):
             raise MessageError("bad_shape", "ranges: anchor_ids, ranges, valid, nlos differ in length")
+
+
+class TdoaSet(Message, tag="tdoa"):
+    """Time-difference-of-arrival measurements of the tag (uwb.mode "tdoa", services/uwb/tdoa.py):
+    entry k is differences[k] = d_j - d_i m, the tag's distance to anchor anchor_j[k] minus its
+    distance to anchor anchor_i[k] (0.0 where not valid); valid: both receptions were obtained;
+    nlos: the emulator's ground truth that either anchor was occluded (display and evaluation only)."""
+
+    TYPE: ClassVar[str] = "tdoa"
+    MAX_BYTES: ClassVar[int] = 4096
+    anchor_i: Annotated[list[int], PerAnchor]
+    anchor_j: Annotated[list[int], PerAnchor]
+    differences: Annotated[list[Finite], PerAnchor]
+    valid: Annotated[list[bool], PerAnchor]
+    nlos: Annotated[list[bool], PerAnchor]
+
+    def check(self) -> None:
+        n = len(self.anchor_i)
+        if not (len(self.anchor_j) == len(self.differences) == len(self.valid) == len(self.nlos) == n):
+            raise MessageError("bad_shape", "tdoa: anchor_i, anchor_j, differences, valid, nlos differ in length")
+        if any(i == j for i, j in zip(self.anchor_i, self.anchor_j, strict=True)):
+            raise MessageError("bad_value", "tdoa: an entry pairs an anchor with itself")
 
 
 class UwbFix(Message, tag="fix"):
@@ -295,7 +318,7 @@ _codecs: dict[type[Message], _Codec] = {}
 
 # What each topic carries (HEALTH keys, "health/<service>", carry ServiceHealth; ALIVE is liveliness).
 TOPIC_MESSAGES: dict[Topic, type[Message]] = {
-    Topic.TRUTH: TruthState, Topic.IMU: ImuSample, Topic.RANGES: RangeSet, Topic.FIX: UwbFix,
+    Topic.TRUTH: TruthState, Topic.IMU: ImuSample, Topic.RANGES: RangeSet, Topic.TDOA: TdoaSet, Topic.FIX: UwbFix,
     Topic.ANCHORS: AnchorLayout, Topic.ESTIMATE: Estimate, Topic.ANCHOR_HEALTH: AnchorHealthSet,
     Topic.CMD: Command, Topic.SETPOINT: Setpoint, Topic.ANCHOR_CMD: AnchorCommand,
     Topic.ESTIMATOR_CMD: EstimatorCommand, Topic.LINK_CMD: LinkCommand, Topic.HEALTH: ServiceHealth,

@@ -34,6 +34,13 @@ class RangingSchedule(StrEnum):
     SLOT = "slot"  # one anchor per slot in turn, each range with its own stamp (plain TWR radios)
 
 
+class UwbMode(StrEnum):
+    """What the virtual UWB radios measure (services/uwb/core.py, services/uwb/tdoa.py)."""
+
+    TWR = "twr"    # two-way ranging: the tag's distance to each anchor
+    TDOA = "tdoa"  # time difference of arrival: anchors transmit in turn, the tag measures d_j - d_i
+
+
 class RangeMotion(StrEnum):
     """The range estimator's motion model (services/estimator/range_core.py)."""
 

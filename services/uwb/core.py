@@ -211,8 +211,13 @@ class UwbCore:
              u_fail: float) -> tuple[np.ndarray | None, int, float, bool, np.ndarray | None, str]:
         """Multilaterate, apply the firmware's failures (u_fail: the uniform deciding a late fix),
         zeros on failure and the moving median: (published, n_used, residual_rms, filtered, raw, reason)."""
+        return self._firmware(self.multilaterator.solve(ranges, valid), u_fail)
+
+    def _firmware(self, sol: Fix, u_fail: float
+                  ) -> tuple[np.ndarray | None, int, float, bool, np.ndarray | None, str]:
+        """The firmware's failures, zeros on failure and the moving median applied to the solution
+        `sol` (two-way or TDoA): as _fix."""
         cfg = self.cfg
-        sol: Fix = self.multilaterator.solve(ranges, valid)
         if not sol.ok:
             reason = sol.reason
         elif sol.residual_rms > cfg.max_residual:

@@ -437,3 +437,204 @@ def _start_of(fix: Fix) -> tuple[float, float, float]:
     """A fix's position as the Python floats the iterations start from."""
     x, y, z = fix.position.tolist()
     return (x, y, z)
+
+
+# A TDoA fix has one unknown fewer per measurement than a two-way one (the time of transmission
+# cancels in d_j - d_i): it needs one anchor more than a two-way fix in the same mode.
+MIN_DIFFERENCES = {"3d": 4, "2.5d": 3}
+
+
+class TdoaMultilaterator:
+    """Least-squares tag position from time differences of arrival to fixed anchors ((n, 3), m, ENU).
+
+    Measurement k is delta_k = d_j - d_i (m), d_a = ||p - a_a||, for the anchor pair (i_k, j_k) (indices
+    into the anchors). Solved on the residuals r_k = delta_k - (d_j - d_i) by Gauss-Newton with
+    Levenberg-Marquardt damping, Jacobian rows g_k = u_j - u_i (u_a = (p - a_a) / d_a, the unit line of
+    sight). Started from the previous fix (warm start) and, when there is none, it fails, or its residual
+    RMS exceeds retry_residual, from the centroid of the anchors used (2.5d: at the known altitude); the
+    better of the two is kept. There is no closed-form start for arbitrary pairs.
+
+    The failure semantics are those of the two-way Multilaterator: reason "too_few_anchors" (fewer than
+    MIN_DIFFERENCES valid differences, or fewer than MIN_ANCHORS + 1 distinct anchors among them),
+    "degenerate" (the normal matrix G^T G singular at the solution, the DOP test of the two-way fix) or
+    "not_converged"; layout problems raise GeometryError at construction. "3d" solves (x, y, z); "2.5d"
+    holds z = known_altitude and solves (x, y).
+    """
+
+    def __init__(self, anchor_positions: np.ndarray, mode: str = "3d", known_altitude: float = 1.0, *,
+                 max_iter: int = 40, tol: float = 1e-9, retry_residual: float = 0.5,
+                 planarity_tol: float = 0.01) -> None:
+        if mode not in MODES:
+            raise ConfigError(f"mode must be one of {MODES}, got {mode!r}")
+        if not math.isfinite(known_altitude):
+            raise ConfigError(f"known_altitude must be finite, got {known_altitude!r}")
+        if max_iter < 1:
+            raise ConfigError(f"max_iter must be >= 1, got {max_iter}")
+        for name, v in (("tol", tol), ("retry_residual", retry_residual), ("planarity_tol", planarity_tol)):
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be a positive finite number, got {v!r}")
+        a = _check_anchors(anchor_positions)
+        check_geometry(a, mode, planarity_tol)
+        if len(a) < MIN_ANCHORS[mode] + 1:
+            raise GeometryError(f"a {mode} TDoA fix needs at least {MIN_ANCHORS[mode] + 1} anchors, got {len(a)}")
+        a.flags.writeable = False
+        self.anchors = a
+        self.mode = mode
+        self.known_altitude = float(known_altitude)
+        self.dim = 3 if mode == "3d" else 2
+        self.max_iter = int(max_iter)
+        self.tol = float(tol)
+        self.retry_residual = float(retry_residual)
+        self._last: np.ndarray | None = None
+
+    @property
+    def n_anchors(self) -> int:
+        return len(self.anchors)
+
+    def reset(self) -> None:
+        """Forget the warm start."""
+        self._last = None
+
+    def solve(self, anchor_i: object, anchor_j: object, differences: object, valid: object,
+              guess: np.ndarray | None = None) -> Fix:
+        """Fix from `differences` (m) d_j - d_i for the pairs (anchor_i[k], anchor_j[k]) (indices into the
+        anchors) where `valid`; a NaN or inf difference counts as not valid. `guess` (m, ENU) overrides
+        the warm start (the previous ok fix)."""
+        ii = np.asarray(anchor_i, dtype=int)
+        jj = np.asarray(anchor_j, dtype=int)
+        z = np.asarray(differences, dtype=float)
+        v = np.asarray(valid, dtype=bool)
+        m = len(z)
+        if not (ii.shape == jj.shape == v.shape == z.shape == (m,)):
+            raise ConfigError(f"anchor_i, anchor_j, differences and valid must have one shape (m,), got "
+                              f"{ii.shape}, {jj.shape}, {z.shape} and {v.shape}")
+        n = len(self.anchors)
+        if m and (min(ii.min(), jj.min()) < 0 or max(ii.max(), jj.max()) >= n or np.any(ii == jj)):
+            raise ConfigError(f"anchor pairs must be two different indices in 0..{n - 1}, got "
+                              f"{list(zip(ii.tolist(), jj.tolist(), strict=True))}")
+        use = v & np.isfinite(z)
+        ii, jj, z = ii[use], jj[use], z[use]
+        used = len(z)
+        distinct = len(set(ii.tolist()) | set(jj.tolist()))
+        if used < MIN_DIFFERENCES[self.mode] or distinct < MIN_ANCHORS[self.mode] + 1:
+            return _failed("too_few_anchors", used)
+        if guess is not None:
+            g = np.asarray(guess, dtype=float).reshape(3)
+            if not np.all(np.isfinite(g)):
+                raise ConfigError(f"guess must be finite, got {g.tolist()}")
+            start: np.ndarray | None = g[:self.dim].copy()
+        else:
+            start = None if self._last is None else self._last[:self.dim].copy()
+        first: Fix | None = None
+        if start is not None:
+            first = self._iterate(ii, jj, z, start)
+            if first.ok and first.residual_rms <= self.retry_residual:
+                self._last = first.position
+                return first
+        ids = np.union1d(ii, jj)
+        starts = [self.anchors[ids].mean(axis=0)[:self.dim]]
+        linear = self._linear_start(ii, jj, z)
+        if linear is not None:
+            starts.insert(0, linear)
+        best = first if first is not None else _failed("degenerate", used)
+        for s in starts:
+            other = self._iterate(ii, jj, z, s)
+            if other.ok and (not best.ok or other.residual_rms < best.residual_rms):
+                best = other
+        if best.ok:
+            self._last = best.position
+        return best
+
+    def _linear_start(self, ii: np.ndarray, jj: np.ndarray, z: np.ndarray) -> np.ndarray | None:
+        """Closed-form start: the pairs chain each anchor's distance to a reference anchor r's,
+        d_a = d_r + D_a (D_a summed along the pairs from r), and d_a^2 - d_r^2 = |a|^2 - |a_r|^2
+        - 2 (a - a_r).p is then linear in (p, d_r): 2 (a - a_r).p + 2 D_a d_r = |a|^2 - |a_r|^2 - D_a^2
+        (2.5d: the known z moves to the right). None when too few anchors are chained to r."""
+        links: dict[int, list[tuple[int, float]]] = {}
+        for i, j, dz in zip(ii.tolist(), jj.tolist(), z.tolist(), strict=True):
+            links.setdefault(i, []).append((j, dz))   # d_j = d_i + dz
+            links.setdefault(j, []).append((i, -dz))
+        ref = max(links, key=lambda a: len(links[a]))
+        offset = {ref: 0.0}
+        queue = [ref]
+        while queue:
+            a = queue.pop()
+            for nb, dz in links[a]:
+                if nb not in offset:
+                    offset[nb] = offset[a] + dz
+                    queue.append(nb)
+        others = [a for a in offset if a != ref]
+        if len(others) < self.dim + 1:
+            return None
+        ar = self.anchors[ref]
+        A = np.empty((len(others), self.dim + 1))
+        b = np.empty(len(others))
+        for row, a in enumerate(others):
+            pa, D = self.anchors[a], offset[a]
+            rhs = float(pa @ pa - ar @ ar) - D * D
+            if self.dim == 2:
+                rhs -= 2.0 * (pa[2] - ar[2]) * self.known_altitude
+            A[row, :self.dim] = 2.0 * (pa - ar)[:self.dim]
+            A[row, self.dim] = 2.0 * D
+            b[row] = rhs
+        sol, _, rank, _ = np.linalg.lstsq(A, b, rcond=None)
+        if rank < self.dim + 1 or not np.all(np.isfinite(sol)):
+            return None
+        return np.asarray(sol[:self.dim])
+
+    def _model(self, p: np.ndarray, ii: np.ndarray, jj: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """(d_j - d_i (m,), G (m, dim) with rows u_j - u_i) at p (dim,); None on an anchor."""
+        q = p if self.dim == 3 else np.array([p[0], p[1], self.known_altitude])
+        diff = q - self.anchors
+        d = np.sqrt((diff * diff).sum(axis=1))
+        if np.any(d[np.union1d(ii, jj)] == 0.0):
+            return None
+        u = diff[:, :self.dim] / d[:, None]
+        return d[jj] - d[ii], u[jj] - u[ii]
+
+    def _iterate(self, ii: np.ndarray, jj: np.ndarray, z: np.ndarray, start: np.ndarray) -> Fix:
+        m, dim = len(z), self.dim
+        p = np.array(start, dtype=float)
+        model = self._model(p, ii, jj)
+        if model is None:
+            return _failed("degenerate", m)
+        h, G = model
+        r = z - h
+        cost = float(r @ r)
+        lam = 1e-3
+        for it in range(1, self.max_iter + 1):
+            A = G.T @ G
+            tr = float(np.trace(A))
+            det = float(np.linalg.det(A))
+            if not (tr > 0.0 and det > _DEGENERATE_RATIO * (tr / dim) ** dim):
+                return _failed("degenerate", m)
+            b = G.T @ r
+            while True:  # Levenberg-Marquardt: damp until the step lowers the cost
+                dp = np.linalg.solve(A + lam * np.diag(np.diag(A)), b)
+                trial = p + dp
+                model = self._model(trial, ii, jj)
+                if model is not None:
+                    h_t, G_t = model
+                    r_t = z - h_t
+                    cost_t = float(r_t @ r_t)
+                    if cost_t <= cost:
+                        break
+                lam *= 10.0
+                if lam > 1e12:  # no step lowers the cost: p is the minimum to the precision of doubles
+                    return self._done(p, r, G, m, it)
+            p, h, G, r, cost = trial, h_t, G_t, r_t, cost_t
+            lam = max(lam / 10.0, 1e-12)
+            step = float(np.linalg.norm(dp))
+            if not step < 1e6:
+                return _failed("not_converged", m)
+            if step <= self.tol or step <= 1e-6 * math.sqrt(cost / m):
+                return self._done(p, r, G, m, it)
+        return _failed("not_converged", m)
+
+    def _done(self, p: np.ndarray, r: np.ndarray, G: np.ndarray, m: int, it: int) -> Fix:
+        A = G.T @ G
+        tr, det = float(np.trace(A)), float(np.linalg.det(A))
+        if not (tr > 0.0 and det > _DEGENERATE_RATIO * (tr / self.dim) ** self.dim):
+            return _failed("degenerate", m)
+        z = float(p[2]) if self.dim == 3 else self.known_altitude
+        return _ok(float(p[0]), float(p[1]), z, math.sqrt(float(r @ r) / m), m, it)

@@ -11,9 +11,10 @@ from uwbquad.common.bus.base import Bus
 from uwbquad.common.config import UwbConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
-from uwbquad.common.messages import AnchorCommand, AnchorLayout, RangeSet, TruthState, UwbFix
-from uwbquad.common.vocabulary import RangingSchedule
+from uwbquad.common.messages import AnchorCommand, AnchorLayout, RangeSet, TdoaSet, TruthState, UwbFix
+from uwbquad.common.vocabulary import RangingSchedule, UwbMode
 from uwbquad.services.uwb.core import UwbCore, UwbOutput
+from uwbquad.services.uwb.tdoa import TdoaCore, TdoaOutput
 
 log = logging.getLogger(__name__)
 
@@ -33,12 +34,15 @@ class UwbService:
 
     def __init__(self, bus: Bus, cfg: UwbConfig, rng: np.random.Generator):
         self.bus = bus
-        self.core = UwbCore(cfg, rng)
+        self.core = TdoaCore(cfg, rng) if cfg.mode == UwbMode.TDOA else UwbCore(cfg, rng)
         self.tag: np.ndarray | None = None
         self._tag_at = -math.inf  # bus time the last truth arrived, s
         bus.subscribe(Topic.TRUTH, TruthState, self._on_truth)
         bus.subscribe(Topic.ANCHOR_CMD, AnchorCommand, self._on_anchor_cmd)
-        if cfg.schedule == RangingSchedule.SLOT:
+        if isinstance(self.core, TdoaCore):
+            # TDoA: one anchor transmits per slot (services/uwb/tdoa.py); a TdoaSet per slot, the fix per cycle.
+            bus.every(cfg.slot_period, self._tick_tdoa, start=bus.mission_tick(cfg.slot_period))
+        elif cfg.schedule == RangingSchedule.SLOT:
             # One anchor per slot, each range with its own stamp; the fix once per cycle of the anchors.
             slot = cfg.slot_period
             bus.every(slot, self._tick_slot, start=bus.mission_tick(slot))
@@ -74,6 +78,20 @@ class UwbService:
         if t - self._tag_at > TRUTH_TIMEOUT:
             return  # as in _tick
         self._publish(t, self.core.step_slot(self.bus.mission_time(t), self.tag))
+
+    def _tick_tdoa(self, t: float) -> None:
+        if self.tag is None or t - self._tag_at > TRUTH_TIMEOUT:
+            return  # as in _tick
+        assert isinstance(self.core, TdoaCore)
+        out: TdoaOutput = self.core.step_tdoa(self.bus.mission_time(t), self.tag)
+        self.bus.publish(Topic.TDOA, TdoaSet(
+            stamp=t, anchor_i=list(out.anchor_i), anchor_j=list(out.anchor_j),
+            differences=[float(d) for d in out.differences], valid=[bool(v) for v in out.valid],
+            nlos=[bool(v) for v in out.nlos]))
+        if out.fix is not None:
+            self.bus.publish(Topic.FIX, UwbFix(
+                stamp=t, position=[float(v) for v in out.fix], n_used=int(out.n_used),
+                residual_rms=float(out.residual_rms), filtered=bool(out.filtered)))
 
     def _publish(self, t: float, out: UwbOutput) -> None:
         self.bus.publish(Topic.RANGES, RangeSet(
