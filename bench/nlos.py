@@ -2,6 +2,9 @@
 on the deterministic transport: a matrix of UWB scenarios (line of sight, one or two anchors NLOS,
 failed fixes as zeros, one anchor per slot, every anchor lost for 5 s, 100 ms delay) flown with every
 estimator on the same noise (one seed: one noise, whatever the estimator; services/uwb/core.py).
+The TDoA cells (names "tdoa_*") fly line of sight, one anchor NLOS (0.3 and 1.0 m), two anchors NLOS
+and the outage with uwb.mode "tdoa" (services/uwb/tdoa.py): the paper's filters on the TDoA fix, the
+range filters on each difference; their goals are the two-way ones, printed after them.
 
 Estimators: the paper's KF and MCC-KF and the gated KF on the multilaterated fix (services/estimator/
 filters.py), the range estimator "range_mcc" (services/estimator/range_filter.py, docs/RANGE_FILTER.md),
@@ -37,7 +40,7 @@ from uwbquad.bench.paper import json_safe
 from uwbquad.common.config import LinkConfig, OcclusionEvent, StackConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
-from uwbquad.common.vocabulary import EstimatorKind, RangingSchedule
+from uwbquad.common.vocabulary import EstimatorKind, RangingSchedule, UwbMode
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +92,31 @@ def _delayed(cfg: StackConfig) -> StackConfig:
     return replace(cfg, uwb=replace(cfg.uwb, occlusion_schedule=()), links=(*cfg.links, *links))
 
 
+TDOA_PREFIX = "tdoa_"  # the TDoA cells: the two-way cells' changes flown with uwb.mode "tdoa"
+OUTAGE_CELLS = ("outage", TDOA_PREFIX + "outage")
+
+
+def _tdoa(change: Callable[[StackConfig], StackConfig]) -> Callable[[StackConfig], StackConfig]:
+    def tdoa(cfg: StackConfig) -> StackConfig:
+        return change(replace(cfg, uwb=replace(cfg.uwb, mode=UwbMode.TDOA)))
+    return tdoa
+
+
+def tdoa_scenarios() -> list[Scenario]:
+    """The TDoA cells (services/uwb/tdoa.py): line of sight, one anchor NLOS (0.3 and 1.0 m, Gaussian),
+    two anchors NLOS, all anchors lost 5 s."""
+    nlos = (NLOS_T, SECONDS)
+    out = [Scenario(TDOA_PREFIX + "los", "TDoA: line of sight", _tdoa(_uwb(occlusion_schedule=())), None)]
+    for bias in (0.3, 1.0):
+        out.append(Scenario(f"{TDOA_PREFIX}nlos1_b{bias:g}", f"TDoA: one anchor NLOS, bias {bias:g} m, Gaussian",
+                            _tdoa(_occluded(NLOS_ANCHORS[:1], nlos_bias=bias)), nlos))
+    out += [Scenario(TDOA_PREFIX + "nlos2", "TDoA: two anchors NLOS (bias 0.6 m, Gaussian)",
+                     _tdoa(_occluded(NLOS_ANCHORS)), nlos),
+            Scenario(TDOA_PREFIX + "outage", f"TDoA: all anchors lost {OUTAGE[0]:g}-{OUTAGE[1]:g} s",
+                     _tdoa(_outage), OUTAGE)]
+    return out
+
+
 def scenarios() -> list[Scenario]:
     los = _uwb(occlusion_schedule=())
     nlos = (NLOS_T, SECONDS)
@@ -107,7 +135,7 @@ def scenarios() -> list[Scenario]:
         Scenario("outage", f"all anchors lost {OUTAGE[0]:g}-{OUTAGE[1]:g} s", _outage, OUTAGE),
         Scenario("delay", f"{DELAY * 1000:g} ms delay on the ranges and fix", _delayed, None),
     ]
-    return out
+    return out + tdoa_scenarios()
 
 
 def estimator_config(cfg: StackConfig, name: str) -> StackConfig:
@@ -151,7 +179,7 @@ def flight_metrics(o: Outcome, sc: Scenario, seconds: float) -> dict[str, float]
     m["diverged"] = float(o.diverged)
     tail = ok & (t >= seconds - LOCKOUT_WINDOW)
     m["lockout"] = float(bool(tail.any()) and bool(np.all(err[tail] > LOCKOUT_ERROR)))
-    if sc.name == "outage":
+    if sc.name in OUTAGE_CELLS:
         during = ok & (t >= OUTAGE[0]) & (t <= OUTAGE[1])
         m["outage_max"] = float(np.max(err[during])) if during.any() else nan
         m["recovered_error"] = float(np.interp(OUTAGE[1] + RECOVERY_TIME, t, err))
@@ -187,7 +215,17 @@ def analyse(outcomes: Sequence[Outcome], cells: Sequence[Scenario], seconds: flo
 
 
 def goals(cells: dict[str, Any]) -> list[dict[str, Any]]:
-    """The issue's goals for the new estimator, each with the measured value and whether it is met."""
+    """The issue's goals for the new estimator, each with the measured value and whether it is met: the
+    two-way cells' goals, then the same goals on the TDoA cells (those that were flown)."""
+    twr = goals_of({k: v for k, v in cells.items() if not k.startswith(TDOA_PREFIX)})
+    tdoa = {k[len(TDOA_PREFIX):]: v for k, v in cells.items() if k.startswith(TDOA_PREFIX)}
+    if not tdoa:
+        return twr
+    return twr + [{**g, "goal": "TDoA: " + g["goal"]} for g in goals_of(tdoa, tdoa=True)]
+
+
+def goals_of(cells: dict[str, Any], tdoa: bool = False) -> list[dict[str, Any]]:
+    """The goals over one mode's cells (keyed by the two-way cell names); TDoA: the cells it has."""
     def mean(cell: str, metric: str, est: str = ROBUST) -> float:
         c = cells.get(cell, {}).get("estimators", {}).get(est, {}).get(metric)
         return float(c["value"]) if c else math.nan
@@ -204,7 +242,7 @@ def goals(cells: dict[str, Any]) -> list[dict[str, Any]]:
          "limit": 0.04},
         {"goal": "line of sight: RMSE <= 0.025 m", "measured": los, "limit": 0.025},
     ]
-    for name in ("zeros", "delay", "slot"):
+    for name in () if tdoa else ("zeros", "delay", "slot"):
         out.append({"goal": f"{cells[name]['label'] if name in cells else name}: RMSE <= 1.3 x line of sight "
                             f"({1.3 * los:.4f} m)", "measured": mean(name, "rmse"), "limit": 1.3 * los})
     rec = cells.get("outage", {}).get("estimators", {}).get(ROBUST, {}).get("recovered_error")
@@ -220,6 +258,8 @@ def goals(cells: dict[str, Any]) -> list[dict[str, Any]]:
                 "limit": 0.0})
     for g in out:
         g["met"] = bool(math.isfinite(g["measured"]) and g["measured"] <= g["limit"])
+    if tdoa:
+        return out
     out.append({"goal": "LIAS recording: 2D RMSE <= 0.6 x the per-epoch least-squares fix", "measured": math.nan,
                 "limit": 0.6, "met": None,
                 "note": "not flown here: pinned by tests/unit/test_range_filter_real_data.py (docs/RANGE_FILTER.md)"})
@@ -249,11 +289,12 @@ def table_md(results: dict[str, Any]) -> str:
             lines.append(f"| {cell['label']} | {ESTIMATOR_LABEL[est]} | {_fmt(c.get('rmse'))} | "
                          f"{_fmt(c.get('rmse_interval'))} | {_fmt(c.get('p95'))} | {_fmt(c.get('final_vs_setpoint'))} "
                          f"| {c['divergences']} | {c['lockouts']} |")
-    if "outage" in cells:
-        lines += ["", f"Outage {OUTAGE[0]:g}-{OUTAGE[1]:g} s: largest error during it, and the error "
+    for outage in (o for o in OUTAGE_CELLS if o in cells):
+        mode = "TDoA: " if outage.startswith(TDOA_PREFIX) else ""
+        lines += ["", f"{mode}Outage {OUTAGE[0]:g}-{OUTAGE[1]:g} s: largest error during it, and the error "
                       f"{RECOVERY_TIME:g} s after the anchors return (mean [95 % t], max over seeds):", "",
                   "| estimator | largest during | after return | max after return |", "|---|---|---|---|"]
-        for est, c in cells["outage"]["estimators"].items():
+        for est, c in cells[outage]["estimators"].items():
             rec = c.get("recovered_error")
             lines.append(f"| {ESTIMATOR_LABEL[est]} | {_fmt(c.get('outage_max'))} | {_fmt(rec)} | "
                          f"{rec['max']:.3f} |" if rec else f"| {ESTIMATOR_LABEL[est]} | - | - | - |")

@@ -3,10 +3,14 @@
 A range log is a folder of CSV files, each with a header line; lines starting with '#' are comments:
 - anchors.csv: `id,x,y,z`: anchor id (integer), position m (world frame, z up);
 - ranges.csv: `stamp,anchor_id,range`: time s (one clock, never going backwards), anchor id, range m;
+- tdoa.csv: `stamp,anchor_i,anchor_j,difference`: time s (the same clock, never going backwards), two
+  different anchor ids, and the time difference of arrival as a distance d_j - d_i m (the tag's
+  distance to anchor_j minus its distance to anchor_i); a log holds ranges.csv, tdoa.csv or both;
 - truth.csv (optional): `stamp,x,y,z`: the tag's true position m at time s, on the ranges' clock.
 
 Reading is forgiving of single bad lines and strict about the file as a whole: a line that cannot be
-read, names an anchor not in anchors.csv or whose stamp goes backwards is skipped and counted
+read, names an anchor not in anchors.csv (a TDoA row: also one naming one anchor twice) or whose stamp
+goes backwards is skipped and counted
 (`RangeLog.skipped`, reason -> count, with the first such line in `first_skip`); a missing or empty
 anchors file, a file of another format, or a log with no valid measurement is a RecordingError naming
 the file and what is wrong.
@@ -18,6 +22,7 @@ ranges, and the motion capture moved onto the UWB clock as that tag's true posit
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,8 +30,9 @@ import numpy as np
 
 from uwbquad.common.errors import ConfigError
 
-ANCHORS, RANGES, TRUTH = "anchors.csv", "ranges.csv", "truth.csv"
-HEADERS = {ANCHORS: ("id", "x", "y", "z"), RANGES: ("stamp", "anchor_id", "range"), TRUTH: ("stamp", "x", "y", "z")}
+ANCHORS, RANGES, TRUTH, TDOA = "anchors.csv", "ranges.csv", "truth.csv", "tdoa.csv"
+HEADERS = {ANCHORS: ("id", "x", "y", "z"), RANGES: ("stamp", "anchor_id", "range"), TRUTH: ("stamp", "x", "y", "z"),
+           TDOA: ("stamp", "anchor_i", "anchor_j", "difference")}
 
 
 class RecordingError(ConfigError):
@@ -36,7 +42,8 @@ class RecordingError(ConfigError):
 @dataclass
 class RangeLog:
     """A read range log. anchors: id -> position (m); t (n,) s, anchor (n,) ids, r (n,) m in file order;
-    truth: (t (k,) s, position (k, 3) m) or None; skipped: reason -> lines skipped."""
+    truth: (t (k,) s, position (k, 3) m) or None; skipped: reason -> lines skipped. TDoA rows (tdoa.csv;
+    empty without it): tdoa_t (p,) s, tdoa_i and tdoa_j (p,) anchor ids, tdoa_d (p,) m = d_j - d_i."""
 
     folder: Path
     anchors: dict[int, tuple[float, float, float]]
@@ -46,6 +53,10 @@ class RangeLog:
     truth: tuple[np.ndarray, np.ndarray] | None
     skipped: dict[str, int] = field(default_factory=dict)
     first_skip: str = ""
+    tdoa_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    tdoa_i: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    tdoa_j: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    tdoa_d: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def n_skipped(self) -> int:
@@ -53,7 +64,7 @@ class RangeLog:
 
 
 def is_range_log(path: Path) -> bool:
-    return path.is_dir() and ((path / RANGES).exists() or (path / ANCHORS).exists())
+    return path.is_dir() and any((path / f).exists() for f in (RANGES, ANCHORS, TDOA))
 
 
 def _rows(path: Path) -> list[tuple[int, list[str]]]:
@@ -116,8 +127,10 @@ def read_range_log(folder: str | Path) -> RangeLog:
         raise RecordingError(f"{root}: not a range-log folder (expected {ANCHORS}, {RANGES} and optionally {TRUTH})")
     anchors = read_anchors(root / ANCHORS)
     ranges_path = root / RANGES
-    if not ranges_path.exists():
-        raise RecordingError(f"{root}: missing measurements file {RANGES} (stamp s, anchor_id, range m)")
+    tdoa_path = root / TDOA
+    if not ranges_path.exists() and not tdoa_path.exists():
+        raise RecordingError(f"{root}: missing measurements file {RANGES} (stamp s, anchor_id, range m) "
+                             f"or {TDOA} (stamp s, anchor_i, anchor_j, difference m)")
     skipped: dict[str, int] = {}
     first: list[str] = []
 
@@ -129,7 +142,7 @@ def read_range_log(folder: str | Path) -> RangeLog:
     t: list[float] = []
     ids: list[int] = []
     r: list[float] = []
-    for lineno, fields in _rows(ranges_path):
+    for lineno, fields in _rows(ranges_path) if ranges_path.exists() else []:
         where = f"{ranges_path}:{lineno}"
         v = _floats(fields, 3)
         if v is None or v[1] != int(v[1]) or v[2] < 0:
@@ -145,12 +158,47 @@ def read_range_log(folder: str | Path) -> RangeLog:
         t.append(v[0])
         ids.append(aid)
         r.append(v[2])
-    if not t:
+    td = _read_tdoa(tdoa_path, anchors, skip) if tdoa_path.exists() else ([], [], [], [])
+    if not t and not td[0]:
         detail = f"; first skipped: {first[0]}" if first else ""
-        raise RecordingError(f"{ranges_path}: no valid measurement{detail}")
+        source = ranges_path if ranges_path.exists() else tdoa_path
+        raise RecordingError(f"{source}: no valid measurement{detail}")
     truth = _read_truth(root / TRUTH, skip) if (root / TRUTH).exists() else None
     return RangeLog(root, anchors, np.array(t), np.array(ids, dtype=int), np.array(r), truth, skipped,
-                    first[0] if first else "")
+                    first[0] if first else "", np.array(td[0], dtype=float), np.array(td[1], dtype=int),
+                    np.array(td[2], dtype=int), np.array(td[3], dtype=float))
+
+
+def _read_tdoa(path: Path, anchors: dict[int, tuple[float, float, float]], skip: Callable[[str, str], None]
+               ) -> tuple[list[float], list[int], list[int], list[float]]:
+    """The TDoA rows of tdoa.csv as (stamps s, anchor_i, anchor_j, differences m), bad lines skipped
+    with the reasons of the range rows."""
+    t: list[float] = []
+    ai: list[int] = []
+    aj: list[int] = []
+    d: list[float] = []
+    for lineno, fields in _rows(path):
+        where = f"{path}:{lineno}"
+        v = _floats(fields, 4)
+        if v is None or v[1] != int(v[1]) or v[2] != int(v[2]):
+            skip("unreadable line (expected stamp s, anchor_i, anchor_j, difference m)", where)
+            continue
+        i, j = int(v[1]), int(v[2])
+        missing = [a for a in (i, j) if a not in anchors]
+        if missing:
+            skip(f"anchor id not in {ANCHORS}", where + f" (anchor {missing[0]})")
+            continue
+        if i == j:
+            skip("anchor_i equals anchor_j", where + f" (anchor {i})")
+            continue
+        if t and v[0] < t[-1]:
+            skip("stamp going backwards", where + f" ({v[0]:.6f} s after {t[-1]:.6f} s)")
+            continue
+        t.append(v[0])
+        ai.append(i)
+        aj.append(j)
+        d.append(v[3])
+    return t, ai, aj, d
 
 
 def _read_truth(path: Path, skip: object) -> tuple[np.ndarray, np.ndarray]:
@@ -174,15 +222,21 @@ def _read_truth(path: Path, skip: object) -> tuple[np.ndarray, np.ndarray]:
 
 def write_range_log(folder: str | Path, anchors: dict[int, tuple[float, float, float]], t: np.ndarray,
                     anchor: np.ndarray, r: np.ndarray, truth: tuple[np.ndarray, np.ndarray] | None = None,
-                    comment: str = "") -> Path:
-    """Write a range log (module docstring) into `folder` (created); returns the folder."""
+                    comment: str = "", tdoa: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+                    ) -> Path:
+    """Write a range log (module docstring) into `folder` (created); returns the folder. ranges.csv is
+    written when `t` holds rows or no `tdoa` (stamps s, anchor_i, anchor_j, differences m) is given."""
     root = Path(folder)
     root.mkdir(parents=True, exist_ok=True)
     head = "".join(f"# {line}\n" for line in comment.splitlines())
     (root / ANCHORS).write_text(head + "id,x,y,z\n" + "".join(
         f"{a},{p[0]:.4f},{p[1]:.4f},{p[2]:.4f}\n" for a, p in anchors.items()))
-    (root / RANGES).write_text(head + "stamp,anchor_id,range\n" + "".join(
-        f"{ti:.3f},{a},{ri:.3f}\n" for ti, a, ri in zip(t.tolist(), anchor.tolist(), r.tolist(), strict=True)))
+    if len(t) or tdoa is None:
+        (root / RANGES).write_text(head + "stamp,anchor_id,range\n" + "".join(
+            f"{ti:.3f},{a},{ri:.3f}\n" for ti, a, ri in zip(t.tolist(), anchor.tolist(), r.tolist(), strict=True)))
+    if tdoa is not None:
+        (root / TDOA).write_text(head + "stamp,anchor_i,anchor_j,difference\n" + "".join(
+            f"{ti:.4f},{i},{j},{di:.4f}\n" for ti, i, j, di in zip(*(x.tolist() for x in tdoa), strict=True)))
     if truth is not None:
         tt, pp = truth
         (root / TRUTH).write_text(head + "stamp,x,y,z\n" + "".join(

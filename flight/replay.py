@@ -9,7 +9,8 @@ Two kinds of recording:
   range of each anchor in (t - h, t], epochs at t0 + k h, h = 1 / uwb.rate_hz) and each epoch is
   published as a RangeSet and multilaterated (services.uwb.multilateration: 3d, or 2.5d at the
   truth's median height, else the anchors' mean height, when the anchors are coplanar) into the
-  UwbFix the paper's estimators take; the anchors are published as an AnchorLayout first. A range log
+  UwbFix the paper's estimators take; the anchors are published as an AnchorLayout first (TDoA rows:
+  flight.tdoa_replay, each difference at its stamp and a TDoA fix per epoch). A range log
   has no IMU or command: the attitude is taken as level with yaw 0 and the command as 0, so what is
   evaluated is the horizontal position.
 
@@ -264,6 +265,11 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
 
     rl = read_range_log(folder)
     cfg = _with_estimator(cfg or StackConfig(), estimator)
+    if len(rl.tdoa_t):  # TDoA rows (tdoa.csv): flight/tdoa_replay.py
+        from uwbquad.flight.tdoa_replay import replay_tdoa_log
+
+        result: ReplayResult = replay_tdoa_log(rl, cfg, time_scale=time_scale, observe=observe, stop=stop)
+        return result
     keys = Keys(cfg.root, cfg.vehicle)
     period = 1.0 / cfg.uwb.rate_hz
     ids = list(rl.anchors)

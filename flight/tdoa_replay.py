@@ -1,0 +1,128 @@
+"""Replaying a range log with TDoA rows (flight.rangelog, tdoa.csv) through the estimator service.
+
+Each TDoA row is published as a TdoaSet of one difference at its own stamp (as the TDoA emulator does,
+services/uwb/tdoa.py), so the range estimator ("range_mcc", the default) fuses every difference at its
+stamp. The rows are also gathered into epochs of one UWB period (h = 1 / uwb.rate_hz: epoch k at
+t0 + k h holds the latest difference of each anchor pair in (t0 + (k-1) h, t0 + k h]) and each epoch is
+multilaterated (services/uwb/multilateration.py, TdoaMultilaterator: 3d, or 2.5d when the anchors are
+coplanar, at the truth's median height, else the anchors' mean height) into the UwbFix that starts the
+range estimator and that the paper's estimators take; a failed fix is published as zeros with n_used 0.
+The two-way ranges of a log that has both are published as RangeSets in epochs as flight.replay does.
+Scoring and outputs are flight.replay's.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import numpy as np
+
+from uwbquad.common.bus.sim_bus import SimLoop
+from uwbquad.common.config import StackConfig
+from uwbquad.common.errors import GeometryError
+from uwbquad.common.keys import Keys, Topic
+from uwbquad.common.messages import AnchorLayout, RangeSet, TdoaSet, TruthState, UwbFix
+from uwbquad.common.vocabulary import FixMode
+from uwbquad.flight.rangelog import RangeLog, RecordingError
+from uwbquad.services.graph import build_service
+from uwbquad.services.uwb.multilateration import TdoaMultilaterator
+
+
+def tdoa_epochs(rl: RangeLog, period: float, t0: float) -> tuple[np.ndarray, list[dict[tuple[int, int], float]]]:
+    """(epoch stamps (m,) s, per epoch {(anchor_i, anchor_j): latest difference m}) of rl's TDoA rows,
+    epoch k holding the rows in (t0 + (k-1) period, t0 + k period]."""
+    k = np.ceil((rl.tdoa_t - t0) / period - 1e-9).astype(int)
+    n = int(k[-1]) + 1
+    epochs: list[dict[tuple[int, int], float]] = [{} for _ in range(n)]
+    for ki, i, j, d in zip(k.tolist(), rl.tdoa_i.tolist(), rl.tdoa_j.tolist(), rl.tdoa_d.tolist(), strict=True):
+        epochs[ki][(i, j)] = d
+    return t0 + np.arange(n) * period, epochs
+
+
+def replay_tdoa_log(rl: RangeLog, cfg: StackConfig, *, time_scale: float | None = None, observe: Any = None,
+                    stop: threading.Event | None = None) -> Any:
+    """Run the estimator service on `rl` (a range log with TDoA rows; module docstring) with `cfg`:
+    a flight.replay.ReplayResult."""
+    from uwbquad.flight.replay import ReplayResult, _Collector, _epochs, _error_metrics, _run, _table
+
+    keys = Keys(cfg.root, cfg.vehicle)
+    period = 1.0 / cfg.uwb.rate_hz
+    ids = list(rl.anchors)
+    col = {a: k for k, a in enumerate(ids)}
+    anchor_xyz = np.array([rl.anchors[a] for a in ids])
+    try:
+        ml = TdoaMultilaterator(anchor_xyz, str(FixMode.THREE_D))
+    except GeometryError:
+        altitude = float(np.median(rl.truth[1][:, 2])) if rl.truth is not None else float(anchor_xyz[:, 2].mean())
+        try:
+            ml = TdoaMultilaterator(anchor_xyz, str(FixMode.TWO_HALF_D), known_altitude=altitude)
+        except GeometryError as exc:
+            raise RecordingError(f"{rl.folder / 'anchors.csv'}: no TDoA fix possible from these anchors ({exc})"
+                                 ) from None
+    t0 = float(min(rl.tdoa_t[0], rl.t[0])) if len(rl.t) else float(rl.tdoa_t[0])
+    stamps, epochs = tdoa_epochs(rl, period, t0)
+    loop = SimLoop(cfg.seed, mission_start=t0)
+    loop.run_until(t0 - period if t0 - period > 0 else 0.0)
+    build_service("estimator", loop.bus("estimator", keys, links=cfg.links, bus_cfg=cfg.bus), cfg)
+    source = loop.bus("uwb", keys, bus_cfg=cfg.bus)
+    collector = _Collector(loop.bus("replay", keys, bus_cfg=cfg.bus))
+    if observe is not None:
+        observe(loop.bus("dashboard", keys, bus_cfg=cfg.bus), cfg)
+    n = len(ids)
+    source.publish(Topic.ANCHORS, AnchorLayout(
+        stamp=loop.now, anchor_ids=ids, positions=anchor_xyz.ravel().tolist(), occluded=[False] * n,
+        nlos_bias=[0.0] * n, nlos_spread=[0.0] * n, nlos_dropout=[0.0] * n, heavy_tail=[False] * n))
+    failed = 0
+
+    def row(i: int, j: int, d: float) -> None:
+        source.publish(Topic.TDOA, TdoaSet(stamp=loop.now, anchor_i=[i], anchor_j=[j], differences=[d],
+                                           valid=[True], nlos=[False]))
+
+    def epoch(k: int) -> None:
+        nonlocal failed
+        t = float(stamps[k])
+        pairs = epochs[k]
+        fix = ml.solve([col[i] for i, _ in pairs], [col[j] for _, j in pairs], list(pairs.values()),
+                       [True] * len(pairs))
+        if fix.ok:
+            source.publish(Topic.FIX, UwbFix(stamp=t, position=fix.position.tolist(), n_used=fix.n_used,
+                                             residual_rms=fix.residual_rms, filtered=False))
+        else:
+            failed += 1
+            source.publish(Topic.FIX, UwbFix(stamp=t, position=[0.0, 0.0, 0.0], n_used=0, residual_rms=0.0,
+                                             filtered=False))
+
+    for ti, i, j, d in zip(rl.tdoa_t.tolist(), rl.tdoa_i.tolist(), rl.tdoa_j.tolist(), rl.tdoa_d.tolist(),
+                           strict=True):
+        loop.schedule(ti, row, i, j, d)
+    for k in range(len(stamps)):
+        if epochs[k]:
+            loop.schedule(float(stamps[k]) + 1e-9, epoch, k)  # after the epoch's own rows
+    end = float(stamps[-1])
+    if len(rl.t):  # two-way ranges too: their epochs as RangeSets
+        r_stamps, ranges, valid = _epochs(rl, period)
+        for k in range(len(r_stamps)):
+            if valid[k].any():
+                loop.schedule(float(r_stamps[k]), lambda k=k: source.publish(Topic.RANGES, RangeSet(
+                    stamp=float(r_stamps[k]), anchor_ids=ids, ranges=ranges[k].tolist(), valid=valid[k].tolist(),
+                    nlos=[False] * n)))
+        end = max(end, float(r_stamps[-1]))
+    if observe is not None and rl.truth is not None:
+        def truth(p: list[float]) -> None:
+            source.publish(Topic.TRUTH, TruthState(stamp=loop.now, position=p, velocity=[0.0] * 3,
+                                                   attitude=[0.0] * 3, rates=[0.0] * 3))
+        for ti, p in zip(rl.truth[0].tolist(), rl.truth[1].tolist(), strict=True):
+            if ti >= loop.now:
+                loop.schedule(ti, truth, p)
+    _run(loop, end + 1e-6, time_scale, stop)
+    table = _table(collector.rows, rl.truth)
+    summary: dict[str, Any] = {
+        "source": "rangelog", "recording": str(rl.folder), "estimator": str(cfg.estimator.kind),
+        "measurements": len(rl.t) + len(rl.tdoa_t), "tdoa_measurements": len(rl.tdoa_t),
+        "epochs": sum(1 for e in epochs if e), "failed_fixes": failed, "fix_mode": ml.mode, "fix": "tdoa",
+        "estimates": len(table),
+        "horizontal_error": _error_metrics(table[:, 11]) if rl.truth is not None else None,
+        "skipped": dict(rl.skipped), "first_skipped": rl.first_skip or None,
+    }
+    return ReplayResult("rangelog", str(cfg.estimator.kind), table, summary, dict(rl.skipped))
