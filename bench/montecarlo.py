@@ -1,6 +1,7 @@
 """Monte Carlo machinery shared by the benchmarks: a flight is a (StackConfig, seconds) pair flown on
 the deterministic transport (`flight.sim.simulate`) or on the in-process zenoh stack; many flights
-run in parallel worker processes (spawn-safe: jobs and results are plain picklable data). A
+run in parallel on an executor (bench.executors: the local process pool or a Dask cluster; jobs
+and results are plain picklable data, `fly` a top-level function). A
 flight's result (`Outcome`) and a batch's timing (`Timing`) are frozen dataclasses.
 
 Paired common random numbers: flights that differ only in estimator (or in any setting) but share
@@ -12,14 +13,11 @@ from __future__ import annotations
 import importlib.metadata
 import logging
 import math
-import multiprocessing
-import os
 import platform
 import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
@@ -27,6 +25,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from uwbquad.bench.executors import Executor, LocalPool, default_jobs
 from uwbquad.common.config import StackConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.flight.recorder import COLUMNS, summarize
@@ -248,14 +247,6 @@ class Progress:
             self.stream.flush()
 
 
-def _init_worker(level: int) -> None:
-    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(processName)s %(name)s: %(message)s")
-
-
-def default_jobs() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-
 def check_run(seeds: int, seconds: float, jobs: int) -> None:
     """Refuse, before anything flies, a Monte Carlo run that cannot give an interval or cannot run."""
     if seeds < 2:
@@ -267,39 +258,24 @@ def check_run(seeds: int, seconds: float, jobs: int) -> None:
 
 
 def run_flights(flights: Sequence[Flight], jobs: int | None = None, *, label: str = "flights",
-                progress: bool = True) -> list[Outcome]:
-    """Fly every flight, in worker processes when jobs > 1 (default: one per core); results in the
-    order of `flights`. A flight that fails numerically comes back diverged with its error."""
-    jobs = default_jobs() if jobs is None else jobs
-    if jobs < 1:
-        raise ConfigError(f"jobs must be >= 1, got {jobs}")
+                progress: bool = True, executor: Executor | None = None) -> list[Outcome]:
+    """Fly every flight on `executor` (default: the local pool of `jobs` worker processes, one per core
+    when None); results in the order of `flights`. A flight that fails numerically comes back
+    diverged with its error."""
+    ex = executor if executor is not None else LocalPool(default_jobs() if jobs is None else jobs)
     bar = Progress(len(flights), label) if progress else None
-    out: list[Outcome | None] = [None] * len(flights)
     diverged = 0
 
-    def note(o: Outcome) -> str:
+    def done(o: Outcome) -> None:
         nonlocal diverged
         diverged += o.diverged
-        return f"{diverged} diverged" if diverged else ""
+        if bar:
+            bar.update(1, f"{diverged} diverged" if diverged else "")
 
-    if jobs == 1 or len(flights) <= 1:
-        for i, f in enumerate(flights):
-            out[i] = fly(f)
-            if bar:
-                bar.update(1, note(out[i]))  # type: ignore[arg-type]
-    else:
-        ctx = multiprocessing.get_context("spawn")  # no fork: zenoh sessions and threads do not survive it
-        with ProcessPoolExecutor(max_workers=min(jobs, len(flights)), mp_context=ctx, initializer=_init_worker,
-                                 initargs=(logging.getLogger().getEffectiveLevel(),)) as pool:
-            futures: dict[Future[Outcome], int] = {pool.submit(fly, f): i for i, f in enumerate(flights)}
-            for fut in as_completed(futures):
-                o = fut.result()
-                out[futures[fut]] = o
-                if bar:
-                    bar.update(1, note(o))
+    out = ex.map(fly, flights, done)
     if bar:
         bar.close()
-    return [o for o in out if o is not None]
+    return out
 
 
 @dataclass(frozen=True)
@@ -317,9 +293,10 @@ class Timing:
     flight_wall_s_max: float
     flight_cpu_s_mean: float
     jobs: int
+    where: str = "local process pool"  # bench.executors: the local pool or the Dask cluster the flights ran on
 
     @classmethod
-    def of(cls, wall: float, outcomes: Sequence[Outcome], jobs: int) -> Timing:
+    def of(cls, wall: float, outcomes: Sequence[Outcome], jobs: int, where: str = "local process pool") -> Timing:
         w = np.array([o.wall for o in outcomes] or [math.nan])
         cpus = [o.cpu for o in outcomes]
         sim = float(sum(o.sim_seconds for o in outcomes))
@@ -327,20 +304,27 @@ class Timing:
                    simulated_s_per_wall_s=sim / wall if wall > 0 else math.nan,
                    flight_wall_s_mean=float(np.mean(w)), flight_wall_s_median=float(np.median(w)),
                    flight_wall_s_max=float(np.max(w)),
-                   flight_cpu_s_mean=float(np.mean(cpus)) if cpus else math.nan, jobs=jobs)
+                   flight_cpu_s_mean=float(np.mean(cpus)) if cpus else math.nan, jobs=jobs, where=where)
 
 
-def timed_run(flights: Sequence[Flight], jobs: int, label: str,
-              progress: bool = True) -> tuple[list[Outcome], Timing]:
+def timed_run(flights: Sequence[Flight], jobs: int, label: str, progress: bool = True,
+              executor: Executor | None = None) -> tuple[list[Outcome], Timing]:
+    """run_flights, timed; with an executor, its workers are the run's jobs."""
     t0 = time.perf_counter()
-    outcomes = run_flights(flights, jobs, label=label, progress=progress)
-    return outcomes, Timing.of(time.perf_counter() - t0, outcomes, jobs)
+    outcomes = run_flights(flights, jobs, label=label, progress=progress, executor=executor)
+    where = executor.where if executor is not None else LocalPool.where
+    return outcomes, Timing.of(time.perf_counter() - t0, outcomes, executor.workers if executor else jobs, where)
+
+
+def workers_text(t: Timing) -> str:
+    """"2 worker(s)", and where they were when not in the local pool."""
+    return f"{t.jobs} worker(s)" + ("" if t.where == LocalPool.where else f" of the {t.where}")
 
 
 def timing_line(t: Timing) -> str:
     """One line of text for a Timing."""
-    return (f"wall time {t.wall_s:.1f} s for {t.flights} flights ({t.simulated_s:.0f} simulated s) on {t.jobs} "
-            f"worker(s): {t.simulated_s_per_wall_s:.0f} simulated s per wall s; one flight "
+    return (f"wall time {t.wall_s:.1f} s for {t.flights} flights ({t.simulated_s:.0f} simulated s) on "
+            f"{workers_text(t)}: {t.simulated_s_per_wall_s:.0f} simulated s per wall s; one flight "
             f"{t.flight_wall_s_mean:.2f} s mean, {t.flight_wall_s_max:.2f} s max, {t.flight_cpu_s_mean:.2f} s CPU")
 
 

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from uwbquad.bench import stats
+from uwbquad.bench.executors import Executor
 from uwbquad.bench.montecarlo import SERIES, Flight, Outcome, check_run, group, timed_run, versions
 from uwbquad.bench.paper import json_safe
 from uwbquad.common.config import LinkConfig, OcclusionEvent, StackConfig
@@ -351,10 +352,10 @@ def health_figure(base: StackConfig, sc: Scenario, seconds: float, path: Path) -
 
 
 def run(base: StackConfig, seeds: Sequence[int], seconds: float, *, jobs: int, out: Path,
-        only: Sequence[str] = (), progress: bool = True) -> dict[str, Any]:
+        only: Sequence[str] = (), progress: bool = True, executor: Executor | None = None) -> dict[str, Any]:
     cells = [sc for sc in scenarios() if not only or sc.name in only]
     flights = build_flights(base, cells, ESTIMATORS, seeds, seconds)
-    outcomes, timing = timed_run(flights, jobs, "nlos", progress)
+    outcomes, timing = timed_run(flights, jobs, "nlos", progress, executor)
     analysed = analyse(outcomes, cells, seconds)
     results: dict[str, Any] = {
         "seeds": list(seeds), "n_seeds": len(seeds), "seconds": seconds, "jobs": jobs,
@@ -379,16 +380,18 @@ def run(base: StackConfig, seeds: Sequence[int], seconds: float, *, jobs: int, o
 
 
 def run_nlos(seeds: int, out: Path, jobs: int, *, seconds: float = 60.0, only: Sequence[str] = (),
-             config: StackConfig | None = None, progress: bool = True) -> dict[str, Any]:
+             config: StackConfig | None = None, progress: bool = True,
+             executor: Executor | None = None) -> dict[str, Any]:
     """Fly seeds 0..seeds-1 of every scenario (or those named in `only`) with every estimator on `jobs`
-    worker processes, and write results.json, table.md and the figures to `out`; checked first."""
+    worker processes (or on `executor`, bench.executors), and write results.json, table.md and the
+    figures to `out`; checked first."""
     known = [sc.name for sc in scenarios()]
     unknown = [s for s in only if s not in known]
     if unknown:
         raise ConfigError(f"--only names unknown scenarios {unknown}; scenarios are {known}")
     check_run(seeds, seconds, jobs)
     return run(config if config is not None else StackConfig(), list(range(seeds)), seconds, jobs=jobs, out=out,
-               only=only, progress=progress)
+               only=only, progress=progress, executor=executor)
 
 
 def report(results: dict[str, Any], out: Path) -> str:

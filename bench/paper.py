@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from uwbquad.bench import stats
+from uwbquad.bench.executors import Executor
 from uwbquad.bench.montecarlo import (
     LATE_FACTOR,
     Flight,
@@ -37,6 +38,7 @@ from uwbquad.bench.montecarlo import (
     timed_run,
     values,
     versions,
+    workers_text,
 )
 from uwbquad.common.config import LinkConfig, StackConfig
 from uwbquad.common.errors import ConfigError
@@ -474,11 +476,12 @@ def default_seeds(transport: Transport) -> int:
 
 def run_paper(seeds: int, transport: Transport, extra: bool, out: Path | None, jobs: int, *,
               seconds: float = 60.0, time_scale: float = 4.0, config: StackConfig | None = None,
-              progress: bool = True) -> PaperResults:
+              progress: bool = True, executor: Executor | None = None) -> PaperResults:
     """Fly seeds 0..seeds-1 of the paper row (and the extra rows) on `transport` with `jobs` worker
     processes, analyse, and when `out` is given write results.json, table.md and the figures there
     (the folder is checked before anything flies). `config` (default: the defaults) is flown as the
-    paper did (paper_config); `time_scale` is zenoh's bus time per wall time."""
+    paper did (paper_config); `time_scale` is zenoh's bus time per wall time. `executor` (default: the
+    local pool of `jobs` processes) is where the flights fly (bench.executors)."""
     transport = Transport(transport)
     check_run(seeds, seconds, jobs)
     if out is not None:
@@ -487,12 +490,12 @@ def run_paper(seeds: int, transport: Transport, extra: bool, out: Path | None, j
     seed_list = list(range(seeds))
     rows = [paper_row(base), *(extra_rows(base) if extra else [])]
     flights = build_flights(base, rows, seed_list, seconds, transport=transport, time_scale=time_scale)
-    outcomes, timing = timed_run(flights, jobs, f"paper/{transport}", progress)
+    outcomes, timing = timed_run(flights, jobs, f"paper/{transport}", progress, executor)
     det_out: list[Outcome] | None = None
     det_timing: Timing | None = None
     if transport == Transport.ZENOH:
         det_flights = build_flights(base, rows[:1], seed_list, seconds, keep_series=())
-        det_out, det_timing = timed_run(det_flights, jobs, "paper/deterministic (comparison)", progress)
+        det_out, det_timing = timed_run(det_flights, jobs, "paper/deterministic (comparison)", progress, executor)
     results = analyse_paper(outcomes, rows, base, transport=transport, seeds=seed_list, seconds=seconds,
                             time_scale=time_scale, timing=timing, det_outcomes=det_out, det_timing=det_timing)
     if out is not None:
@@ -614,7 +617,7 @@ def table_md(results: PaperResults) -> str:
     t = results.timing
     lines += ["", "## Run", "",
               f"{t.flights} flights, {t.simulated_s:.0f} simulated s in {t.wall_s:.1f} s of wall time on "
-              f"{t.jobs} worker(s): {t.simulated_s_per_wall_s:.0f} simulated s per wall s; one flight "
+              f"{workers_text(t)}: {t.simulated_s_per_wall_s:.0f} simulated s per wall s; one flight "
               f"{t.flight_wall_s_mean:.2f} s of wall time on average (max {t.flight_wall_s_max:.2f} s), "
               f"{t.flight_cpu_s_mean:.2f} s of CPU time.", ""]
     return "\n".join(lines) + "\n"
@@ -701,7 +704,7 @@ def report(results: PaperResults, out: Path | None) -> str:
     t = results.timing
     lines = [table_md(results),
              f"wall time {t.wall_s:.1f} s for {t.flights} flights of {results.seconds:g} s "
-             f"({t.simulated_s_per_wall_s:.0f} simulated s per wall s on {t.jobs} worker(s); "
+             f"({t.simulated_s_per_wall_s:.0f} simulated s per wall s on {workers_text(t)}; "
              f"one flight {t.flight_wall_s_mean:.2f} s mean, {t.flight_wall_s_max:.2f} s max, "
              f"{t.flight_cpu_s_mean:.2f} s CPU)"]
     if out is not None:

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from uwbquad.bench import stats
+from uwbquad.bench.executors import Executor
 from uwbquad.bench.montecarlo import (
     Flight,
     Outcome,
@@ -300,8 +301,8 @@ def _with(cfg: StackConfig, sigma: float | None = None, q: float | None = None) 
 
 
 def sweep(base: StackConfig, seeds: Sequence[int], seconds: float, *, sigmas: Sequence[float] = SIGMAS,
-          qs: Sequence[float] = Q_INTEGRALS, rounds: int = 2, jobs: int, progress: bool = True
-          ) -> tuple[SweepResults, list[Outcome]]:
+          qs: Sequence[float] = Q_INTEGRALS, rounds: int = 2, jobs: int, progress: bool = True,
+          executor: Executor | None = None) -> tuple[SweepResults, list[Outcome]]:
     """Alternate the sigma and q_integral sweeps (see the module docstring) for up to `rounds` rounds."""
     if min(seeds) < SWEEP_SEED0:
         raise ConfigError(f"sweep seeds must be >= {SWEEP_SEED0} (disjoint from the evaluation), got {min(seeds)}")
@@ -314,7 +315,7 @@ def sweep(base: StackConfig, seeds: Sequence[int], seconds: float, *, sigmas: Se
     converged = False
     for r in range(rounds):
         s_out, s_timing = timed_run(sigma_flights(cfg, sigmas, seeds, seconds), jobs, f"sigma, round {r + 1}",
-                                    progress)
+                                    progress, executor)
         s_res = analyse_sigma(s_out, sigmas)
         outcomes += s_out
         timings.append(s_timing)
@@ -325,7 +326,7 @@ def sweep(base: StackConfig, seeds: Sequence[int], seconds: float, *, sigmas: Se
             break
         cfg = _with(cfg, sigma=s_res.choice.chosen)
         q_out, q_timing = timed_run(q_flights(cfg, qs, seeds, seconds), jobs, f"q_integral, round {r + 1}",
-                                    progress)
+                                    progress, executor)
         q_res = analyse_q(q_out, qs)
         outcomes += q_out
         timings.append(q_timing)
@@ -357,10 +358,12 @@ def parse_grid(text: str | None, default: Sequence[float], name: str) -> list[fl
 
 def run_sigma(seeds: int, out: Path | None, jobs: int, *, sigmas: Sequence[float] = SIGMAS,
               q_integrals: Sequence[float] = Q_INTEGRALS, rounds: int = 2, seconds: float = 60.0,
-              config: StackConfig | None = None, progress: bool = True) -> SweepResults:
+              config: StackConfig | None = None, progress: bool = True,
+              executor: Executor | None = None) -> SweepResults:
     """Sweep on seeds SWEEP_SEED0..SWEEP_SEED0+seeds-1 with `jobs` worker processes, on `config`
     (default: the defaults) flown as the paper did; when `out` is given (checked before anything
-    flies) write results.json, sweep.md and the plots there."""
+    flies) write results.json, sweep.md and the plots there. `executor` (default: the local pool of
+    `jobs` processes) is where the flights fly (bench.executors)."""
     check_run(seeds, seconds, jobs)
     for name, grid in (("--sigmas", sigmas), ("--q-integrals", q_integrals)):
         if not grid or any(not (math.isfinite(v) and v > 0) for v in grid):
@@ -369,7 +372,7 @@ def run_sigma(seeds: int, out: Path | None, jobs: int, *, sigmas: Sequence[float
         check_output_dir(out)
     base = paper_config(config if config is not None else StackConfig())
     res, _ = sweep(base, [SWEEP_SEED0 + i for i in range(seeds)], seconds, sigmas=sorted(sigmas),
-                   qs=sorted(q_integrals), rounds=rounds, jobs=jobs, progress=progress)
+                   qs=sorted(q_integrals), rounds=rounds, jobs=jobs, progress=progress, executor=executor)
     if out is not None:
         write_sweep(res, out)
     return res
