@@ -55,8 +55,15 @@ class ClusterError(UwbquadError):
 class Executor(Protocol):
     """Runs fn over items, results in the order of items; `done` is called as each one finishes."""
 
-    workers: int  # flights that run at once (reported as the run's jobs)
-    where: str  # a few words for the report: "local process pool", "Dask cluster at tcp://..."
+    @property
+    def workers(self) -> int:
+        """How many flights run at once (reported as the run's jobs)."""
+        ...
+
+    @property
+    def where(self) -> str:
+        """A few words for the report: "local process pool", "Dask cluster at tcp://..."."""
+        ...
 
     def map(self, fn: Callable[[T], R], items: Sequence[T],
             done: Callable[[R], None] | None = None) -> list[R]: ...
@@ -78,7 +85,11 @@ class LocalPool:
     def __init__(self, workers: int) -> None:
         if workers < 1:
             raise ConfigError(f"jobs must be >= 1, got {workers}")
-        self.workers = workers
+        self._workers = workers
+
+    @property
+    def workers(self) -> int:
+        return self._workers
 
     def map(self, fn: Callable[[T], R], items: Sequence[T],
             done: Callable[[R], None] | None = None) -> list[R]:
@@ -152,13 +163,21 @@ def environment_mismatches(here: dict[str, str], workers: dict[str, Any]) -> lis
 class DaskCluster:
     """Flights on the workers of a Dask distributed scheduler, through an open `distributed.Client`.
     Each flight is one task (`pure=False`: a retried task is flown again, never taken from a cache);
-    results come back as they finish and are put in item order."""
+    results come back as they finish and are put in item order. The workers are checked against
+    this machine (check_workers) before each batch, so one that joined since is checked too."""
 
     def __init__(self, client: Any, address: str) -> None:
         self.client = client
         self.address = address
-        self.workers = max(1, sum(int(n) for n in client.nthreads().values()))
-        self.where = f"Dask cluster at {address}"
+
+    @property
+    def workers(self) -> int:
+        """The worker threads the scheduler has now (workers may come and go during a run)."""
+        return max(1, sum(int(n) for n in self.client.nthreads().values()))
+
+    @property
+    def where(self) -> str:
+        return f"Dask cluster at {self.address}"
 
     def map(self, fn: Callable[[T], R], items: Sequence[T],
             done: Callable[[R], None] | None = None) -> list[R]:
@@ -166,6 +185,7 @@ class DaskCluster:
 
         if not items:
             return []
+        check_workers(self.client, self.address)
         out: list[Any] = [None] * len(items)
         futures = self.client.map(fn, list(items), pure=False)
         index = {f.key: i for i, f in enumerate(futures)}
@@ -235,7 +255,8 @@ def dask_client(address: str | None, local_workers: int) -> Iterator[DaskCluster
         target = check_scheduler_address(address)
     try:
         try:
-            client = distributed.Client(target, timeout=CONNECT_TIMEOUT)
+            # Results come through the scheduler: this machine needs to reach its port only.
+            client = distributed.Client(target, timeout=CONNECT_TIMEOUT, direct_to_workers=False)
         except OSError as exc:  # refused, no such host, or no answer: dask retries until the timeout
             raise ClusterError(f"cannot reach a Dask scheduler at {address} within {CONNECT_TIMEOUT:g} s "
                                f"({_one_line(exc)})") from None
@@ -249,7 +270,7 @@ def dask_client(address: str | None, local_workers: int) -> Iterator[DaskCluster
             except TimeoutError:
                 raise ClusterError(f"the Dask scheduler at {address} has no workers after {CONNECT_TIMEOUT:g} s: "
                                    f"start some with `dask worker {address} --nworkers N --nthreads 1`") from None
-            check_workers(client, address)
+            check_workers(client, address)  # before anything flies, so a bad worker costs no flight
             ex = DaskCluster(client, address)
             log.info("flights run on %s: %d worker thread(s)", ex.where, ex.workers)
             yield ex

@@ -1,7 +1,8 @@
 """Flights on a real Dask distributed cluster (a scheduler and two one-thread worker processes on this
 machine) come back in the order they were given and equal the local process pool's, seed for seed:
 `bench paper` and a `bench nlos` cell through the Python entry points, and `bench paper` through
-the command line with --scheduler. A worker that cannot load uwbquad is named before anything flies."""
+the command line with --scheduler. A worker that cannot load uwbquad, or a scheduler with no
+worker, is one clear error before anything flies."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import numpy as np
 import pytest
 
 from uwbquad.app.cli import main
-from uwbquad.bench import nlos, paper
+from uwbquad.bench import executors, nlos, paper
 from uwbquad.bench.executors import ClusterError, DaskCluster, dask_client
 from uwbquad.bench.montecarlo import Flight, Outcome, Transport, run_flights
 from uwbquad.bench.paper import json_safe
@@ -124,5 +125,20 @@ def test_a_worker_that_cannot_load_uwbquad_is_named_before_anything_flies(tmp_pa
                 dask_client(lc.scheduler_address, 0):
             pass
         assert lc.scheduler_address in str(err.value) and "No module named 'uwbquad'" in str(err.value)
+    finally:
+        lc.close()
+
+
+def test_a_scheduler_without_workers_is_one_line_saying_how_to_start_them(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setattr(executors, "CONNECT_TIMEOUT", 1.0)
+    lc = distributed.LocalCluster(n_workers=0, processes=True, dashboard_address=":0", scheduler_port=0)
+    try:
+        assert main(["bench", "nlos", "--seeds", "2", "--seconds", "1", "--scheduler", lc.scheduler_address,
+                     "--out", str(tmp_path)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1
+        assert f"the Dask scheduler at {lc.scheduler_address} has no workers after 1 s" in err[0]
+        assert f"dask worker {lc.scheduler_address} --nworkers N --nthreads 1" in err[0]
     finally:
         lc.close()
