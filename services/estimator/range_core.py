@@ -54,6 +54,10 @@ INPUT_HISTORY = 400  # IMU samples kept (4 s at 100 Hz): ranges later than that 
 _RATE_INDICES = (PHI + 1, THETA + 1, PSI + 1)  # phi_dot, theta_dot, psi_dot follow their angles
 
 
+def _stamp(item: tuple[float, np.ndarray]) -> float:
+    return item[0]
+
+
 def hover_acceleration(attitude: np.ndarray, g: float = GRAVITY) -> np.ndarray:
     """Horizontal acceleration (m/s^2, ENU x, y) of eq. 4 at held altitude for attitude [phi, theta,
     psi] (rad, ZYX): the thrust m g / (cos phi cos theta) tilted by the attitude."""
@@ -98,6 +102,8 @@ class RangeEstimatorCore:
         self.hover = cfg.range_motion == RangeMotion.HOVER
         self.relocks = 0
         self.late_sets = 0
+        self._state_index = np.array([X, Y, X + 1, Y + 1])
+        self._filter_index = np.array([0, 1, self.params.dim, self.params.dim + 1])
 
     @property
     def running(self) -> bool:
@@ -149,13 +155,13 @@ class RangeEstimatorCore:
             f.predict(t_to - t_from)
             return
         d = self.params.dim
-        times = [ti for ti, _ in self._inputs]
-        k = max(bisect.bisect_right(times, t_from) - 1, 0)  # the input in force at t_from (or the oldest)
+        inputs = self._inputs
+        k = max(bisect.bisect_right(inputs, t_from, key=_stamp) - 1, 0)  # the input in force at t_from (or the oldest)
         t = t_from
         while t < t_to:
-            nxt = times[k + 1] if k + 1 < len(times) else math.inf
+            nxt = inputs[k + 1][0] if k + 1 < len(inputs) else math.inf
             end = min(nxt, t_to)
-            a = self._inputs[k][1]
+            a = inputs[k][1]
             f.predict(end - t, a if d == 2 else np.append(a, 0.0))
             t = end
             if end == nxt:
@@ -225,17 +231,15 @@ class RangeEstimatorCore:
             f = copy.deepcopy(f)
             self._advance(f, self._t, ahead_to)
         e = f.estimate()
-        d = self.params.dim
         x = np.zeros(N_STATE)
         P = np.zeros((N_STATE, N_STATE))
         for k, i in enumerate((PHI, THETA, PSI)):
             x[i] = attitude[k]
             x[_RATE_INDICES[k]] = rates[k]
             P[i, i] = P[_RATE_INDICES[k], _RATE_INDICES[k]] = self.cfg.r_attitude
-        idx = [X, Y, X + 1, Y + 1]  # x, y, x_dot, y_dot; the filter's order is [p (d), v (d)]
-        src = [0, 1, d, d + 1]
+        idx = self._state_index  # x, y, x_dot, y_dot; the filter's order is [p (d), v (d)]
         x[idx] = np.concatenate([e.position[:2], e.velocity[:2]])
-        P[np.ix_(idx, idx)] = e.covariance[np.ix_(src, src)]
+        P[idx[:, None], idx] = e.covariance[self._filter_index[:, None], self._filter_index]
         return x, P
 
     def health(self) -> tuple[AnchorHealth, ...]:

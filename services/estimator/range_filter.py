@@ -112,7 +112,7 @@ import math
 import numbers
 import statistics
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -332,17 +332,46 @@ def _distance(p: np.ndarray, anchor: np.ndarray, dim: int, altitude: float) -> t
     return d, grad
 
 
+def _trusted_position(value: object, dim: int, name: str) -> np.ndarray:
+    """_as_position without its copy for a float64 array of the right shape (the filter only reads
+    it); anything else goes through _as_position (its checks and messages)."""
+    if (type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (dim,)
+            and all(map(math.isfinite, value.tolist()))):
+        return value
+    return _as_position(value, dim, name)
+
+
+# A measurement row model: (h(x), its Jacobian row H (len(x)), radius) at a state x, where radius (m)
+# is the length whose |dp|^2 / (2 radius) bounds h's second-order term over a position step dp (the
+# IRLS stop rule of the module docstring).
+Row = tuple[float, np.ndarray, float]
+
+
+def _range_row(state: np.ndarray, dim: int, bias_index: int, anchor: Sequence[float], altitude: float) -> Row:
+    """h_i = ||p - a_i|| + b_i, H_i and the radius ||p - a_i|| (module docstring), by scalar math: the
+    row touches the position and one bias only."""
+    s = state.tolist()
+    dx, dy = s[0] - anchor[0], s[1] - anchor[1]
+    dz = (s[2] if dim == 3 else altitude) - anchor[2]
+    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+    H = np.zeros(len(s))
+    if dist > 0.0:  # the gradient is 0 on the anchor
+        H[0] = dx / dist
+        H[1] = dy / dist
+        if dim == 3:
+            H[2] = dz / dist
+    H[bias_index] = 1.0
+    return dist + s[bias_index], H, dist
+
+
 def range_measurement(state: np.ndarray, anchor_index: int, anchor_position: np.ndarray, dim: int,
                       altitude: float) -> tuple[float, np.ndarray]:
     """h_i(x) = ||p - a_i|| + b_i (m) and its Jacobian row H_i (len(state)) for the state
     [p (dim), v (dim), b (n)] and anchor `anchor_index` (position in the filter's anchor_ids) at
     `anchor_position` (3,) m; in 2D the tag is at z = altitude. Trusts its inputs (the filter validates)."""
-    dist, grad = _distance(state[:dim], anchor_position, dim, altitude)
-    jb = 2 * dim + anchor_index
-    H = np.zeros(len(state))
-    H[:dim] = grad
-    H[jb] = 1.0
-    return dist + float(state[jb]), H
+    h, H, _ = _range_row(np.asarray(state, dtype=float), dim, 2 * dim + anchor_index,
+                         np.asarray(anchor_position, dtype=float).tolist(), altitude)
+    return h, H
 
 
 def validate_fix(position: object, anchor_positions: object, ranges: object, params: RangeFilterParams,
@@ -416,6 +445,9 @@ class RangeFilter:
         self._R = params.range_std**2
         self._sigma2 = params.kernel_size**2
         self._gate = params.gate
+        self._stop = 0.1 * params.range_std  # m, IRLS stop rule on the second-order range term
+        self._q2 = params.accel_noise**2
+        self._bias_walk2 = params.bias_walk**2
         self._x = np.zeros(self._n)
         self._P = np.zeros((self._n, self._n))
         if params.estimate_biases:
@@ -471,7 +503,7 @@ class RangeFilter:
         """Lost, or the position std is above reacquire_std (after a long outage): the shell should
         try a least-squares fix of the recent ranges, and `reinitialise` at it if `check_fix` accepts
         it. Sequential single ranges from a belief metres wide can settle in a mirror minimum."""
-        pos_var = float(np.max(np.diag(self._P)[:self._d]))
+        pos_var = self._position_var()
         return self.lost or pos_var > self.params.reacquire_std**2
 
     def estimate(self) -> RangeEstimate:
@@ -499,7 +531,7 @@ class RangeFilter:
             j = 2 * self._d + k
             bias = float(self._x[j])
             std = math.sqrt(max(self._P[j, j], 0.0))
-            mean_w = float(np.mean(tr.weights)) if tr.weights else math.nan
+            mean_w = math.fsum(tr.weights) / len(tr.weights) if tr.weights else math.nan
             by_bias = bias - 2.0 * std > p.nlos_bias_threshold
             by_weight = 2 * len(tr.weights) >= p.nlos_window and mean_w < p.nlos_weight_threshold
             by_noise = tr.noise > self._R
@@ -531,88 +563,63 @@ class RangeFilter:
         `accel` (dim,) m/s^2 ENU, a known acceleration held over dt is added (p += v dt + a dt^2 / 2,
         v += a dt: the hover model's input, e.g. eq. 4's thrust tilt from the IMU attitude); the
         covariance is the same either way (the input is known)."""
-        if isinstance(dt, bool) or not (isinstance(dt, numbers.Real) and math.isfinite(dt) and dt >= 0.0):
+        # A float needs only the range check (the common call, and the ABC check costs a microsecond).
+        if ((type(dt) is not float and (isinstance(dt, bool) or not isinstance(dt, numbers.Real)))
+                or not (0.0 <= dt < math.inf)):
             raise ConfigError(f"dt must be a finite number of seconds >= 0, got {dt!r}")
         dt = float(dt)
         if dt == 0.0:
             return
-        d, P = self._d, self._P
-        self._x[:d] += dt * self._x[d:2 * d]
+        d, n, x, P = self._d, self._n, self._x, self._P
+        if not P.flags.c_contiguous:  # the strided views below need the flat P to be a view
+            P = self._P = np.ascontiguousarray(P)
+        x[:d] += dt * x[d:2 * d]
         if accel is not None:
-            a = _as_position(accel, d, "acceleration")
-            self._x[:d] += 0.5 * dt * dt * a
-            self._x[d:2 * d] += dt * a
+            a = _trusted_position(accel, d, "acceleration")
+            x[:d] += 0.5 * dt * dt * a
+            x[d:2 * d] += dt * a
         # P <- F P F^T with F = [[I, dt I], [0, I]] on the motion block, by rows then columns.
         P[:d, :] += dt * P[d:2 * d, :]
         P[:, :d] += dt * P[:, d:2 * d]
-        q2 = self.params.accel_noise**2
-        i = np.arange(d)
-        P[i, i] += q2 * dt**3 / 3.0
-        P[i, i + d] += q2 * dt**2 / 2.0
-        P[i + d, i] += q2 * dt**2 / 2.0
-        P[i + d, i + d] += q2 * dt
+        # + Q: on strided views of the flat P (its diagonal, and the p-v cross diagonals).
+        q2 = self._q2
+        flat = P.reshape(-1)
+        diag = flat[::n + 1]
+        diag[:d] += q2 * dt**3 / 3.0
+        flat[d::n + 1][:d] += q2 * dt**2 / 2.0
+        flat[d * n::n + 1][:d] += q2 * dt**2 / 2.0
+        diag[d:2 * d] += q2 * dt
         if self.params.estimate_biases:
-            j = np.arange(2 * d, self._n)
-            P[j, j] += self.params.bias_walk**2 * dt
+            diag[2 * d:] += self._bias_walk2 * dt
         self._cap_motion(1.0)
         self._elapsed += dt
         self._mark_unsettled()
 
+    def _position_var(self) -> float:
+        """The largest position variance, m^2."""
+        P = self._P
+        return float(max([P[i, i] for i in range(self._d)]))
+
     def _mark_unsettled(self) -> None:
         """Remember when the filter was last lost or wide (position std > reacquire_std): biases may
         not be re-opened until settle_time later, or they would take up a position error."""
-        if self.lost or float(np.max(np.diag(self._P)[:self._d])) > self.params.reacquire_std**2:
+        if self.lost or self._position_var() > self.params.reacquire_std**2:
             self._unsettled = self._elapsed
 
     # ---- measurement update -------------------------------------------------------------------
     def update_range(self, anchor_id: int, range_m: float, anchor_position: object) -> RangeUpdate:
         """Fuse one range (m) to anchor `anchor_id` at `anchor_position` (3,) m ENU, robustly."""
         k = self._anchor_index(anchor_id)
-        if isinstance(range_m, bool) or not (isinstance(range_m, numbers.Real) and math.isfinite(range_m)
-                                             and range_m >= 0.0):
+        if ((type(range_m) is not float and (isinstance(range_m, bool) or not isinstance(range_m, numbers.Real)))
+                or not (0.0 <= range_m < math.inf)):
             raise ConfigError(f"range of anchor {anchor_id} must be a finite number >= 0 m, got {range_m!r}")
         range_m = float(range_m)
-        a = _as_position(anchor_position, 3, f"position of anchor {anchor_id}")
-        p = self.params
-        d, n = self._d, self._n
-        x_pred, P = self._x.copy(), self._P
+        anchor = _trusted_position(anchor_position, 3, f"position of anchor {anchor_id}").tolist()
+        d, altitude, jb = self._d, self.params.altitude, 2 * self._d + k
         R = self._noise(anchor_id)
-        x_j = x_pred
-        H = np.zeros(n)
-        e = S = w = math.nan
-        K = np.zeros(n)
-        e0 = s0 = math.nan
-        iterations = 0
-        gated = False
-        for it in range(p.irls_iterations):
-            h, H = range_measurement(x_j, k, a, d, p.altitude)
-            e = float(range_m - h - H @ (x_pred - x_j))                 # linearised at x_j
-            PH = P @ H
-            HPH = float(H @ PH)
-            S = HPH + R                                                   # S = H P H^T + R
-            if it == 0:
-                e0, s0 = e, S
-                if e * e / S > self._gate:
-                    gated = True
-                    break
-            w = max(math.exp(-e * e / (2.0 * self._sigma2 * S)), _WEIGHT_FLOOR) if self._sigma2 < math.inf else 1.0
-            K = PH / (HPH + R / w)                                        # K = P H^T (H P H^T + R/w)^-1
-            x_next = x_pred + K * e
-            iterations = it + 1
-            step = float(np.linalg.norm(x_next - x_j))
-            curvature = float(np.sum((x_next[:d] - x_j[:d]) ** 2)) / (2.0 * max(h - float(x_j[2 * d + k]), 1e-9))
-            x_j = x_next
-            # Relinearise only where it matters: the second-order term of h over the step,
-            # |dp|^2 / (2 ||p - a||), against a tenth of the range noise.
-            if step < 1e-9 or curvature < 0.1 * p.range_std:
-                break
-        weight = 0.0 if gated else w
-        accepted = (not gated) and weight >= p.reject_weight
-        if not gated:
-            self._x = x_j
-            IKH = np.eye(n) - np.outer(K, H)
-            P_new = IKH @ P @ IKH.T + np.outer(K, K) * (R / w)            # Joseph form with R / w
-            self._P = 0.5 * (P_new + P_new.T)
+        e0, s0, weight, gated, iterations = self._robust_update(
+            range_m, R, lambda x: _range_row(x, d, jb, anchor, altitude))
+        accepted = (not gated) and weight >= self.params.reject_weight
         tr = self._tracks[anchor_id]
         if not self.lost:  # a lost filter's innovations measure its own error, not the anchor's noise
             tr.innovations.append(e0)
@@ -620,6 +627,48 @@ class RangeFilter:
         inflated = self._bookkeep(anchor_id, weight, accepted, e0)
         return RangeUpdate(int(anchor_id), e0, math.sqrt(s0), e0 / math.sqrt(s0), weight, gated, accepted,
                            iterations, inflated)
+
+    def _robust_update(self, z: float, R: float, row: Callable[[np.ndarray], Row]) -> tuple[
+            float, float, float, bool, int]:
+        """The robust IRLS update of one scalar measurement z with noise variance R (m^2) and row model
+        `row` (module docstring): updates the belief unless gated; returns (e_0, S_0, final weight (0
+        when gated), gated, iterations)."""
+        P, x_pred, d = self._P, self._x, self._d
+        x_j = x_pred
+        e0 = s0 = w = c = math.nan
+        K = PH = x_pred
+        iterations = 0
+        for it in range(self.params.irls_iterations):
+            h, H, radius = row(x_j)
+            e = z - h if it == 0 else z - h - float(H @ (x_pred - x_j))  # linearised at x_j
+            PH = P @ H
+            HPH = float(H @ PH)
+            S = HPH + R                                                   # S = H P H^T + R
+            if it == 0:
+                e0, s0 = e, S
+                if e * e / S > self._gate:
+                    return e0, s0, 0.0, True, 0
+            w = max(math.exp(-e * e / (2.0 * self._sigma2 * S)), _WEIGHT_FLOOR) if self._sigma2 < math.inf else 1.0
+            c = HPH + R / w
+            K = PH / c                                                    # K = P H^T (H P H^T + R/w)^-1
+            x_next = x_pred + K * e
+            iterations = it + 1
+            step = x_next - x_j
+            dp = step[:d]
+            done = float(step @ step) < 1e-18 or float(dp @ dp) / (2.0 * max(radius, 1e-9)) < self._stop
+            x_j = x_next
+            # Relinearise only where it matters: the second-order term of h over the step,
+            # |dp|^2 / (2 radius), against a tenth of the range noise.
+            if done:
+                break
+        self._x = x_j
+        # Joseph form with R / w, as rank-1 terms (H P H^T is a scalar):
+        # (I - K H) P (I - K H)^T + K (R/w) K^T = P - K (P H)^T - (P H) K^T + (H P H^T + R/w) K K^T,
+        # written as sym(P) + K v^T + v K^T with v = c K / 2 - P H (exactly symmetric).
+        M = np.multiply.outer(K, (0.5 * c) * K - PH)
+        M += 0.5 * P
+        self._P = M + M.T
+        return e0, s0, w, False, iterations
 
     def _noise(self, anchor_id: int) -> float:
         """R of this anchor's next range: range_std^2, or, when the robust spread of its last
@@ -650,13 +699,15 @@ class RangeFilter:
             tr.rejecting = True
             tr.streak += 1
             tr.streak_sum += innovation
-        seen = sum(1 for t in self._tracks.values() if t.n_updates > 0)
-        rejecting = sum(1 for t in self._tracks.values() if t.rejecting)
+        seen = rejecting = 0
+        short = False
+        for t in self._tracks.values():
+            seen += t.n_updates > 0
+            rejecting += t.rejecting
+            # An anchor that keeps reading far short is no bias (an excess path only adds, a
+            # calibration residue is small): the state is wrong.
+            short = short or (t.streak >= p.bias_inflate_after and t.streak_sum < -p.max_short_bias * t.streak)
         isolated = min(p.max_nlos_anchors, max(seen - self._d - 1, 0))
-        # An anchor that keeps reading far short is no bias (an excess path only adds, a calibration
-        # residue is small): the state is wrong.
-        short = any(t.streak >= p.bias_inflate_after and t.streak_sum < -p.max_short_bias * t.streak
-                    for t in self._tracks.values())
         if rejecting <= isolated and not short:
             self._motion_count = 0
             self._inflations = 0
@@ -692,13 +743,17 @@ class RangeFilter:
         for tr in self._tracks.values():
             tr.innovations.clear()
             tr.predicted.clear()
-        self._cap_motion(self.params.motion_inflation**self._inflations)
+        try:
+            factor = self.params.motion_inflation**self._inflations
+        except OverflowError:  # a long episode: the cap below decides anyway
+            factor = math.inf
+        self._cap_motion(factor)
 
     def _cap_motion(self, factor: float) -> None:
         """Scale the position-velocity block of P by `factor`, or by what brings the largest position
         variance to max_position_std^2 where that is smaller (prediction over a long outage too)."""
         d = self._d
-        pos_var = float(np.max(np.diag(self._P)[:d]))
+        pos_var = self._position_var()
         f = min(factor, self.params.max_position_std**2 / max(pos_var, 1e-300))
         if f == 1.0:
             return
