@@ -37,6 +37,10 @@ the unobservable bias-position directions). Its fixed point minimises
     (x - x_pred)^T P_pred^-1 (x - x_pred) + w (z - h_i(x))^2 / R
 with the final weight w; the covariance is the Joseph form with the noise the gain assumed:
     P = (I - K H) P_pred (I - K H)^T + K (R / w) K^T.
+In code: a measurement row model gives h, its Jacobian row H and the radius of its second-order term
+(`_range_row` for a range), and one robust update (`RangeFilter._robust_update`) runs the IRLS above
+on any such row; the Joseph form is evaluated by its rank-1 terms, P - K (P H)^T - (P H) K^T +
+(H P H^T + R / w) K K^T (H P H^T is a scalar), which is the same covariance without n x n products.
 Kernel on S, not R: S carries the state's own uncertainty, so after an outage or an inflation (S large)
 the same miss gets a large weight and the filter re-acquires instead of locking out. With weight 1
 (kernel_efficiency = 1) and one iteration this is the plain EKF update.
@@ -448,6 +452,11 @@ class RangeFilter:
         self._stop = 0.1 * params.range_std  # m, IRLS stop rule on the second-order range term
         self._q2 = params.accel_noise**2
         self._bias_walk2 = params.bias_walk**2
+        # Flat indices of Q's nonzero entries: p-p, p-v, v-p, v-v diagonals, then the bias diagonal.
+        n, i = self._n, np.arange(d)
+        self._n_bias_walk = len(ids) if params.estimate_biases else 0
+        self._q_index = np.concatenate([i * (n + 1), i * n + i + d, (i + d) * n + i, (i + d) * (n + 1),
+                                        np.arange(2 * d, 2 * d + self._n_bias_walk) * (n + 1)])
         self._x = np.zeros(self._n)
         self._P = np.zeros((self._n, self._n))
         if params.estimate_biases:
@@ -526,11 +535,12 @@ class RangeFilter:
         """Per-anchor health in anchor_ids order (NLOS rule in the module docstring)."""
         p = self.params
         out = []
+        biases = self._x[2 * self._d:].tolist()
+        variances = self._P.diagonal()[2 * self._d:].tolist()
         for k, a in enumerate(self.anchor_ids):
             tr = self._tracks[a]
-            j = 2 * self._d + k
-            bias = float(self._x[j])
-            std = math.sqrt(max(self._P[j, j], 0.0))
+            bias = biases[k]
+            std = math.sqrt(max(variances[k], 0.0))
             mean_w = math.fsum(tr.weights) / len(tr.weights) if tr.weights else math.nan
             by_bias = bias - 2.0 * std > p.nlos_bias_threshold
             by_weight = 2 * len(tr.weights) >= p.nlos_window and mean_w < p.nlos_weight_threshold
@@ -570,7 +580,7 @@ class RangeFilter:
         dt = float(dt)
         if dt == 0.0:
             return
-        d, n, x, P = self._d, self._n, self._x, self._P
+        d, x, P = self._d, self._x, self._P
         if not P.flags.c_contiguous:  # the strided views below need the flat P to be a view
             P = self._P = np.ascontiguousarray(P)
         x[:d] += dt * x[d:2 * d]
@@ -581,16 +591,11 @@ class RangeFilter:
         # P <- F P F^T with F = [[I, dt I], [0, I]] on the motion block, by rows then columns.
         P[:d, :] += dt * P[d:2 * d, :]
         P[:, :d] += dt * P[:, d:2 * d]
-        # + Q: on strided views of the flat P (its diagonal, and the p-v cross diagonals).
+        # + Q, in one indexed add on the flat P (entries in _q_index's order).
         q2 = self._q2
-        flat = P.reshape(-1)
-        diag = flat[::n + 1]
-        diag[:d] += q2 * dt**3 / 3.0
-        flat[d::n + 1][:d] += q2 * dt**2 / 2.0
-        flat[d * n::n + 1][:d] += q2 * dt**2 / 2.0
-        diag[d:2 * d] += q2 * dt
-        if self.params.estimate_biases:
-            diag[2 * d:] += self._bias_walk2 * dt
+        q_pv = q2 * dt**2 / 2.0
+        P.reshape(-1)[self._q_index] += ([q2 * dt**3 / 3.0] * d + [q_pv] * (2 * d) + [q2 * dt] * d
+                                         + [self._bias_walk2 * dt] * self._n_bias_walk)
         self._cap_motion(1.0)
         self._elapsed += dt
         self._mark_unsettled()
@@ -636,7 +641,7 @@ class RangeFilter:
         P, x_pred, d = self._P, self._x, self._d
         x_j = x_pred
         e0 = s0 = w = c = math.nan
-        K = PH = x_pred
+        K = PH = x_pred  # set by the loop's first pass (irls_iterations >= 1)
         iterations = 0
         for it in range(self.params.irls_iterations):
             h, H, radius = row(x_j)
@@ -651,14 +656,15 @@ class RangeFilter:
             w = max(math.exp(-e * e / (2.0 * self._sigma2 * S)), _WEIGHT_FLOOR) if self._sigma2 < math.inf else 1.0
             c = HPH + R / w
             K = PH / c                                                    # K = P H^T (H P H^T + R/w)^-1
-            x_next = x_pred + K * e
+            Ke = K * e
+            x_next = x_pred + Ke
             iterations = it + 1
-            step = x_next - x_j
+            step = Ke if it == 0 else x_next - x_j  # x_j is x_pred at first
             dp = step[:d]
-            done = float(step @ step) < 1e-18 or float(dp @ dp) / (2.0 * max(radius, 1e-9)) < self._stop
-            x_j = x_next
             # Relinearise only where it matters: the second-order term of h over the step,
-            # |dp|^2 / (2 radius), against a tenth of the range noise.
+            # |dp|^2 / (2 radius), against a tenth of the range noise (or a step of nothing).
+            done = float(dp @ dp) / (2.0 * max(radius, 1e-9)) < self._stop or float(step @ step) < 1e-18
+            x_j = x_next
             if done:
                 break
         self._x = x_j
