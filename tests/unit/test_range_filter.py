@@ -563,3 +563,15 @@ def test_after_a_long_outage_the_filter_asks_for_a_fix_and_a_validated_one_resto
     assert not f.wants_fix
     fl = fly(f, np.random.default_rng(1), t2, a2, t_prev=t)
     assert np.max(fl.horizontal[t2 >= t + 1.0]) < 0.1
+
+
+def test_a_lost_filter_keeps_inflating_to_its_cap_through_thousands_of_rejected_ranges() -> None:
+    """Ranges that fit no position, for 7000 updates (over 600 inflations of factor 4: 4^600
+    overflows a float): the filter stays lost with its position std at the 20 m cap, and raises
+    nothing."""
+    f = new_filter(2)
+    for k in range(7000):
+        i = k % len(IDS)
+        f.update_range(IDS[i], 1000.0 + 100.0 * i, ANCHORS[i])
+    assert f.lost
+    assert np.sqrt(np.max(np.diag(f.estimate().covariance)[:2])) == pytest.approx(20.0)
