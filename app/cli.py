@@ -363,6 +363,14 @@ def _cmd_convert(ns: argparse.Namespace) -> int:
 
 
 def _cmd_bench(ns: argparse.Namespace) -> int:
+    if ns.bench == "faults":
+        from uwbquad.bench import faults
+
+        only = faults.parse_only(ns.only)  # before anything starts: a bad name loses nothing
+        if ns.json:
+            writable_file(ns.json, "--json")
+        print(faults.report(faults.run_faults(only, Path(ns.json) if ns.json else None)))
+        return 0
     if ns.bench == "perf":
         if ns.json:
             writable_file(ns.json, "--json")
@@ -575,7 +583,7 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--out", required=True, metavar="DIR", help="the range-log folder to write")
     p.set_defaults(func=_cmd_convert)
 
-    p = command(sub, "bench", help="benchmarks: perf, paper, sigma, nlos")
+    p = command(sub, "bench", help="benchmarks: perf, paper, sigma, nlos, faults")
     bench = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
     bp = command(bench, "perf", help="end-to-end speeds and latencies, with ratios measured in one run")
     bp.add_argument("--json", metavar="FILE", help="also write the figures to this file")
@@ -613,6 +621,13 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--only", default=None, metavar="LIST", help="comma-separated scenarios (default: all)")
     bp.add_argument("--jobs", type=positive_int, default=None, help="worker processes (default: all cores)")
     bp.add_argument("--out", default="results/nlos", metavar="DIR", help="folder for results.json, table.md, figures")
+    bp = command(bench, "faults", help="fly each fault on real zenoh under uwbquad up (kill -9 of each node, a "
+                                         "router restart, all anchors lost, forged messages) against the goals")
+    from uwbquad.bench.faults import FAULTS
+
+    bp.add_argument("--only", default=None, metavar="LIST",
+                    help=f"comma-separated faults (default: all): {', '.join(FAULTS)}")
+    bp.add_argument("--json", metavar="FILE", help="also write the results to this file")
     p.set_defaults(func=_cmd_bench)
     return parser
 
