@@ -172,7 +172,7 @@ def _cmd_up(ns: argparse.Namespace) -> int:
     try:
         return up(cfg, Path(config).resolve() if config else None, machine, router_conf,
                   connect=ns.connect, mission_start=ns.mission_start, stop=stop,
-                  allow_remote=ns.allow_remote)
+                  allow_remote=ns.allow_remote, token=_dashboard_token(ns) if machine.dashboard else None)
     finally:
         if recorder is not None:
             _stop_child(recorder)
@@ -220,7 +220,8 @@ def _cmd_run(ns: argparse.Namespace) -> int:
                        mission_start=ns.mission_start, stop=stop,
                        dashboard_bind=(ns.host, ns.port), ready_fd=ns.ready_fd, parent_pid=ns.parent,
                        retry=not _cfg_sets(ns, "connect/timeout_ms"), resume=ns.resume,
-                       allow_remote=ns.allow_remote)
+                       allow_remote=ns.allow_remote,
+                       token=_dashboard_token(ns) if ns.service == str(NodeName.DASHBOARD) else None)
 
 
 def _cmd_router(ns: argparse.Namespace) -> int:
@@ -433,6 +434,8 @@ def _add_epoch_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _add_dashboard_bind_args(p: argparse.ArgumentParser, *, only: str = "") -> None:
+    from uwbquad.dashboard.gate import TOKEN_ENV
+
     p.add_argument("--host", default="127.0.0.1", help=f"{only}interface the dashboard binds (0.0.0.0: all; "
                    "another than loopback needs --allow-remote)")
     p.add_argument("--allow-remote", action="store_true",
@@ -440,6 +443,17 @@ def _add_dashboard_bind_args(p: argparse.ArgumentParser, *, only: str = "") -> N
                         "(a trusted network only; otherwise use an SSH tunnel to 127.0.0.1)")
     p.add_argument("--port", type=tcp_port, default=DEFAULT_DASHBOARD_PORT,
                    help=f"{only}the dashboard's HTTP port (a port another server holds is refused)")
+    p.add_argument("--token", default=None, metavar="TOKEN",
+                   help=f"{only}serve the dashboard behind this token (default: ${TOKEN_ENV}; with --allow-remote "
+                        "and none, one is generated and the address with it printed once)")
+
+
+def _dashboard_token(ns: argparse.Namespace) -> str | None:
+    """--token, else $UWBQUAD_DASHBOARD_TOKEN, else a new one if --allow-remote (checked: ConfigError)."""
+    from uwbquad.dashboard.gate import TOKEN_ENV, check_token, new_token
+
+    token = ns.token or os.environ.get(TOKEN_ENV) or (new_token() if ns.allow_remote else None)
+    return None if token is None else check_token(token)
 
 
 def _hex_bytes(text: str) -> bytes:

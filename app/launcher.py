@@ -42,6 +42,7 @@ from uwbquad.common.errors import ConfigError, MessageError
 from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import TOPIC_MESSAGES, decode
 from uwbquad.common.vocabulary import NodeName, ServiceName
+from uwbquad.dashboard.gate import TOKEN_ENV
 from uwbquad.flight.nodes import build_node, check_port_free
 
 log = logging.getLogger(__name__)
@@ -154,13 +155,14 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
                 stop: StopRequest | threading.Event | None = None,
                 dashboard_bind: tuple[str, int] = ("127.0.0.1", 8080), ready_fd: int | None = None,
                 parent_pid: int | None = None, retry: bool = True, resume: bytes | None = None,
-                allow_remote: bool = False) -> int:
+                allow_remote: bool = False, token: str | None = None) -> int:
     """Run node `name` on a zenoh session until `stop` (default: SIGINT, SIGTERM or SIGHUP in the main
     thread). A client retries until its router answers (retry=False: zenoh's own connect timeout
     stands). `mission_start`: bus time (s) the mission began (`uwbquad up` passes its own); default now.
     ready_fd: write "NAME URL" there once the node runs (how `up` learns it serves). resume: the
     payload a restarted node continues from (RESUMES_FROM: a plant's last truth, an estimator's last
-    estimate) instead of starting afresh."""
+    estimate) instead of starting afresh. token: the dashboard serves behind a token gate
+    (dashboard/gate.py); its address with the token is printed once unless `up` prints it."""
     node_name = NodeName(name)
     if parent_pid is not None:
         _die_with_parent(parent_pid)
@@ -189,7 +191,7 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
             log.info("%s: the mission starts now, at bus time %r s (pass --mission-start to join another)",
                      who, bus.mission_start)
         node = running.enter_context(build_node(node_name, bus, cfg, host=dashboard_bind[0], port=dashboard_bind[1],
-                                                allow_remote=allow_remote))
+                                                allow_remote=allow_remote, token=token))
         if resume is not None:
             topic = RESUMES_FROM.get(node_name)
             if topic is None:
@@ -200,8 +202,10 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
                 raise ConfigError(f"--resume: not a {topic} message: {exc}") from None
         url = ""
         if node_name is NodeName.DASHBOARD:
-            url = served_url(dashboard_bind[0], int(node.port))
-            log.info("dashboard serving on %s", url)
+            url = served_url(dashboard_bind[0], int(node.port), token)
+            log.info("dashboard serving on %s", served_url(dashboard_bind[0], int(node.port)))
+            if token and ready_fd is None:
+                print(f"dashboard: {url}", flush=True)
         log.info("%s running for vehicle %s under %s/%s", node_name, cfg.vehicle, cfg.root, cfg.vehicle)
         if ready_fd is not None:
             os.write(ready_fd, f"{node_name} {url}\n".encode())
@@ -241,10 +245,11 @@ def _spin_off_main_thread(bus: ZenohBus, stop: StopRequest, who: str) -> None:
         raise failure[0]
 
 
-def served_url(host: str, port: int) -> str:
-    """The address a person opens for a server bound to host:port (all interfaces: this machine's)."""
+def served_url(host: str, port: int, token: str | None = None) -> str:
+    """The address a person opens for a server bound to host:port (all interfaces: this machine's),
+    with the dashboard's token if it has one."""
     shown = {"0.0.0.0": "127.0.0.1", "::": "[::1]", "": "127.0.0.1"}.get(host, f"[{host}]" if ":" in host else host)
-    return f"http://{shown}:{port}/"
+    return f"http://{shown}:{port}/" + (f"?token={token}" if token else "")
 
 
 def run_router(conf: zenoh.Config, stop: StopRequest | threading.Event | None = None) -> int:
@@ -262,14 +267,15 @@ def run_router(conf: zenoh.Config, stop: StopRequest | threading.Event | None = 
 
 def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, router_conf: zenoh.Config | None = None,
        *, connect: Sequence[str] = (), mission_start: float | None = None, stop: StopRequest | None = None,
-       ready_timeout: float = 60.0, allow_remote: bool = False) -> int:
+       ready_timeout: float = 60.0, allow_remote: bool = False, token: str | None = None) -> int:
     """Run what `machine` lists on this machine: a router in this process if it hosts one (router_conf,
     default: listening on machine.router_listen), and each node as its own OS process connected to
     `connect` (default: machine.endpoint). Prints the banner once every node runs; blocks until SIGINT,
     SIGTERM or SIGHUP. A node that exits by itself once running is restarted (module docstring).
     Exit code: 130 after Ctrl-C, 0 after SIGTERM or SIGHUP, 1 when a node fails to start or does not
     stop cleanly. Every child gets one `mission_start` (bus time,
-    s; default: MISSION_LEAD s of wall time from now)."""
+    s; default: MISSION_LEAD s of wall time from now). token: the dashboard's (passed to it in
+    TOKEN_ENV, never on a command line others can read); the banner prints its address with it."""
     stop = stop or StopRequest().install()
     whole_stack = set(machine.services) == set(ServiceName)
     if not whole_stack and machine.time_scale != 1.0:
@@ -307,6 +313,8 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
             common += ["--connect", endpoint]
         if config_path is not None:
             common += ["--config", str(config_path)]
+        if token:  # the children and their restarts (_Supervisor starts them with os.environ) inherit it
+            os.environ[TOKEN_ENV] = token
         try:
             for name in names:
                 extra = (["--host", machine.dashboard_host, "--port", str(machine.dashboard_port)]
@@ -323,7 +331,7 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
             print(f"uwbquad up ({machine.name}): {where}; running {', '.join(names) or 'nothing else'}; "
                   f"vehicle {cfg.vehicle} under {cfg.root}/")
             if machine.dashboard:
-                print(f"dashboard: {served_url(machine.dashboard_host, machine.dashboard_port)}")
+                print(f"dashboard: {served_url(machine.dashboard_host, machine.dashboard_port, token)}")
             joining = f"--mission-start {mission_start!r}" + (f" --epoch {epoch!r}" if epoch else "")
             print(f"the mission starts at bus time {mission_start!r} s: processes that join it need {joining}")
             print("Ctrl-C stops everything", flush=True)

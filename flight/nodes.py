@@ -21,28 +21,29 @@ from uwbquad.services.graph import build_service
 
 
 def build_node(name: NodeName | str, bus: Bus, cfg: StackConfig, *, host: str = "127.0.0.1",
-               port: int = 8080, allow_remote: bool = False) -> AbstractContextManager[Any]:
+               port: int = 8080, allow_remote: bool = False, token: str | None = None) -> AbstractContextManager[Any]:
     """Build node `name` on `bus`; it subscribes and schedules its timers at once. Enter the returned
     context to get the node (a service object, or the dashboard); leaving it releases what the node
     holds (the dashboard's web server). host, port: where the dashboard serves HTTP (port 0: any free
-    port); services ignore them. A dashboard port another server holds is refused, not replaced."""
+    port); services ignore them. A dashboard port another server holds is refused, not replaced.
+    token: the dashboard serves behind a token gate (dashboard.node.build_dashboard)."""
     try:
         node = NodeName(name)
     except ValueError:
         raise ConfigError(f"unknown node {name!r}; nodes are {choices(NodeName)}") from None
     if node is NodeName.DASHBOARD:
-        return _build_dashboard(bus, cfg, host, port, allow_remote)
+        return _build_dashboard(bus, cfg, host, port, allow_remote, token)
     return contextlib.nullcontext(build_service(ServiceName(node), bus, cfg))
 
 
 def _build_dashboard(bus: Bus, cfg: StackConfig, host: str, port: int,
-                     allow_remote: bool = False) -> AbstractContextManager[Any]:
+                     allow_remote: bool = False, token: str | None = None) -> AbstractContextManager[Any]:
     from uwbquad.dashboard.node import build_dashboard
 
     if not 0 <= port < 65536:
         raise ConfigError(f"dashboard port {port} is not a TCP port (0 to 65535)")
     check_port_free(host, port, what="dashboard", flag="--port")
-    dashboard = build_dashboard(bus, cfg, host, port, allow_remote=allow_remote)
+    dashboard = build_dashboard(bus, cfg, host, port, allow_remote=allow_remote, token=token)
     # viser moves to the next free port when the asked one is taken; a raced port is refused all the same.
     if port and dashboard.port != port:
         dashboard.close()
