@@ -36,6 +36,7 @@ import sys
 import tempfile
 import threading
 import time
+import urllib.request
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -49,6 +50,7 @@ import zenoh
 from uwbquad.common.bus.zenoh_bus import ZenohBus
 from uwbquad.common.bus.zenoh_config import make_config
 from uwbquad.common.config import StackConfig
+from uwbquad.common.constraints import BOOT
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import (
@@ -85,7 +87,7 @@ KILLED: dict[str, tuple[NodeName, str]] = {  # fault -> (node, the topic it publ
     "kill-uwb": (NodeName.UWB, Topic.FIX.value),
     "kill-estimator": (NodeName.ESTIMATOR, Topic.ESTIMATE.value),
     "kill-controller": (NodeName.CONTROLLER, Topic.CMD.value),
-    "kill-dashboard": (NodeName.DASHBOARD, f"{Topic.HEALTH.value}/{NodeName.DASHBOARD}"),
+    "kill-dashboard": (NodeName.DASHBOARD, "page"),  # what a person sees: the page answers again
 }
 FORGED = ("forged-seq-cmd", "forged-seq-truth", "forged-cmd", "forged-setpoint", "forged-layout", "boot-flood")
 FAULTS: tuple[str, ...] = (*KILLED, "router-restart", "anchors-lost", *FORGED)
@@ -244,7 +246,8 @@ class _Stack:
             placement = ["--connect", self.endpoint]
         else:
             placement = ["--listen", self.endpoint]
-        shown = ["--port", str(_free_port())] if dashboard else ["--no-dashboard"]
+        self.dashboard_port = _free_port() if dashboard else None
+        shown = ["--port", str(self.dashboard_port)] if self.dashboard_port else ["--no-dashboard"]
         self.up = self._popen(_cli("up", "--config", str(config_file), *placement, *shown))
         self.out = _Lines(self.up)
 
@@ -361,10 +364,23 @@ class _Bench:
         before, before_own = self.watch.dropped(), self.bus.drop_counts()
         os.kill(victim, signal.SIGKILL)
         t0 = time.monotonic()
-        with contextlib.suppress(ConfigError):
-            _wait(lambda: self.watch.first_new_boot(topic, t0, old) is not None, 30.0, f"{topic} again")
-        back = self.watch.first_new_boot(topic, t0, old)
+        if node is NodeName.DASHBOARD:
+            back = self._page_back(t0, victim)
+        else:
+            with contextlib.suppress(ConfigError):
+                _wait(lambda: self.watch.first_new_boot(topic, t0, old) is not None, 30.0, f"{topic} again")
+            back = self.watch.first_new_boot(topic, t0, old)
         return self.standard(fault, topic, t0, None if back is None else back - t0, before, before_own)
+
+    def _page_back(self, t0: float, victim: int) -> float | None:
+        """When the dashboard's page answered 200 again from a restarted dashboard (None: not in 30 s)."""
+        url = f"http://127.0.0.1:{self.stack.dashboard_port}/"
+        while time.monotonic() - t0 < 30.0:
+            with contextlib.suppress(OSError, ConfigError), urllib.request.urlopen(url, timeout=0.5) as page:
+                if page.status == 200 and self.stack.child_pid(NodeName.DASHBOARD) != victim:
+                    return time.monotonic()
+            time.sleep(0.02)
+        return None
 
     def router_restart(self, fault: str) -> FaultResult:
         topic = Topic.CMD.value
@@ -412,7 +428,7 @@ class _Bench:
     def forged(self, fault: str) -> FaultResult:
         before, before_own = self.watch.dropped(), self.bus.drop_counts()
         now = self.bus.now()
-        fresh = random.randrange(1, 2**62)
+        fresh = random.randrange(1, int(BOOT.lt or 2**31) - FLOOD)  # a boot id no node has
         note = ""
         if fault in ("forged-seq-cmd", "forged-seq-truth"):
             topic = Topic.CMD if fault == "forged-seq-cmd" else Topic.TRUTH
@@ -454,9 +470,9 @@ class _Bench:
             for p in payloads:
                 pub.put(p)
             pub.undeclare()
+            sent = time.monotonic()
             time.sleep(2.0)
-            note = f"{FLOOD} setpoints in {time.monotonic() - t0 - 2.0:.1f} s; controller RSS {rss0:.0f} -> " \
-                   f"{_rss_mb(pid):.0f} MB"
+            note = f"{FLOOD} setpoints put in {sent - t0:.2f} s; controller RSS {rss0:.0f} -> {_rss_mb(pid):.0f} MB"
         name = topic.value if topic is not Topic.HEALTH else f"{Topic.HEALTH.value}/{NodeName.DASHBOARD}"
         time.sleep(RECOVERY)
         gap = self.watch.longest_silence(name, t0, time.monotonic())

@@ -14,6 +14,12 @@ No I/O, no clock. Time comes in with each call (s, bus time). Positions m ENU.
 - Fusion: `on_ranges` predicts to the set's stamp and fuses its valid ranges in order. A set stamped
   before the last one (reordered by a link) is fused without predicting back (its dt is taken as 0)
   and counted in `late_sets`.
+- Position failsafe (as EstimatorCore's): the position is lost once the last set with an accepted
+  range (or the last start) is more than cfg.position_timeout s old with no valid range since (no
+  anchors behind the sets), or more than cfg.weight_timeout s old with the ranges all gated or
+  weighted out; `losses` counts the losses. The filter keeps predicting and fusing what ranges come
+  (its belief is published, flagged `position_lost`); the position is back only at a validated fix,
+  which re-initialises the filter there as the start rule does.
 - Motion model (cfg.range_motion): "constant_velocity", the generic model of range_filter.py (white
   acceleration of density range_accel_noise); or "hover", the paper's translation at held altitude
   (eq. 4, thrust f_T = m g / (cos phi cos theta); eq. 5 is its linearisation) driven by the IMU
@@ -29,6 +35,7 @@ from __future__ import annotations
 
 import bisect
 import copy
+import logging
 import math
 from collections import deque
 from collections.abc import Sequence
@@ -46,6 +53,8 @@ from uwbquad.services.estimator.range_filter import (
     RangeFilterParams,
     RangeUpdate,
 )
+
+log = logging.getLogger(__name__)
 
 # The window (in estimator periods, 1/rate_hz) of ranges a fix is checked against: a round of the
 # "all" schedule has the fix's own stamp, a cycle of the "slot" schedule spans one period before it.
@@ -98,6 +107,15 @@ class RangeEstimatorCore:
         self.hover = cfg.range_motion == RangeMotion.HOVER
         self.relocks = 0
         self.late_sets = 0
+        self._last_usable: float | None = None  # stamp of the last accepted range or start, s
+        self._real_since_usable = False          # a valid range came since (all gated or weighted out)
+        self._lost = False
+        self.losses = 0
+
+    @property
+    def position_lost(self) -> bool:
+        """The position failsafe is engaged (module docstring)."""
+        return self._lost
 
     @property
     def running(self) -> bool:
@@ -132,6 +150,7 @@ class RangeEstimatorCore:
         self._running = False
         self._t = None
         self._latest.clear()
+        self._last_usable, self._lost = None, False
 
     def on_imu(self, t: float, attitude: np.ndarray, g: float = GRAVITY) -> None:
         """An IMU attitude [phi, theta, psi] (rad) at t (s): with the hover model, its acceleration holds
@@ -185,13 +204,31 @@ class RangeEstimatorCore:
             self._advance(f, self._t, t)
             self._t = t
         updates = tuple(f.update_range(a, r, self._positions[a]) for a, r in known)
+        self._track_usable(t, updates)
         return RangeStep(t, updates, True)
+
+    def _track_usable(self, t: float, updates: tuple[RangeUpdate, ...]) -> None:
+        """The failsafe's bookkeeping after a set at t (module docstring)."""
+        if self._lost:
+            return  # released only at a validated fix (on_fix)
+        if any(u.accepted for u in updates):
+            self._last_usable, self._real_since_usable = t, False
+            return
+        self._real_since_usable |= bool(updates)
+        if self._last_usable is None:
+            self._last_usable = t
+        timeout = self.cfg.weight_timeout if self._real_since_usable else self.cfg.position_timeout
+        if timeout and t - self._last_usable > timeout:
+            self._lost = True
+            self.losses += 1
+            log.warning("position lost at t = %.2f s: no usable UWB information for %.2f s (%s)", t,
+                        t - self._last_usable, "ranges weighted out" if self._real_since_usable else "no ranges")
 
     def on_fix(self, t: float, position: Sequence[float], n_used: int) -> bool:
         """A UWB fix at t (s), position m ENU: starts or re-starts the filter there when it is real and
         check_fix accepts it (module docstring). Returns whether it did."""
         f = self._filter
-        if f is None or n_used <= 0 or (self._running and not f.wants_fix):
+        if f is None or n_used <= 0 or (self._running and not (f.wants_fix or self._lost)):
             return False
         d = self.params.dim
         recent = [(a, r) for a, (ts, r) in self._latest.items()
@@ -209,6 +246,9 @@ class RangeEstimatorCore:
             self.relocks += 1
         self._running = True
         self._t = t if self._t is None else max(self._t, t)
+        if self._lost:
+            log.warning("position re-acquired at a validated fix at t = %.2f s", t)
+        self._last_usable, self._real_since_usable, self._lost = t, False, False
         return True
 
     def estimate(self, attitude: np.ndarray, rates: np.ndarray,

@@ -77,7 +77,8 @@ class EstimatorService:
 
     def _report_state(self) -> None:
         if self.kind == EstimatorKind.RANGE_MCC:
-            self.bus.set_state(f"{self.kind} efficiency={self.range_core.params.kernel_efficiency:g}")
+            lost = " POSITION LOST" if self.range_core.position_lost else ""
+            self.bus.set_state(f"{self.kind} efficiency={self.range_core.params.kernel_efficiency:g}{lost}")
         else:
             lost = " POSITION LOST" if self.core.position_lost else ""
             self.bus.set_state(f"{self.core.kind} sigma={self.core.sigma:g}{lost}")
@@ -170,12 +171,16 @@ class EstimatorService:
         ahead = now if now is not None and now > step.t else step.t
         state, cov = self.range_core.estimate(self.attitude, self.rates, ahead_to=ahead)
         weights = [u.weight for u in step.updates]
+        lost = self.range_core.position_lost
+        if lost != self._lost_reported:  # the failsafe engaged or released: health says so
+            self._lost_reported = lost
+            self._report_state()
         self.bus.publish(Topic.ESTIMATE, Estimate(
             stamp=ahead, estimator=str(EstimatorKind.RANGE_MCC), state=state.tolist(),
             covariance=cov.ravel().tolist(), innovation=[0.0] * N_MEAS,
             nis=float(sum(u.whitened**2 for u in step.updates)),
             mcc_weight=float(np.mean(weights)) if weights else 1.0, trace_p=float(np.trace(cov)),
-            accepted=any(u.accepted for u in step.updates), fix_stamp=step.t))
+            accepted=any(u.accepted for u in step.updates), fix_stamp=step.t, position_lost=lost))
 
     def _publish_health(self, t: float) -> None:
         health = self.range_core.health()

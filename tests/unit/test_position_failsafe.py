@@ -115,3 +115,24 @@ def test_with_the_failsafe_off_the_inputs_kept_for_a_lost_position_stay_bounded(
     for k in range(2, 2000):
         core.step(k * h, u, np.zeros(5), failed=True)
     assert len(core._since_usable) <= core.max_coast_steps
+
+
+def test_the_range_estimator_loses_the_position_without_anchors_and_takes_it_back_at_a_validated_fix() -> None:
+    # The stack's own estimator (range_mcc): with no range behind its sets it says the position is
+    # lost, the controller holds level, and only a validated fix re-initialises it.
+    result = simulate(all_anchors_lost(EstimatorKind.RANGE_MCC), 26.0)
+    data = result.data
+    t = column(data, "t")
+    service = result.services["estimator"]
+    core = service.range_core
+    assert core.losses == 1 and not core.position_lost and core.relocks == 1
+    assert "POSITION LOST" not in service.bus.state and "HOLDING" not in result.services["controller"].bus.state
+    held = (t > LOSS + service.core.cfg.position_timeout + 0.1) & (t < RETURN)
+    assert held.sum() > 80
+    for channel in ("u_phi", "u_theta", "u_psidot"):
+        assert np.all(column(data, channel)[held] == 0.0)
+    # Where the loss began plus the drift of level flight (the speed at its start for 5 s).
+    x, y = COLUMNS.index("true_x"), COLUMNS.index("true_y")
+    start, before, end = row_at(data, LOSS), row_at(data, LOSS - 0.1), row_at(data, RETURN)
+    drift = np.hypot(start[x] - before[x], start[y] - before[y]) / 0.1 * (RETURN - LOSS)
+    assert np.hypot(end[x] - start[x], end[y] - start[y]) < 0.5 + drift
