@@ -36,7 +36,7 @@ from uwbquad.app.manifest import MachineManifest
 from uwbquad.app.stopping import STOP_SIGNALS, StopRequest
 from uwbquad.common.bus.base import check_time
 from uwbquad.common.bus.zenoh_bus import ZenohBus
-from uwbquad.common.bus.zenoh_config import make_config
+from uwbquad.common.bus.zenoh_config import RECONNECT, make_config
 from uwbquad.common.config import StackConfig
 from uwbquad.common.errors import ConfigError, MessageError
 from uwbquad.common.keys import Keys, Topic
@@ -178,6 +178,8 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
     client = json.loads(conf.get_json("mode")) == "client"
     if client and retry:
         conf.insert_json5("connect/timeout_ms", "0")
+    if client and json.loads(conf.get_json("connect/retry")) is None:  # a config file's own stands
+        conf.insert_json5("connect/retry", RECONNECT)
     who = str(node_name)
     session = open_client(conf, stop.event, who) if client else open_listening(conf, stop.event, "zenoh")
     if session is None:

@@ -48,7 +48,7 @@ import msgspec
 import zenoh
 
 from uwbquad.common.bus.zenoh_bus import ZenohBus
-from uwbquad.common.bus.zenoh_config import make_config
+from uwbquad.common.bus.zenoh_config import RECONNECT, make_config
 from uwbquad.common.config import StackConfig
 from uwbquad.common.constraints import BOOT
 from uwbquad.common.errors import ConfigError
@@ -305,7 +305,9 @@ class _Bench:
         self.stack, self.cfg = stack, cfg
         self.keys = Keys(cfg.root, cfg.vehicle)
         self.reference = cfg.controller.reference
-        conf = make_config(mode="client", connect=[stack.endpoint], wait_for_router=True)
+        # The bench's client rejoins a restarted router as the stack's do (app/launcher.py).
+        conf = make_config(mode="client", connect=[stack.endpoint], wait_for_router=True,
+                           extra=[f"connect/retry:{RECONNECT}"])
         self.bus = ZenohBus.from_config("bench", cfg, conf=conf, links=False)
         self.watch = _Watch(self.bus)
         self._stop = threading.Event()

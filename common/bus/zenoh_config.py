@@ -35,6 +35,11 @@ def parse_cfg_item(item: str) -> tuple[str, str]:
     return key.strip(), value.strip()
 
 
+# How a client that lost its router tries again (zenoh's default starts at 1 s and doubles to 4 s):
+# a restarted router (its unit's RestartSec is 200 ms) is rejoined within about 0.1 s of its start.
+RECONNECT = "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 2}"
+
+
 def make_config(mode: str | None = "peer", connect: Iterable[str] = (), listen: Iterable[str] = (),
                 multicast: bool | None = False, extra: Iterable[str] = (), *, wait_for_router: bool = False,
                 base: zenoh.Config | None = None) -> zenoh.Config:

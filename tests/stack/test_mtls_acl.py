@@ -129,6 +129,7 @@ def test_the_loop_flies_over_mtls_and_the_acl_refuses_strangers_and_unauthorised
         _, probe = stack.enter_context(spinning(bus_of("probe", "onboard"), Probe))
         _, onboard_seen = stack.enter_context(spinning(bus_of("onboard-recorder", "onboard"), Commands))
         _, ground_seen = stack.enter_context(spinning(bus_of("ground-recorder", "ground"), Commands))
+        _, intruder_seen = stack.enter_context(spinning(bus_of("intruder-recorder", "intruder"), Commands))
         services = {}
         for name, machine in MACHINE_OF.items():
             _, services[name] = stack.enter_context(
@@ -148,3 +149,5 @@ def test_the_loop_flies_over_mtls_and_the_acl_refuses_strangers_and_unauthorised
         assert np.allclose(services["controller"].core.reference[:2], reference)
         assert horizontal_error(probe, reference) < 0.5
         assert set(probe.health) >= set(MACHINE_OF)  # every service's health crossed the ACL
+        with intruder_seen.lock:  # a certificate the ACL does not name receives nothing either
+            assert intruder_seen.u == [] and intruder_seen.references == []
