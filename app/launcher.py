@@ -89,6 +89,12 @@ def _open_interruptibly(conf: zenoh.Config, stop: threading.Event) -> tuple[zeno
     return (session if isinstance(session, zenoh.Session) else None), (str(box["error"]) if "error" in box else None)
 
 
+def reconnect_quickly(conf: zenoh.Config) -> None:
+    """A client config retries a lost router from 100 ms (RECONNECT) unless it sets connect/retry itself."""
+    if json.loads(conf.get_json("connect/retry")) is None:
+        conf.insert_json5("connect/retry", RECONNECT)
+
+
 def open_client(conf: zenoh.Config, stop: threading.Event, who: str) -> zenoh.Session | None:
     """Open a zenoh client session, retrying until its router answers (None if stopped first). Says
     once what it waits for, then again every REPORT_EVERY s. Each try gives up at once
@@ -178,8 +184,8 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
     client = json.loads(conf.get_json("mode")) == "client"
     if client and retry:
         conf.insert_json5("connect/timeout_ms", "0")
-    if client and json.loads(conf.get_json("connect/retry")) is None:  # a config file's own stands
-        conf.insert_json5("connect/retry", RECONNECT)
+    if client:
+        reconnect_quickly(conf)
     who = str(node_name)
     session = open_client(conf, stop.event, who) if client else open_listening(conf, stop.event, "zenoh")
     if session is None:

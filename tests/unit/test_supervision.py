@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import threading
@@ -9,6 +10,7 @@ import threading
 from tests.waiting import wait_for
 from uwbquad.app import launcher
 from uwbquad.app.stopping import StopRequest
+from uwbquad.common.bus.zenoh_config import make_config
 
 
 def test_a_child_that_keeps_dying_is_restarted_with_a_doubling_delay_and_the_others_run_on() -> None:
@@ -45,3 +47,12 @@ def test_a_child_that_dies_as_the_stop_comes_is_not_restarted() -> None:
     stop.event.set()
     watcher.join(5)
     assert supervisor.deaths["uwb"] == 1 and supervisor.restarts["uwb"] == 0
+
+
+def test_a_client_retries_a_lost_router_from_100_ms_unless_its_config_says_otherwise() -> None:
+    conf = make_config(mode="client", connect=["tcp/127.0.0.1:9"])
+    launcher.reconnect_quickly(conf)
+    assert json.loads(conf.get_json("connect/retry"))["period_init_ms"] == 100  # zenoh's own: 1000
+    own = make_config(mode="client", extra=['connect/retry:{period_init_ms: 500, period_max_ms: 500}'])
+    launcher.reconnect_quickly(own)
+    assert json.loads(own.get_json("connect/retry"))["period_init_ms"] == 500
