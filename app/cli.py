@@ -19,12 +19,15 @@ from collections.abc import Callable, Sequence
 from dataclasses import replace
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from uwbquad.app.stopping import StopRequest
 from uwbquad.common.config import StackConfig, load_config
 from uwbquad.common.errors import ConfigError, UwbquadError
 from uwbquad.common.vocabulary import EstimatorKind, NodeName, ServiceName
+
+if TYPE_CHECKING:
+    from uwbquad.bench.executors import Executor
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"   # what `up` hosts and what `run` reaches without --connect
@@ -172,7 +175,7 @@ def _cmd_up(ns: argparse.Namespace) -> int:
     try:
         return up(cfg, Path(config).resolve() if config else None, machine, router_conf,
                   connect=ns.connect, mission_start=ns.mission_start, stop=stop,
-                  allow_remote=ns.allow_remote)
+                  allow_remote=ns.allow_remote, token=_dashboard_token(ns) if machine.dashboard else None)
     finally:
         if recorder is not None:
             _stop_child(recorder)
@@ -220,7 +223,8 @@ def _cmd_run(ns: argparse.Namespace) -> int:
                        mission_start=ns.mission_start, stop=stop,
                        dashboard_bind=(ns.host, ns.port), ready_fd=ns.ready_fd, parent_pid=ns.parent,
                        retry=not _cfg_sets(ns, "connect/timeout_ms"), resume=ns.resume,
-                       allow_remote=ns.allow_remote)
+                       allow_remote=ns.allow_remote,
+                       token=_dashboard_token(ns) if ns.service == str(NodeName.DASHBOARD) else None)
 
 
 def _cmd_router(ns: argparse.Namespace) -> int:
@@ -363,6 +367,14 @@ def _cmd_convert(ns: argparse.Namespace) -> int:
 
 
 def _cmd_bench(ns: argparse.Namespace) -> int:
+    if ns.bench == "faults":
+        from uwbquad.bench import faults
+
+        only = faults.parse_only(ns.only)  # before anything starts: a bad name loses nothing
+        if ns.json:
+            writable_file(ns.json, "--json")
+        print(faults.report(faults.run_faults(only, Path(ns.json) if ns.json else None)))
+        return 0
     if ns.bench == "perf":
         if ns.json:
             writable_file(ns.json, "--json")
@@ -371,9 +383,17 @@ def _cmd_bench(ns: argparse.Namespace) -> int:
         print(report(run_perf(ns.quick, Path(ns.json) if ns.json else None)))
         return 0
     writable_dir(ns.out, "--out")  # before the flights, so that a bad path loses nothing
-    from uwbquad.bench.montecarlo import Transport, default_jobs
+    from uwbquad.bench.executors import open_executor
 
-    jobs = ns.jobs if ns.jobs is not None else default_jobs()
+    with open_executor(ns.executor, ns.scheduler, ns.jobs) as executor:
+        return _bench_montecarlo(ns, executor)
+
+
+def _bench_montecarlo(ns: argparse.Namespace, executor: Executor) -> int:
+    """bench paper, sigma or nlos, their flights on `executor` (bench.executors)."""
+    from uwbquad.bench.montecarlo import Transport
+
+    jobs = executor.workers
     out = Path(ns.out)
     config = load_config(ns.config) if ns.config else None
     if ns.bench == "paper":
@@ -382,23 +402,33 @@ def _cmd_bench(ns: argparse.Namespace) -> int:
         transport = Transport(ns.transport)
         seeds = ns.seeds if ns.seeds is not None else paper.default_seeds(transport)
         res = paper.run_paper(seeds, transport, ns.extra, out, jobs, seconds=ns.seconds, time_scale=ns.time_scale,
-                              config=config)
+                              config=config, executor=executor)
         print(paper.report(res, out))
         return 0
     if ns.bench == "nlos":
         from uwbquad.bench import nlos
 
         only = [s for s in (ns.only or "").split(",") if s]
-        results = nlos.run_nlos(ns.seeds, out, jobs, seconds=ns.seconds, only=only, config=config)
+        results = nlos.run_nlos(ns.seeds, out, jobs, seconds=ns.seconds, only=only, config=config, executor=executor)
         print(nlos.report(results, out))
         return 0
     from uwbquad.bench import sigma
 
     sweep = sigma.run_sigma(ns.seeds, out, jobs, sigmas=sigma.parse_grid(ns.sigmas, sigma.SIGMAS, "--sigmas"),
                             q_integrals=sigma.parse_grid(ns.q_integrals, sigma.Q_INTEGRALS, "--q-integrals"),
-                            rounds=ns.rounds, seconds=ns.seconds, config=config)
+                            rounds=ns.rounds, seconds=ns.seconds, config=config, executor=executor)
     print(sigma.report(sweep, out))
     return 0
+
+
+def _add_executor_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--jobs", type=positive_int, default=None,
+                   help="worker processes of the local pool, or of a Dask cluster started here (default: all cores)")
+    p.add_argument("--executor", choices=("local", "dask"), default=None,
+                   help="where the flights run: this machine's process pool (default) or a Dask cluster "
+                        "(one started here, or the one --scheduler names; pip install 'uwbquad[cluster]')")
+    p.add_argument("--scheduler", metavar="tcp://HOST:8786", default=None,
+                   help="a running Dask scheduler whose workers fly the flights (implies --executor dask)")
 
 
 def _add_config_arg(p: argparse.ArgumentParser) -> None:
@@ -425,6 +455,8 @@ def _add_epoch_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _add_dashboard_bind_args(p: argparse.ArgumentParser, *, only: str = "") -> None:
+    from uwbquad.dashboard.gate import TOKEN_ENV
+
     p.add_argument("--host", default="127.0.0.1", help=f"{only}interface the dashboard binds (0.0.0.0: all; "
                    "another than loopback needs --allow-remote)")
     p.add_argument("--allow-remote", action="store_true",
@@ -432,6 +464,17 @@ def _add_dashboard_bind_args(p: argparse.ArgumentParser, *, only: str = "") -> N
                         "(a trusted network only; otherwise use an SSH tunnel to 127.0.0.1)")
     p.add_argument("--port", type=tcp_port, default=DEFAULT_DASHBOARD_PORT,
                    help=f"{only}the dashboard's HTTP port (a port another server holds is refused)")
+    p.add_argument("--token", default=None, metavar="TOKEN",
+                   help=f"{only}serve the dashboard behind this token (default: ${TOKEN_ENV}; with --allow-remote "
+                        "and none, one is generated and the address with it printed once)")
+
+
+def _dashboard_token(ns: argparse.Namespace) -> str | None:
+    """--token, else $UWBQUAD_DASHBOARD_TOKEN, else a new one if --allow-remote (checked: ConfigError)."""
+    from uwbquad.dashboard.gate import TOKEN_ENV, check_token, new_token
+
+    token = ns.token or os.environ.get(TOKEN_ENV) or (new_token() if ns.allow_remote else None)
+    return None if token is None else check_token(token)
 
 
 def _hex_bytes(text: str) -> bytes:
@@ -575,7 +618,7 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--out", required=True, metavar="DIR", help="the range-log folder to write")
     p.set_defaults(func=_cmd_convert)
 
-    p = command(sub, "bench", help="benchmarks: perf, paper, sigma, nlos")
+    p = command(sub, "bench", help="benchmarks: perf, paper, sigma, nlos, faults")
     bench = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
     bp = command(bench, "perf", help="end-to-end speeds and latencies, with ratios measured in one run")
     bp.add_argument("--json", metavar="FILE", help="also write the figures to this file")
@@ -589,7 +632,7 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--seconds", type=positive_seconds, default=60.0, help="simulated time of each flight, s")
     bp.add_argument("--time-scale", type=positive_scale, default=4.0, metavar="X",
                     help="zenoh transport only: bus time runs X times faster than the wall clock")
-    bp.add_argument("--jobs", type=positive_int, default=None, help="worker processes (default: all cores)")
+    _add_executor_args(bp)
     bp.add_argument("--extra", action="store_true", help="also the extra rows (readings, delays, anti-windup)")
     bp.add_argument("--out", default="results/paper", metavar="DIR", help="folder for results.json, table.md, figures")
     bp = command(bench, "sigma", help="sweep the MCC kernel size and the integral weights on seeds disjoint "
@@ -603,7 +646,7 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--rounds", type=positive_int, default=2,
                     help="at most this many rounds of sigma then q_integral sweeps (stop when neither changes)")
     bp.add_argument("--seconds", type=positive_seconds, default=60.0, help="simulated time of each flight, s")
-    bp.add_argument("--jobs", type=positive_int, default=None, help="worker processes (default: all cores)")
+    _add_executor_args(bp)
     bp.add_argument("--out", default="results/sigma", metavar="DIR", help="folder for the sweep's results")
     bp = command(bench, "nlos", help="robust estimation: NLOS, outage, delay and ranging-schedule scenarios, "
                                        "every estimator on the same noise")
@@ -611,8 +654,15 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--seeds", type=at_least_two, default=30, help="paired seeds 0..N-1")
     bp.add_argument("--seconds", type=positive_seconds, default=60.0, help="simulated time of each flight, s")
     bp.add_argument("--only", default=None, metavar="LIST", help="comma-separated scenarios (default: all)")
-    bp.add_argument("--jobs", type=positive_int, default=None, help="worker processes (default: all cores)")
+    _add_executor_args(bp)
     bp.add_argument("--out", default="results/nlos", metavar="DIR", help="folder for results.json, table.md, figures")
+    bp = command(bench, "faults", help="fly each fault on real zenoh under uwbquad up (kill -9 of each node, a "
+                                         "router restart, all anchors lost, forged messages) against the goals")
+    from uwbquad.bench.faults import FAULTS
+
+    bp.add_argument("--only", default=None, metavar="LIST",
+                    help=f"comma-separated faults (default: all): {', '.join(FAULTS)}")
+    bp.add_argument("--json", metavar="FILE", help="also write the results to this file")
     p.set_defaults(func=_cmd_bench)
     return parser
 
