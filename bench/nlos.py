@@ -218,8 +218,9 @@ def analyse(outcomes: Sequence[Outcome], cells: Sequence[Scenario], seconds: flo
 def goals(cells: dict[str, Any]) -> list[dict[str, Any]]:
     """The issue's goals for the new estimator, each with the measured value and whether it is met: the
     two-way cells' goals, then the same goals on the TDoA cells (those that were flown)."""
-    twr = goals_of({k: v for k, v in cells.items() if not k.startswith(TDOA_PREFIX)})
+    two_way = {k: v for k, v in cells.items() if not k.startswith(TDOA_PREFIX)}
     tdoa = {k[len(TDOA_PREFIX):]: v for k, v in cells.items() if k.startswith(TDOA_PREFIX)}
+    twr = goals_of(two_way) if two_way or not tdoa else []  # only TDoA cells flown: only their goals
     if not tdoa:
         return twr
     return twr + [{**g, "goal": "TDoA: " + g["goal"]} for g in goals_of(tdoa, tdoa=True)]

@@ -131,7 +131,7 @@ class UwbConfig:
     zero_on_failure: bool = True           # Pozyx publishes a failed fix as (0, 0, 0)
     median_window: int = 0                 # moving median over the last k fixes; 0 = off (paper: 5)
     max_residual: float = 1.0              # m, a fix whose residual RMS exceeds this failed
-    schedule: RangingSchedule = RangingSchedule.ALL  # "all" anchors per round, or one anchor per "slot"
+    schedule: RangingSchedule = RangingSchedule.ALL  # two-way: "all" anchors per round, or one per "slot"
     slot_time: float = 0.0                 # s per slot of the "slot" schedule; 0: 1/rate_hz shared by the anchors
     # TDoA (services/uwb/tdoa.py): anchors transmit in turn, one per slot_period; the tag measures d_j - d_i.
     mode: UwbMode = UwbMode.TWR            # "twr" (two-way ranging) or "tdoa"

@@ -50,8 +50,8 @@ log = logging.getLogger(__name__)
 
 # What goes back on the bus: the estimator's inputs (ranges and anchors too, for a range-domain
 # estimator), and the truth and setpoint for a dashboard following the replay. Estimates are the replay's own.
-REPLAYED = (Topic.IMU, Topic.CMD, Topic.FIX, Topic.RANGES, Topic.ANCHORS, Topic.ESTIMATOR_CMD, Topic.LINK_CMD,
-            Topic.TRUTH, Topic.SETPOINT)
+REPLAYED = (Topic.IMU, Topic.CMD, Topic.FIX, Topic.RANGES, Topic.TDOA, Topic.ANCHORS, Topic.ESTIMATOR_CMD,
+            Topic.LINK_CMD, Topic.TRUTH, Topic.SETPOINT)
 PACE_STEP = 0.05  # s of bus time between two looks at the wall clock when paced
 
 ESTIMATE_COLUMNS = ("t", "est_x", "est_y", "est_psi", "est_x_dot", "est_y_dot", "mcc_weight", "nis", "accepted",

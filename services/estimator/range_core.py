@@ -11,9 +11,13 @@ No I/O, no clock. Time comes in with each call (s, bus time). Positions m ENU.
   fix (chi-square on the whitened residuals, the bias estimates and their variances included); while
   the filter `wants_fix` (lost, or its position std above reacquire_std) such a fix re-initialises
   its motion (`relocks` counts them). Nothing else ever re-initialises it.
-- Fusion: `on_ranges` predicts to the set's stamp and fuses its valid ranges in order. A set stamped
-  before the last one (reordered by a link) is fused without predicting back (its dt is taken as 0)
-  and counted in `late_sets`.
+- Fusion: `on_ranges` predicts to the set's stamp and fuses its valid ranges in order; `on_tdoa` does
+  the same with a TdoaSet's valid differences d_j - d_i (uwb.mode "tdoa", `RangeFilter.update_tdoa`).
+  A set stamped before the last one (reordered by a link) is fused without predicting back (its dt is
+  taken as 0) and counted in `late_sets`.
+- In TDoA mode the start rule checks the fix with `RangeFilter.check_tdoa_fix` against the latest
+  valid difference of each anchor pair within `FIX_WINDOW` periods before it (when there are too few
+  recent two-way ranges for `check_fix`).
 - Position failsafe (as EstimatorCore's): the position is lost once the last set with an accepted
   range (or the last start) is more than cfg.position_timeout s old with no valid range since (no
   anchors behind the sets), or more than cfg.weight_timeout s old with the ranges all gated or
@@ -104,6 +108,8 @@ class RangeEstimatorCore:
         self._filter: RangeFilter | None = None
         self._positions: dict[int, np.ndarray] = {}
         self._latest: dict[int, tuple[float, float]] = {}  # anchor -> (stamp s, range m), valid ranges only
+        # (anchor_i, anchor_j) -> (stamp s, difference d_j - d_i m), valid TDoA measurements only
+        self._latest_tdoa: dict[tuple[int, int], tuple[float, float]] = {}
         self._running = False
         self._t: float | None = None
         # (stamp s, acceleration m/s^2 (2,)) of the hover model, each held until the next.
@@ -150,12 +156,14 @@ class RangeEstimatorCore:
             self._filter = RangeFilter(ids, self.params, start, wide)
             self._running = False
             self._latest.clear()
+            self._latest_tdoa.clear()
 
     def reset(self) -> None:
         """Wait for a validated fix again; the anchors and the bias estimates are kept."""
         self._running = False
         self._t = None
         self._latest.clear()
+        self._latest_tdoa.clear()
         self._last_usable, self._lost = None, False
 
     def on_imu(self, t: float, attitude: np.ndarray, g: float = GRAVITY) -> None:
@@ -213,6 +221,29 @@ class RangeEstimatorCore:
         self._track_usable(t, updates)
         return RangeStep(t, updates, True)
 
+    def on_tdoa(self, t: float, anchor_i: Sequence[int], anchor_j: Sequence[int], differences: Sequence[float],
+                valid: Sequence[bool]) -> RangeStep:
+        """Fuse one TdoaSet taken at t (s): predict to t, then each valid difference d_j - d_i (m) between
+        two known anchors."""
+        if not math.isfinite(t):
+            raise ConfigError(f"TDoA stamp must be finite, got {t!r}")
+        f = self._filter
+        known = [(int(i), int(j), float(dz)) for i, j, dz, v in zip(anchor_i, anchor_j, differences, valid, strict=True)
+                 if v and int(i) in self._positions and int(j) in self._positions and int(i) != int(j)]
+        for i, j, dz in known:
+            self._latest_tdoa[(i, j)] = (t, dz)
+        if f is None or not self._running:
+            return RangeStep(t, (), False)
+        assert self._t is not None
+        if t < self._t:
+            self.late_sets += 1
+        else:
+            self._advance(f, self._t, t)
+            self._t = t
+        updates = tuple(f.update_tdoa(i, j, dz, self._positions[i], self._positions[j]) for i, j, dz in known)
+        self._track_usable(t, updates)
+        return RangeStep(t, updates, True)
+
     def _track_usable(self, t: float, updates: tuple[RangeUpdate, ...]) -> None:
         """The failsafe's bookkeeping after a set at t (module docstring)."""
         if self._lost:
@@ -237,13 +268,20 @@ class RangeEstimatorCore:
         if f is None or n_used <= 0 or (self._running and not (f.wants_fix or self._lost)):
             return False
         d = self.params.dim
-        recent = [(a, r) for a, (ts, r) in self._latest.items()
-                  if t - FIX_WINDOW * self.period <= ts <= t + 1e-9]
-        if len(recent) < d + 1:
-            return False
-        ids = [a for a, _ in recent]
-        check = f.check_fix(np.asarray(position[:d], dtype=float), ids, np.array([r for _, r in recent]),
-                            np.array([self._positions[a] for a in ids]))
+        since = t - FIX_WINDOW * self.period
+        recent = [(a, r) for a, (ts, r) in self._latest.items() if since <= ts <= t + 1e-9]
+        p = np.asarray(position[:d], dtype=float)
+        if len(recent) >= d + 1:
+            ids = [a for a, _ in recent]
+            check = f.check_fix(p, ids, np.array([r for _, r in recent]), np.array([self._positions[a] for a in ids]))
+        else:  # TDoA mode: the recent differences
+            pairs = [(i, j, dz) for (i, j), (ts, dz) in self._latest_tdoa.items() if since <= ts <= t + 1e-9]
+            if len(pairs) < d + 1:
+                return False
+            check = f.check_tdoa_fix(p, [i for i, _, _ in pairs], [j for _, j, _ in pairs],
+                                     np.array([dz for _, _, dz in pairs]),
+                                     np.array([self._positions[i] for i, _, _ in pairs]),
+                                     np.array([self._positions[j] for _, j, _ in pairs]))
         if not check.ok:
             return False
         # The fix's own spread: the range noise, a factor for the geometry (GDOP of a room's anchors ~ 1-2).

@@ -101,6 +101,29 @@ it is absorbed. After an outage of minutes the filter alone re-acquires in secon
 to 5.7 s, 3 seeds; a validated fix at once), but once its error passes the 20 m cap of its position
 std (an outage of tens of minutes) it cannot: `wants_fix` is up, and a validated fix restores it.
 
+TDoA (update_tdoa; uwb.mode "tdoa", services/uwb/tdoa.py): a time difference of arrival between anchors
+i and j measures z = h_ij(x) + n with
+    h_ij(x) = ||p - a_j|| - ||p - a_i|| + (b_j - b_i),   H_ij = [(u_j - u_i)^T, 0, +1 at b_j, -1 at b_i],
+R_ij = R_i + R_j - range_std^2 (each reception carries half of a difference's range_std^2; an adapted
+anchor adds its excess). It goes through the same robust update (kernel on S, IRLS, gate; the stop
+rule's radius is the nearer anchor's distance). The bookkeeping puts the innovation on both anchors,
+signed as each one's range reads it (+e for j, -e for i). A rejection counts against an anchor only
+when it reads long (an excess path only adds: the one reading short is the partner of the culprit),
+and an anchor counts as rejecting after 2 such rejections in a row: with consecutive pairs an NLOS
+anchor spoils both of its differences of a cycle, reading long in both, its neighbours one each,
+reading short; so with anchors 0 and 2 NLOS, anchor 1, both of whose differences are spoiled, is not
+blamed (measured, stack, seeds 0-1: RMSE after the occlusion 0.48 m before this rule, which took 0, 1
+and 2 for a general disagreement and inflated the motion, 0.032 to 0.035 m with it). A bias is
+re-opened only for the more suspect anchor of a pair (longer streak), and not by the noisy-reads-long
+rule, whose window of a
+neighbour holds half the NLOS anchor's excess (measured, stack, one anchor occluded, seeds 0-2: with
+that rule the neighbours' biases were re-opened too and the RMSE after the occlusion was 0.031 m mean,
+0.04 m worst; without it 0.021 m and 0.022 m, as two-way ranging's 0.022 m and 0.023 m). A bias common to every anchor
+cancels from every difference: only their differences are observed, and the priors hold the rest.
+With a lost degree of freedom (the time of transmission), the anchors that can be outvoted are
+n - dim - 2. Weak spot: an anchor reading persistently short (a calibration error) is never blamed in
+TDoA, so its bias is not re-opened and its differences stay weighted down (robust, but unused).
+
 The generic constant-velocity model is here; `predict` also takes a known acceleration, which is how
 the stack's shell (range_core.py) runs the paper's translation model with the IMU attitude as input
 (eq. 4 at held altitude). The inner-loop model with the applied command (eq. 6) is not used: the
@@ -135,6 +158,9 @@ from uwbquad.common.errors import ConfigError
 from uwbquad.common.vocabulary import FixVerdict, Inflation, NlosCause
 
 _WEIGHT_FLOOR = 1e-12  # R / w stays finite; below reject_weight anyway
+# A TDoA anchor counts as rejecting after 2 rejections in a row: its two differences of a cycle (as j,
+# then as i); a neighbour of an NLOS anchor has one rejected difference and one accepted per cycle.
+_TDOA_STREAK = 2
 
 
 def welsch_efficiency(sigma: float) -> float:
@@ -238,9 +264,9 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class RangeUpdate:
-    """What one range did. innovation m (z - h(x_pred)); whitened = innovation / sqrt(S);
-    weight in [0, 1] (0 when gated); accepted: not gated and weight >= reject_weight;
-    inflated: what this update inflated."""
+    """What one range (or TDoA difference) did. innovation m (z - h(x_pred)); whitened = innovation /
+    sqrt(S); weight in [0, 1] (0 when gated); accepted: not gated and weight >= reject_weight;
+    inflated: what this update inflated; a TDoA update names anchor j in anchor_id and i in other_anchor."""
 
     anchor_id: int
     innovation: float
@@ -251,6 +277,7 @@ class RangeUpdate:
     accepted: bool
     iterations: int
     inflated: Inflation
+    other_anchor: int | None = None  # a TDoA update: anchor i of d_j - d_i (anchor_id is j)
 
 
 @dataclass(frozen=True)
@@ -376,6 +403,74 @@ def range_measurement(state: np.ndarray, anchor_index: int, anchor_position: np.
     h, H, _ = _range_row(np.asarray(state, dtype=float), dim, 2 * dim + anchor_index,
                          np.asarray(anchor_position, dtype=float).tolist(), altitude)
     return h, H
+
+
+def _tdoa_row(state: np.ndarray, dim: int, bias_i: int, bias_j: int, anchor_i: Sequence[float],
+              anchor_j: Sequence[float], altitude: float) -> Row:
+    """h_ij = ||p - a_j|| - ||p - a_i|| + b_j - b_i, H_ij and the radius min(||p - a_i||, ||p - a_j||)
+    (module docstring, "TDoA"), by scalar math."""
+    s = state.tolist()
+    z = s[2] if dim == 3 else altitude
+    H = np.zeros(len(s))
+    dist = []
+    for a, sign in ((anchor_j, 1.0), (anchor_i, -1.0)):
+        dx, dy, dz = s[0] - a[0], s[1] - a[1], z - a[2]
+        d = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if d > 0.0:  # the gradient is 0 on the anchor
+            H[0] += sign * dx / d
+            H[1] += sign * dy / d
+            if dim == 3:
+                H[2] += sign * dz / d
+        dist.append(d)
+    H[bias_j] = 1.0
+    H[bias_i] = -1.0
+    return dist[0] - dist[1] + s[bias_j] - s[bias_i], H, min(dist)
+
+
+def tdoa_measurement(state: np.ndarray, index_i: int, index_j: int, anchor_i: np.ndarray, anchor_j: np.ndarray,
+                     dim: int, altitude: float) -> tuple[float, np.ndarray]:
+    """h_ij(x) = ||p - a_j|| - ||p - a_i|| + b_j - b_i (m) and its Jacobian row H_ij (len(state)) for the
+    state [p (dim), v (dim), b (n)] and anchors i, j at positions `index_i`, `index_j` in the filter's
+    anchor_ids, at anchor_i, anchor_j (3,) m; in 2D the tag is at z = altitude. Trusts its inputs."""
+    h, H, _ = _tdoa_row(np.asarray(state, dtype=float), dim, 2 * dim + index_i, 2 * dim + index_j,
+                        np.asarray(anchor_i, dtype=float).tolist(), np.asarray(anchor_j, dtype=float).tolist(),
+                        altitude)
+    return h, H
+
+
+def validate_tdoa_fix(position: object, anchors_i: object, anchors_j: object, differences: object,
+                      params: RangeFilterParams, bias_i: object | None = None, bias_j: object | None = None,
+                      var_i: object | None = None, var_j: object | None = None) -> FixCheck:
+    """validate_fix for a TDoA fix: the residuals z - (d_j - d_i) - (b_j - b_i) of the `differences`
+    (m,) m to anchors at `anchors_i`, `anchors_j` (m, 3) m, each whitened by sqrt(range_std^2 + Var b_i
+    + Var b_j) (a difference's noise has the two-way std, services/uwb/tdoa.py), must pass a chi-square
+    test with m - dim degrees of freedom at params.fix_false_alarm. NaN differences are left out; at
+    least dim + 1 are needed."""
+    dim = params.dim
+    p = _as_position(position, dim, "fix position")
+    ai, aj = np.array(anchors_i, dtype=float), np.array(anchors_j, dtype=float)
+    z = np.array(differences, dtype=float)
+    m = len(z)
+    if z.shape != (m,) or ai.shape != (m, 3) or aj.shape != (m, 3):
+        raise ConfigError(f"differences (m,) and anchor positions (m, 3) must agree, got {z.shape}, {ai.shape} "
+                          f"and {aj.shape}")
+    if not (np.all(np.isfinite(ai)) and np.all(np.isfinite(aj))):
+        raise ConfigError("anchor positions must be finite")
+    b = [np.zeros(m) if v is None else np.array(v, dtype=float) for v in (bias_i, bias_j, var_i, var_j)]
+    if any(x.shape != (m,) or not np.all(np.isfinite(x)) for x in b):
+        raise ConfigError(f"biases and their variances must be finite arrays of shape ({m},)")
+    use = np.isfinite(z)
+    n = int(use.sum())
+    if n < dim + 1:
+        return FixCheck(False, FixVerdict.TOO_FEW_RANGES, math.nan, math.nan, n, math.nan)
+    alt = params.altitude
+    res = np.array([z[k] - (_distance(p, aj[k], dim, alt)[0] - _distance(p, ai[k], dim, alt)[0]) - (b[1][k] - b[0][k])
+                    for k in np.nonzero(use)[0]])
+    chi2 = float(np.sum(res**2 / (params.range_std**2 + b[2][use] + b[3][use])))
+    threshold = float(scipy.stats.chi2.isf(params.fix_false_alarm, n - dim)) if params.fix_false_alarm > 0 else math.inf
+    ok = chi2 <= threshold
+    return FixCheck(ok, FixVerdict.OK if ok else FixVerdict.INCONSISTENT, chi2, threshold, n,
+                    float(np.sqrt(np.mean(res**2))))
 
 
 def validate_fix(position: object, anchor_positions: object, ranges: object, params: RangeFilterParams,
@@ -560,6 +655,17 @@ class RangeFilter:
         return validate_fix(position, anchor_positions, ranges, self.params, self._x[j],
                             np.clip(np.diag(self._P)[j], 0.0, None))
 
+    def check_tdoa_fix(self, position: object, anchor_i: Sequence[int], anchor_j: Sequence[int], differences: object,
+                       positions_i: object, positions_j: object) -> FixCheck:
+        """validate_tdoa_fix with this filter's bias estimates and variances for the pairs (anchor_i[k],
+        anchor_j[k]) at positions_i, positions_j (m, 3) m."""
+        d = self._d
+        bi = [2 * d + self._anchor_index(a) for a in anchor_i]
+        bj = [2 * d + self._anchor_index(a) for a in anchor_j]
+        var = np.clip(np.diag(self._P), 0.0, None)
+        return validate_tdoa_fix(position, positions_i, positions_j, differences, self.params, self._x[bi], self._x[bj],
+                                 var[bi], var[bj])
+
     def _anchor_index(self, anchor_id: int) -> int:
         try:
             return self._index[int(anchor_id)]
@@ -633,6 +739,40 @@ class RangeFilter:
         return RangeUpdate(int(anchor_id), e0, math.sqrt(s0), e0 / math.sqrt(s0), weight, gated, accepted,
                            iterations, inflated)
 
+    def update_tdoa(self, anchor_i: int, anchor_j: int, difference: float, position_i: object,
+                    position_j: object) -> RangeUpdate:
+        """Fuse one time difference of arrival d_j - d_i (m) between anchors `anchor_i` and `anchor_j` at
+        `position_i`, `position_j` (3,) m ENU, robustly (module docstring, "TDoA")."""
+        ki, kj = self._anchor_index(anchor_i), self._anchor_index(anchor_j)
+        if ki == kj:
+            raise ConfigError(f"a TDoA measurement needs two different anchors, got {anchor_i} twice")
+        if ((type(difference) is not float and (isinstance(difference, bool)
+                                                 or not isinstance(difference, numbers.Real)))
+                or not math.isfinite(difference)):
+            raise ConfigError(f"TDoA difference of anchors {anchor_j} - {anchor_i} must be a finite number of m, "
+                              f"got {difference!r}")
+        difference = float(difference)
+        ai = _trusted_position(position_i, 3, f"position of anchor {anchor_i}").tolist()
+        aj = _trusted_position(position_j, 3, f"position of anchor {anchor_j}").tolist()
+        d, altitude = self._d, self.params.altitude
+        bi, bj = 2 * d + ki, 2 * d + kj
+        # Each reception's noise is the anchor's (range_std^2 unless adapted) halved; the two add.
+        R = self._noise(anchor_i) + self._noise(anchor_j) - self._R
+        e0, s0, weight, gated, iterations = self._robust_update(
+            difference, R, lambda x: _tdoa_row(x, d, bi, bj, ai, aj, altitude))
+        accepted = (not gated) and weight >= self.params.reject_weight
+        # Per anchor, the innovation as that anchor's range reads it: + for j, - for i.
+        signed = ((anchor_j, e0), (anchor_i, -e0))
+        for a, e in signed:
+            tr = self._tracks[a]
+            if not self.lost:
+                tr.innovations.append(e)
+                tr.predicted.append(s0 - R)
+            self._track(a, weight, accepted, e, _TDOA_STREAK, blame=e > 0.0)
+        inflated = self._decide((anchor_j, anchor_i), 1)
+        return RangeUpdate(int(anchor_j), e0, math.sqrt(s0), e0 / math.sqrt(s0), weight, gated, accepted,
+                           iterations, inflated, int(anchor_i))
+
     def _robust_update(self, z: float, R: float, row: Callable[[np.ndarray], Row]) -> tuple[
             float, float, float, bool, int]:
         """The robust IRLS update of one scalar measurement z with noise variance R (m^2) and row model
@@ -694,17 +834,30 @@ class RangeFilter:
         return tr.noise
 
     def _bookkeep(self, anchor_id: int, weight: float, accepted: bool, innovation: float) -> Inflation:
-        p = self.params
+        self._track(anchor_id, weight, accepted, innovation, 1)
+        return self._decide((anchor_id,), 0)
+
+    def _track(self, anchor_id: int, weight: float, accepted: bool, innovation: float, min_streak: int,
+               blame: bool = True) -> None:
+        """Record one measurement of `anchor_id`: it is rejecting after min_streak rejections in a row;
+        a rejection without `blame` (TDoA: the anchor reads short, so the excess is its partner's)
+        neither counts nor ends the streak."""
         tr = self._tracks[anchor_id]
         tr.weights.append(weight)
         tr.last_weight = weight
         tr.n_updates += 1
         if accepted:
             tr.rejecting, tr.streak, tr.streak_sum = False, 0, 0.0
-        else:
-            tr.rejecting = True
+        elif blame:
             tr.streak += 1
             tr.streak_sum += innovation
+            tr.rejecting = tr.streak >= min_streak
+
+    def _decide(self, anchor_ids: tuple[int, ...], lost_dof: int) -> Inflation:
+        """The inflation rules of the module docstring after a measurement of `anchor_ids` (a bias is
+        re-opened for the first of them that qualifies); lost_dof: degrees of freedom a measurement of
+        this kind leaves unobserved beyond a range's (TDoA: 1, the time of transmission)."""
+        p = self.params
         seen = rejecting = 0
         short = False
         for t in self._tracks.values():
@@ -713,25 +866,30 @@ class RangeFilter:
             # An anchor that keeps reading far short is no bias (an excess path only adds, a
             # calibration residue is small): the state is wrong.
             short = short or (t.streak >= p.bias_inflate_after and t.streak_sum < -p.max_short_bias * t.streak)
-        isolated = min(p.max_nlos_anchors, max(seen - self._d - 1, 0))
+        isolated = min(p.max_nlos_anchors, max(seen - self._d - 1 - lost_dof, 0))
         if rejecting <= isolated and not short:
             self._motion_count = 0
             self._inflations = 0
             if not p.estimate_biases or self._elapsed - self._unsettled < p.settle_time:
                 return Inflation.NONE
-            j = 2 * self._d + self._index[anchor_id]
-            if tr.streak >= p.bias_inflate_after:
-                mean_e = tr.streak_sum / tr.streak
-                self._P[j, j] += max(p.bias_prior_std**2, mean_e * mean_e)
-                tr.streak, tr.streak_sum = 0, 0.0
-                return Inflation.BIAS
-            if tr.noise > self._R and len(tr.innovations) == p.nlos_window:
-                mean_e = math.fsum(tr.innovations) / p.nlos_window
-                if mean_e > 3.0 * math.sqrt(tr.noise / p.nlos_window):  # a noisy anchor whose ranges read long
+            # A TDoA difference implicates two anchors: only the more suspect (longer rejection streak,
+            # then larger noise) may have its bias re-opened; its neighbour's window holds half its excess.
+            suspect = max(anchor_ids, key=lambda a: (self._tracks[a].streak, self._tracks[a].noise))
+            for anchor_id in (suspect,):
+                tr = self._tracks[anchor_id]
+                j = 2 * self._d + self._index[anchor_id]
+                if tr.streak >= p.bias_inflate_after:
+                    mean_e = tr.streak_sum / tr.streak
                     self._P[j, j] += max(p.bias_prior_std**2, mean_e * mean_e)
-                    tr.innovations.clear()
-                    tr.predicted.clear()
+                    tr.streak, tr.streak_sum = 0, 0.0
                     return Inflation.BIAS
+                if not lost_dof and tr.noise > self._R and len(tr.innovations) == p.nlos_window:
+                    mean_e = math.fsum(tr.innovations) / p.nlos_window
+                    if mean_e > 3.0 * math.sqrt(tr.noise / p.nlos_window):  # a noisy anchor whose ranges read long
+                        self._P[j, j] += max(p.bias_prior_std**2, mean_e * mean_e)
+                        tr.innovations.clear()
+                        tr.predicted.clear()
+                        return Inflation.BIAS
             return Inflation.NONE
         self._motion_count += 1
         if self._motion_count % p.motion_inflate_after == 0:

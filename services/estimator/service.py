@@ -1,5 +1,6 @@
 """Estimator service: fuses the UWB fix with the IMU attitude, predicting with the applied command;
-or, as kind "range_mcc", each UWB range at its own stamp (services/estimator/range_core.py)."""
+or, as kind "range_mcc", each UWB range (or TDoA difference) at its own stamp
+(services/estimator/range_core.py)."""
 
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ from uwbquad.common.messages import (
     EstimatorCommand,
     ImuSample,
     RangeSet,
+    TdoaSet,
     UwbFix,
 )
 from uwbquad.common.model import N_MEAS, N_STATE, VehicleParams, saturate
@@ -66,6 +68,7 @@ class EstimatorService:
         bus.subscribe(Topic.CMD, Command, self._on_cmd)
         bus.subscribe(Topic.FIX, UwbFix, self._on_fix)
         bus.subscribe(Topic.RANGES, RangeSet, self._on_ranges)
+        bus.subscribe(Topic.TDOA, TdoaSet, self._on_tdoa)
         bus.subscribe(Topic.ANCHORS, AnchorLayout, self._on_layout)
         bus.subscribe(Topic.ESTIMATOR_CMD, EstimatorCommand, self._on_estimator_cmd)
         self._report_state()
@@ -153,6 +156,20 @@ class EstimatorService:
         except ConfigError as exc:
             log.warning("refused ranges: %s", exc)
             return
+        self._after_step(step)
+
+    def _on_tdoa(self, tdoa: TdoaSet) -> None:
+        # uwb.mode "tdoa": each difference fused at its stamp, as a RangeSet's ranges.
+        if self.kind != EstimatorKind.RANGE_MCC:
+            return
+        try:
+            step = self.range_core.on_tdoa(tdoa.stamp, tdoa.anchor_i, tdoa.anchor_j, tdoa.differences, tdoa.valid)
+        except ConfigError as exc:
+            log.warning("refused TDoA measurements: %s", exc)
+            return
+        self._after_step(step)
+
+    def _after_step(self, step: RangeStep) -> None:
         if not step.running:
             return
         self._publish_health(step.t)

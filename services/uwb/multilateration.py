@@ -1,4 +1,5 @@
-"""Multilateration of a UWB tag from two-way ranges to fixed anchors (positions m, ENU).
+"""Multilateration of a UWB tag from two-way ranges to fixed anchors (positions m, ENU), and from time
+differences of arrival (`TdoaMultilaterator`, at the end: uwb.mode "tdoa").
 
 Least squares on the range residuals rho_i - ||p - a_i||: Gauss-Newton iterations that use the full
 Hessian (Newton) whenever it is positive definite, warm-started from the previous fix, with a
