@@ -344,8 +344,9 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
         print(f"uwbquad replay: the recording is cut short ({s['cut']}): replayed up to its last complete chunk")
     vs = s.get("vs_recorded")
     if vs and vs.get("max_abs_diff_m") is not None:
-        print(f"uwbquad replay: against the recorded estimates: {vs['matched']} matched, largest difference "
-              f"{vs['max_abs_diff_m']:.3g} m")
+        print(f"uwbquad replay: against the recorded estimates: {vs['matched']} of {vs['recorded']} matched by "
+              f"stamp, largest difference {vs['max_abs_diff_m']:.3g} m in x, y and {vs['max_abs_state_diff']:.3g} "
+              "over the state and covariance")
     print("wrote " + ", ".join(str(p) for p in written))
     return (130 if stop.signum == signal.SIGINT else 0) if stop.event.is_set() else 0
 

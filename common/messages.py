@@ -48,7 +48,8 @@ from uwbquad.common.vocabulary import EstimatorKind, choices
 
 # 2: every field required on the wire; AnchorLayout.heavy_tail; AnchorCommand a partial update.
 # 3: Estimate.position_lost.
-SCHEMA_VERSION = 3
+# 4: Estimate.imu_stamp and cmd_stamp, AnchorHealthSet.imu_stamp: the inputs an estimate was made from.
+SCHEMA_VERSION = 4
 
 Finite = Annotated[float, FINITE.meta]
 Range = Annotated[float, RANGE.meta]
@@ -134,6 +135,9 @@ class Estimate(Message, tag="estimate"):
     position_lost: the estimator has had no usable UWB information for its configured timeout (the
     position failsafe: the state is a prediction only and the controller holds level attitude).
     It is required on the wire; the Python default keeps constructors that predate it valid.
+    imu_stamp, cmd_stamp: stamps of the latest ImuSample and Command the estimator had consumed when
+    it made this estimate (-1 for none): which of them came before the fix (or range set) of the same
+    instant is a race between publishers, which a replay settles from these (flight/replay.py).
     From the range estimator (estimator "range_mcc"): innovation zeros (its innovations are per range),
     nis the sum of the squared S-whitened innovations of the last RangeSet, mcc_weight their mean
     correntropy weight, accepted: one of them was, fix_stamp: that set's stamp."""
@@ -150,13 +154,16 @@ class Estimate(Message, tag="estimate"):
     accepted: bool
     fix_stamp: Finite
     position_lost: bool = False
+    imu_stamp: Finite = -1.0
+    cmd_stamp: Finite = -1.0
 
 
 class AnchorHealthSet(Message, tag="anchor_health"):
     """The range estimator's view of each anchor after an update (services/estimator/range_filter.py,
     "Per-anchor health"): weight in [0, 1] of its last range and mean weight over its window (1 before
     any range); bias m (excess path) and its std m; nlos flag and its causes (NlosCause values, ","
-    joined, "" when not flagged); updates: ranges of it fused so far."""
+    joined, "" when not flagged); updates: ranges of it fused so far; imu_stamp: stamp of the latest
+    ImuSample the estimator had consumed when it fused the range set of this stamp (-1 for none)."""
 
     TYPE: ClassVar[str] = "anchor_health"
     estimator: str
@@ -168,6 +175,7 @@ class AnchorHealthSet(Message, tag="anchor_health"):
     nlos: list[bool]
     causes: list[str]
     updates: list[Seq]
+    imu_stamp: Finite = -1.0
 
     def check(self) -> None:
         n = len(self.anchor_ids)

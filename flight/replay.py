@@ -4,7 +4,11 @@ Two kinds of recording:
 - an MCAP recording of this project (flight.mcap_io): its recorded IMU, command, UWB fix, estimator
   command and link command payloads are put back on the bus, byte for byte, each at the bus time it
   was recorded, so the estimator service (the recorded kind and tuning, or another) runs on exactly
-  the flight that was flown; the recorded truth is what its estimates are scored against;
+  the flight that was flown; the recorded truth is what its estimates are scored against. The order
+  is the one the live estimator took them in (`live_order`): each recorded Estimate and AnchorHealthSet
+  names the latest IMU sample and command it was made with, so an IMU sample or command that reached
+  the recorder on the other side of a fix (or range set) than it reached the estimator is moved
+  across it;
 - a range log (flight.rangelog): the ranges are gathered into epochs of one UWB period (the latest
   range of each anchor in (t - h, t], epochs at t0 + k h, h = 1 / uwb.rate_hz) and each epoch is
   published as a RangeSet and multilaterated (services.uwb.multilateration: 3d, or 2.5d at the
@@ -21,6 +25,7 @@ interpolated linearly in time.
 
 from __future__ import annotations
 
+import bisect
 import csv
 import json
 import logging
@@ -38,7 +43,18 @@ from uwbquad.common.bus.sim_bus import SimBus, SimLoop
 from uwbquad.common.config import StackConfig, from_dict
 from uwbquad.common.errors import ConfigError, GeometryError, MessageError
 from uwbquad.common.keys import Keys, Topic
-from uwbquad.common.messages import AnchorLayout, Estimate, RangeSet, TruthState, UwbFix, decode
+from uwbquad.common.messages import (
+    SCHEMA_VERSION,
+    AnchorHealthSet,
+    AnchorLayout,
+    Command,
+    Estimate,
+    ImuSample,
+    RangeSet,
+    TruthState,
+    UwbFix,
+    decode,
+)
 from uwbquad.common.model import PSI, X_DOT, Y_DOT, X, Y
 from uwbquad.common.vocabulary import EstimatorKind, FixMode
 from uwbquad.flight.mcap_io import WIRE_ENCODING, read_recording, topic_of
@@ -136,6 +152,9 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
     meta = rec.metadata
     if "root" not in meta or "vehicle" not in meta:
         raise RecordingError(f"{rec.path}: an MCAP file, but not a uwbquad recording (no 'uwbquad' metadata)")
+    if meta.get("schema_version") != str(SCHEMA_VERSION):
+        raise RecordingError(f"{rec.path}: recorded with message schema {meta.get('schema_version', '?')}; this "
+                             f"uwbquad reads schema {SCHEMA_VERSION} only (common/messages.py): record it again")
     keys = Keys(meta["root"], meta["vehicle"])
     if cfg is None:
         cfg = from_dict(StackConfig, json.loads(meta["config"])) if "config" in meta else StackConfig()
@@ -162,14 +181,15 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
     fix_key = keys.key(Topic.FIX)
     left_out = 0
     end = start
-    for m in wire:
-        t = m.log_time / 1e9
+    moved = 0
+    for m, t, was_moved in live_order(wire, keys):
         end = max(end, t)
         topic, msg_type = topic_of(keys, m.channel)
         if m.channel == fix_key and m.log_time < first_fix:
             left_out += 1
         elif m.channel in replayed:
             loop.schedule(t, loop.inject, m.channel, m.data)
+            moved += was_moved
         if msg_type in (TruthState, Estimate):
             try:
                 msg = decode(m.data, msg_type)
@@ -196,9 +216,86 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
         "recorded_estimator": meta.get("estimator", ""), "estimates": len(table),
         "horizontal_error": _error_metrics(table[:, 11]) if truth is not None else None,
         "skipped": skipped, "cut": rec.cut, "fixes_before_the_recorded_start": left_out,
-        "vs_recorded": _vs_recorded(collector.rows, recorded),
+        "reordered_as_consumed": moved, "vs_recorded": _vs_recorded(collector.rows, recorded),
     }
     return ReplayResult("mcap", str(cfg.estimator.kind), table, summary, skipped)
+
+
+def _stamp(m: Any, msg_type: type[Any]) -> float | None:
+    try:
+        return float(decode(m.data, msg_type).stamp)
+    except MessageError:
+        return None
+
+
+def live_order(wire: list[Any], keys: Keys) -> list[tuple[Any, float, bool]]:
+    """The recorded wire messages in the order the live estimator consumed them, as (message, bus time s,
+    moved): the recorder's order, except that each IMU sample and command is put on the side of each
+    fix or range set that the estimator took it on. An Estimate names the latest IMU sample
+    (imu_stamp) and command (cmd_stamp) it was made with and its fix or range set (fix_stamp; a range
+    set for range_mcc); an AnchorHealthSet names the range set it follows (its stamp) and its imu_stamp.
+    So an IMU sample of stamp s goes after every such trigger made with an older sample and before
+    every one made with s or a newer one; one already there stays where it was recorded. Bus times are
+    the log times, made non-decreasing along the new order (a moved message is delivered at its
+    neighbour's time: the estimator reads the stamps, not the clock)."""
+    imu_key, cmd_key = keys.key(Topic.IMU), keys.key(Topic.CMD)
+    fix_key, ranges_key = keys.key(Topic.FIX), keys.key(Topic.RANGES)
+    est_key, health_key = keys.key(Topic.ESTIMATE), keys.key(Topic.ANCHOR_HEALTH)
+    position: dict[tuple[str, float], int] = {}  # (trigger key, stamp) -> index in wire
+    stamps: dict[int, float] = {}  # index -> stamp of the IMU samples and commands
+    records: list[tuple[str, float, float, float | None]] = []  # (trigger key, its stamp, imu stamp, cmd stamp)
+    for i, m in enumerate(wire):
+        if m.channel in (fix_key, ranges_key):
+            st = _stamp(m, UwbFix if m.channel == fix_key else RangeSet)
+            if st is not None:
+                position.setdefault((m.channel, st), i)
+        elif m.channel in (imu_key, cmd_key):
+            st = _stamp(m, ImuSample if m.channel == imu_key else Command)
+            if st is not None:
+                stamps[i] = st
+        elif m.channel == est_key:
+            try:
+                e = decode(m.data, Estimate)
+            except MessageError:
+                continue
+            trigger = ranges_key if e.estimator == EstimatorKind.RANGE_MCC else fix_key
+            records.append((trigger, e.fix_stamp, e.imu_stamp, e.cmd_stamp))
+        elif m.channel == health_key:
+            try:
+                h = decode(m.data, AnchorHealthSet)
+            except MessageError:
+                continue
+            records.append((ranges_key, h.stamp, h.imu_stamp, None))
+    keyed: dict[int, tuple[int, int, int]] = {}
+    for stream, imu in ((imu_key, True), (cmd_key, False)):
+        bounds: dict[int, float] = {}
+        for trigger, stamp, imu_bound, cmd_bound in records:
+            at, bound = position.get((trigger, stamp)), imu_bound if imu else cmd_bound
+            if at is not None and bound is not None:
+                bounds[at] = bound
+        at_list: list[int] = []
+        bound_list: list[float] = []
+        for at in sorted(bounds):  # the live estimator took its inputs in order: a bound never goes back
+            if not bound_list or bounds[at] >= bound_list[-1]:
+                at_list.append(at)
+                bound_list.append(bounds[at])
+        for i, m in enumerate(wire):
+            if m.channel != stream or i not in stamps:
+                continue
+            j = bisect.bisect_left(bound_list, stamps[i])  # the first trigger made with this sample or a newer one
+            lo = at_list[j - 1] if j > 0 else -1
+            hi = at_list[j] if j < len(at_list) else len(wire)
+            if i > hi:
+                keyed[i] = (hi, -1, i)
+            elif i < lo:
+                keyed[i] = (lo, 1, i)
+    order = sorted(range(len(wire)), key=lambda i: keyed.get(i, (i, 0, i)))
+    out: list[tuple[Any, float, bool]] = []
+    t = -math.inf
+    for i in order:
+        t = max(t, wire[i].log_time / 1e9)
+        out.append((wire[i], t, i in keyed))
+    return out
 
 
 def _first_fix_used(wire: list[Any], keys: Keys) -> int:
@@ -232,12 +329,21 @@ def _first_fix_used(wire: list[Any], keys: Keys) -> int:
 
 
 def _vs_recorded(replayed: list[Estimate], recorded: list[Estimate]) -> dict[str, Any]:
-    """How far the replayed estimates are from the recorded ones at the same stamps (m, in x and y)."""
+    """How far the replayed estimates are from the recorded ones at the same stamps: max_abs_diff_m in x
+    and y (m), max_abs_state_diff over the whole 10-state and its covariance (their units). `replayed`
+    counts the replayed estimates up to the last recorded one; those after it (the recording stopped
+    before the live estimator answered its last inputs) are counted apart."""
     by_stamp = {e.stamp: e for e in recorded}
-    diffs = [max(abs(e.state[X] - r.state[X]), abs(e.state[Y] - r.state[Y]))
-             for e in replayed if (r := by_stamp.get(e.stamp)) is not None]
-    return {"matched": len(diffs), "recorded": len(recorded),
-            "max_abs_diff_m": float(max(diffs)) if diffs else None}
+    last = max(by_stamp) if by_stamp else -math.inf
+    after = sum(1 for e in replayed if e.stamp > last)
+    pairs = [(e, r) for e in replayed if (r := by_stamp.get(e.stamp)) is not None]
+    diffs = [max(abs(e.state[X] - r.state[X]), abs(e.state[Y] - r.state[Y])) for e, r in pairs]
+    state = [max(max(abs(a - b) for a, b in zip(e.state, r.state, strict=True)),
+                 max(abs(a - b) for a, b in zip(e.covariance, r.covariance, strict=True))) for e, r in pairs]
+    return {"matched": len(diffs), "recorded": len(recorded), "replayed": len(replayed) - after,
+            "replayed_after_the_recorded_end": after,
+            "max_abs_diff_m": float(max(diffs)) if diffs else None,
+            "max_abs_state_diff": float(max(state)) if state else None}
 
 
 def _epochs(rl: RangeLog, period: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -62,6 +62,10 @@ class EstimatorService:
         self._lost_reported = False
         self._period_index: int | None = None  # of the last range_mcc Estimate
         self._g = (vehicle or VehicleParams()).g
+        # Stamps of the latest IMU sample and command consumed, published with each estimate so that a
+        # replay can give the inputs in the order this instance took them (flight/replay.py).
+        self._imu_stamp = -1.0
+        self._cmd_stamp = -1.0
         bus.subscribe(Topic.IMU, ImuSample, self._on_imu)
         bus.subscribe(Topic.CMD, Command, self._on_cmd)
         bus.subscribe(Topic.FIX, UwbFix, self._on_fix)
@@ -94,12 +98,14 @@ class EstimatorService:
         log.warning("resuming from the estimate of t = %.2f s at (%.2f, %.2f) m", est.stamp, est.state[6], est.state[8])
 
     def _on_imu(self, imu: ImuSample) -> None:
+        self._imu_stamp = imu.stamp
         self.attitude = np.asarray(imu.attitude)
         self.rates = np.asarray(imu.rates)
         if self.kind == EstimatorKind.RANGE_MCC:
             self.range_core.on_imu(imu.stamp, self.attitude, self._g)
 
     def _on_cmd(self, cmd: Command) -> None:
+        self._cmd_stamp = cmd.stamp
         self.u = saturate(np.asarray(cmd.u), self.u_max)
         if (self.u != cmd.u).any():
             self.bus.refuse(Topic.CMD, "clipped", f"u {cmd.u} beyond u_max {self.u_max.tolist()} (boot {cmd.boot})")
@@ -142,7 +148,8 @@ class EstimatorService:
             stamp=fix.stamp, estimator=out.kind, state=out.state.tolist(),
             covariance=out.covariance.ravel().tolist(), innovation=d.innovation.tolist(), nis=float(d.nis),
             mcc_weight=float(d.mcc_weight), trace_p=float(d.trace_p), accepted=bool(d.accepted),
-            fix_stamp=fix.stamp, position_lost=out.position_lost))
+            fix_stamp=fix.stamp, position_lost=out.position_lost, imu_stamp=self._imu_stamp,
+            cmd_stamp=self._cmd_stamp))
 
     def _on_ranges(self, ranges: RangeSet) -> None:
         if self.kind != EstimatorKind.RANGE_MCC:
@@ -175,7 +182,8 @@ class EstimatorService:
             covariance=cov.ravel().tolist(), innovation=[0.0] * N_MEAS,
             nis=float(sum(u.whitened**2 for u in step.updates)),
             mcc_weight=float(np.mean(weights)) if weights else 1.0, trace_p=float(np.trace(cov)),
-            accepted=any(u.accepted for u in step.updates), fix_stamp=step.t))
+            accepted=any(u.accepted for u in step.updates), fix_stamp=step.t, imu_stamp=self._imu_stamp,
+            cmd_stamp=self._cmd_stamp))
 
     def _publish_health(self, t: float) -> None:
         health = self.range_core.health()
@@ -185,4 +193,4 @@ class EstimatorService:
             mean_weight=[1.0 if math.isnan(h.mean_weight) else float(h.mean_weight) for h in health],
             bias=[float(h.bias) for h in health], bias_std=[float(h.bias_std) for h in health],
             nlos=[bool(h.nlos) for h in health], causes=[",".join(str(c) for c in h.nlos_causes) for h in health],
-            updates=[int(h.n_updates) for h in health]))
+            updates=[int(h.n_updates) for h in health], imu_stamp=self._imu_stamp))

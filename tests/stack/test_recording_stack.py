@@ -30,12 +30,11 @@ def _estimates_on_disk(path: Path) -> int:
     return sum(1 for _ in read_recording(path).on("/estimate"))
 
 
-def test_up_record_writes_every_channel_and_the_replay_reproduces_its_estimates(tmp_path: Path) -> None:
+@pytest.mark.parametrize("kind", ["mcc_kf", "range_mcc"])
+def test_up_record_writes_every_channel_and_the_replay_reproduces_its_estimates(kind: str, tmp_path: Path) -> None:
     cfg = unique_config()
     config_file = tmp_path / "stack.json"
-    # The paper's MCC-KF: a live range_mcc publishes its estimate at the latest IMU sample, which a replay
-    # of a zenoh recording does not yet reproduce estimate for estimate.
-    config_file.write_text(json.dumps({"root": cfg.root, "estimator": {"kind": "mcc_kf"}}))
+    config_file.write_text(json.dumps({"root": cfg.root, "estimator": {"kind": kind}}))
     path = tmp_path / "flight.mcap"
     up = subprocess.Popen([sys.executable, "-m", "uwbquad.app.cli", "--log-level", "WARNING", "up", "--record",
                            str(path), "--no-dashboard", "--config", str(config_file),
@@ -87,10 +86,10 @@ def test_up_record_writes_every_channel_and_the_replay_reproduces_its_estimates(
 
     same = replay(path)
     vs = same.summary["vs_recorded"]
-    assert vs["matched"] == vs["recorded"] == counts[keys.key(Topic.ESTIMATE)]
-    # Not bit for bit: which IMU sample reached the live estimator before a fix of the same instant is a
-    # race between two publishers that no recording of another subscriber can settle (docs/RECORDINGS.md).
-    assert vs["max_abs_diff_m"] < 0.005
+    # Estimate for estimate, to rounding: the replay gives each IMU sample and command on the side of each
+    # fix or range set the live estimator took it on (the stamps every estimate carries).
+    assert vs["matched"] == vs["recorded"] == vs["replayed"] == counts[keys.key(Topic.ESTIMATE)], vs
+    assert vs["max_abs_state_diff"] <= 1e-9, vs
     other = replay(path, estimator="kf")
     assert other.summary["vs_recorded"]["max_abs_diff_m"] > vs["max_abs_diff_m"]
     assert other.summary["horizontal_error"]["n"] > 100

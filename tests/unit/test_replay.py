@@ -9,6 +9,7 @@ import json
 import re
 import signal
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +18,8 @@ import pytest
 from uwbquad.app.cli import main
 from uwbquad.common.config import StackConfig
 from uwbquad.common.keys import Keys
-from uwbquad.common.messages import Estimate, decode
+from uwbquad.common.messages import SCHEMA_VERSION, Estimate, decode
+from uwbquad.common.vocabulary import EstimatorKind
 from uwbquad.flight.mcap_io import McapRecorder, read_recording
 from uwbquad.flight.rangelog import RecordingError, convert_lias, read_range_log
 from uwbquad.flight.replay import replay
@@ -84,6 +86,58 @@ def test_replay_with_another_estimator_is_a_different_evaluated_run(flight: Path
         assert (tmp_path / name).stat().st_size > 0
     header = (tmp_path / "estimates.csv").read_text().splitlines()[0]
     assert header.startswith("t [s],est_x [m],est_y [m]")
+
+
+def _rewritten(src: Path, dst: Path, late: str, by: int, trigger: str) -> Path:
+    """`src` with every message on `late` heard after the next `by` messages on `trigger` (log time
+    theirs): a recorder that heard those payloads later than the estimator did."""
+    rec = read_recording(src)
+    wire = [m for m in rec.messages if m.encoding == "msgpack"]
+    held: list[tuple[int, Any]] = []  # (triggers still to pass, message)
+    out: list[tuple[str, bytes, int]] = []
+    for m in wire:
+        if m.channel == late:
+            held.append((by, m))
+            continue
+        out.append((m.channel, m.data, m.log_time))
+        if m.channel == trigger:
+            held = [(k - 1, h) for k, h in held]
+            out.extend((h.channel, h.data, m.log_time) for k, h in held if k == 0)
+            held = [(k, h) for k, h in held if k > 0]
+    out.extend((h.channel, h.data, wire[-1].log_time) for _, h in held)
+    meta = {k: v for k, v in rec.metadata.items() if k not in ("schema_version", "root", "vehicle")}
+    with McapRecorder(dst, Keys(), metadata=meta) as w:
+        for key, data, t_ns in out:
+            w.put(key, data, t_ns / 1e9)
+    return dst
+
+
+@pytest.mark.parametrize(("kind", "late", "trigger"), [
+    ("mcc_kf", "uwbquad/uav0/imu", "uwbquad/uav0/uwb/fix"),
+    ("mcc_kf", "uwbquad/uav0/cmd", "uwbquad/uav0/uwb/fix"),
+    ("range_mcc", "uwbquad/uav0/imu", "uwbquad/uav0/uwb/ranges"),
+])
+def test_inputs_the_recorder_heard_late_are_replayed_in_the_order_the_estimator_took_them(
+        kind: str, late: str, trigger: str, tmp_path: Path) -> None:
+    cfg = StackConfig()
+    cfg = replace(cfg, estimator=replace(cfg.estimator, kind=EstimatorKind(kind)))
+    simulate(cfg, 6.0, record=tmp_path / "flight.mcap")
+    shuffled = _rewritten(tmp_path / "flight.mcap", tmp_path / "late.mcap", late, 2, trigger)
+    result = replay(shuffled)
+    vs = result.summary["vs_recorded"]
+    assert result.summary["reordered_as_consumed"] > 50
+    assert vs["matched"] == vs["recorded"] == vs["replayed"] > 100
+    assert vs["max_abs_state_diff"] == 0.0
+
+
+def test_a_recording_of_another_message_schema_is_refused_in_one_line_naming_it(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "old.mcap"
+    with McapRecorder(path, Keys(), metadata={"schema_version": "3"}):
+        pass
+    code, _, err = _cli(["replay", str(path), "--fast", "--out", str(tmp_path / "out")], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert f"{path}: recorded with message schema 3; this uwbquad reads schema {SCHEMA_VERSION} only" in err
 
 
 # The LIAS recording (tests/data/lias: 60 s of the fast run, tag 0) through the range-log format. Measured
