@@ -335,6 +335,10 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
         line += (f"; horizontal error against the recorded truth: RMSE {err['rmse_m']:.3f} m, median "
                  f"{err['median_m']:.3f} m, p95 {err['p95_m']:.3f} m over {err['n']} estimates")
     print(line)
+    fix = s.get("fix_error")
+    if fix and fix.get("n"):
+        print(f"uwbquad replay: the per-epoch least-squares fix against the same truth: RMSE {fix['rmse_m']:.3f} m, "
+              f"median {fix['median_m']:.3f} m, p95 {fix['p95_m']:.3f} m over {fix['n']} fixes")
     skipped = sum(result.skipped.values())
     if skipped:
         first = f" (first: {s['first_skipped']})" if s.get("first_skipped") else ""

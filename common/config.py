@@ -235,6 +235,9 @@ class EstimatorConfig:
     range_kernel_efficiency: float = 0.95  # Gaussian efficiency that sets the kernel size (1: no kernel)
     range_gate_prob: float = 1e-4          # false-rejection probability of the chi-square gate (0: no gate)
     range_estimate_biases: bool = True     # a bias state per anchor
+    # m, std of each anchor's bias before any range: a calibrated line-of-sight link is nearly unbiased;
+    # uncalibrated radios (antenna delays) read 0.1 to 0.3 m long per link, and want 0.3 (flight/replay.py).
+    range_bias_prior_std: float = 0.02
 
     def __post_init__(self) -> None:
         _member("estimator.kind", EstimatorKind, self.kind)
@@ -267,6 +270,7 @@ class EstimatorConfig:
         _member("estimator.range_motion", RangeMotion, self.range_motion)
         KERNEL_EFFICIENCY.check("estimator.range_kernel_efficiency", self.range_kernel_efficiency)
         FALSE_ALARM.check("estimator.range_gate_prob", self.range_gate_prob)
+        POSITIVE.check("estimator.range_bias_prior_std", self.range_bias_prior_std)
 
     @property
     def measurement_noise(self) -> tuple[float, float, float, float, float]:

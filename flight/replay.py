@@ -15,7 +15,10 @@ Two kinds of recording:
   truth's median height, else the anchors' mean height, when the anchors are coplanar) into the
   UwbFix the paper's estimators take; the anchors are published as an AnchorLayout first. A range log
   has no IMU or command: the attitude is taken as level with yaw 0 and the command as 0, so what is
-  evaluated is the horizontal position.
+  evaluated is the horizontal position. The range estimator (range_mcc) runs on the generic
+  constant-velocity model, in 2D at the fix's altitude when the fix is 2.5D, else in 3D
+  (`range_log_config`); without a configuration it is tuned for real, uncalibrated radios
+  (RANGE_LOG_TUNING). The per-epoch fixes are scored against the truth beside the estimates.
 
 Either way the replay runs on a SimLoop: `time_scale` None runs as fast as the CPU allows (--fast),
 a number paces the loop to the wall clock (bus s per wall s), which a dashboard needs to follow it.
@@ -56,7 +59,7 @@ from uwbquad.common.messages import (
     decode,
 )
 from uwbquad.common.model import PSI, X_DOT, Y_DOT, X, Y
-from uwbquad.common.vocabulary import EstimatorKind, FixMode
+from uwbquad.common.vocabulary import EstimatorKind, FixMode, RangeMotion
 from uwbquad.flight.mcap_io import WIRE_ENCODING, read_recording, topic_of
 from uwbquad.flight.rangelog import RangeLog, RecordingError, is_range_log, read_range_log
 from uwbquad.services.graph import build_service
@@ -139,6 +142,28 @@ def _with_estimator(cfg: StackConfig, estimator: str | None) -> StackConfig:
 
 
 Observer = Callable[[SimBus, StackConfig], Any]
+
+# The range estimator's tuning for a range log replayed without a configuration: recorded ranges come
+# from real radios, not from the stack's emulator (whose defaults say a calibrated line-of-sight link).
+# range_std: the LIAS links' robust noise against motion capture is 0.054 to 0.072 m; range_accel_noise:
+# a hand-pushed trolley or a walking person, not a hovering vehicle; range_bias_prior_std: uncalibrated
+# radios read 0.1 to 0.3 m long per link (antenna delays), so each bias starts at N(0, 0.3^2) m^2, which
+# is also what lets the start's fix check (range_core.py) accept a fix whose ranges all read long.
+# These are the settings of tests/unit/test_range_filter_real_data.py, chosen before its errors were
+# measured (its docstring gives the sensitivity); docs/RECORDINGS.md.
+RANGE_LOG_TUNING: dict[str, Any] = {"range_std": 0.06, "range_accel_noise": 1.0, "range_bias_prior_std": 0.3}
+
+
+def range_log_config(cfg: StackConfig | None, fix_mode: str, altitude: float) -> StackConfig:
+    """The configuration a range log is replayed with: `cfg` (default: the stack's defaults with
+    RANGE_LOG_TUNING), its range estimator on the constant-velocity model (a log has no IMU), in 2D at
+    `altitude` (m) for a 2.5D fix, else in 3D."""
+    base = cfg or StackConfig()
+    tuning = {} if cfg is not None else RANGE_LOG_TUNING
+    two_d = fix_mode == FixMode.TWO_HALF_D
+    est = replace(base.estimator, **tuning, range_motion=RangeMotion.CONSTANT_VELOCITY, range_dim=2 if two_d else 3,
+                  range_altitude=altitude if two_d else base.estimator.range_altitude)
+    return replace(base, estimator=est)
 
 
 def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: float | None = None,
@@ -369,11 +394,9 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
     from uwbquad.services.uwb.multilateration import Multilaterator
 
     rl = read_range_log(folder)
-    cfg = _with_estimator(cfg or StackConfig(), estimator)
-    keys = Keys(cfg.root, cfg.vehicle)
-    period = 1.0 / cfg.uwb.rate_hz
     ids = list(rl.anchors)
     anchor_xyz = np.array([rl.anchors[a] for a in ids])
+    altitude = math.nan
     try:
         ml = Multilaterator(anchor_xyz, str(FixMode.THREE_D))
     except GeometryError:
@@ -382,6 +405,9 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
             ml = Multilaterator(anchor_xyz, str(FixMode.TWO_HALF_D), known_altitude=altitude)
         except GeometryError as exc:
             raise RecordingError(f"{rl.folder / 'anchors.csv'}: no fix possible from these anchors ({exc})") from None
+    cfg = _with_estimator(range_log_config(cfg, ml.mode, altitude), estimator)
+    keys = Keys(cfg.root, cfg.vehicle)
+    period = 1.0 / cfg.uwb.rate_hz
     stamps, ranges, valid = _epochs(rl, period)
     loop = SimLoop(cfg.seed, mission_start=float(stamps[0]))
     loop.run_until(float(stamps[0]) - period if stamps[0] - period > 0 else 0.0)
@@ -397,6 +423,7 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
                           nlos_dropout=[0.0] * n, heavy_tail=[False] * n)
     source.publish(Topic.ANCHORS, layout)
     failed = 0
+    fixes: list[tuple[float, float, float]] = []  # (t s, x m, y m) of the real fixes
 
     def epoch(k: int) -> None:
         nonlocal failed
@@ -406,6 +433,7 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
                                               nlos=[False] * n))
         fix = ml.solve(r, v)
         if fix.ok:
+            fixes.append((t, float(fix.position[0]), float(fix.position[1])))
             source.publish(Topic.FIX, UwbFix(stamp=t, position=fix.position.tolist(), n_used=fix.n_used,
                                              residual_rms=fix.residual_rms, filtered=False))
         else:  # published as zeros, as the Pozyx does; the estimator coasts
@@ -430,9 +458,19 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
         "measurements": len(rl.t), "epochs": int(valid.any(axis=1).sum()), "failed_fixes": failed,
         "fix_mode": ml.mode, "estimates": len(table),
         "horizontal_error": _error_metrics(table[:, 11]) if rl.truth is not None else None,
+        "fix_error": _fix_error(fixes, rl.truth) if rl.truth is not None else None,
         "skipped": dict(rl.skipped), "first_skipped": rl.first_skip or None,
     }
     return ReplayResult("rangelog", str(cfg.estimator.kind), table, summary, dict(rl.skipped))
+
+
+def _fix_error(fixes: list[tuple[float, float, float]], truth: tuple[np.ndarray, np.ndarray]) -> dict[str, float | int]:
+    """The horizontal error of the per-epoch least-squares fixes against the truth (as _table's)."""
+    f = np.array(fixes, dtype=float).reshape(-1, 3)
+    tt, pp = truth
+    f = f[(f[:, 0] >= tt[0]) & (f[:, 0] <= tt[-1])]
+    ex, ey = f[:, 1] - np.interp(f[:, 0], tt, pp[:, 0]), f[:, 2] - np.interp(f[:, 0], tt, pp[:, 1])
+    return _error_metrics(np.hypot(ex, ey))
 
 
 def replay(path: str | Path, **kw: Any) -> ReplayResult:

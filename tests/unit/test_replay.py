@@ -140,24 +140,51 @@ def test_a_recording_of_another_message_schema_is_refused_in_one_line_naming_it(
     assert f"{path}: recorded with message schema 3; this uwbquad reads schema {SCHEMA_VERSION} only" in err
 
 
-# The LIAS recording (tests/data/lias: 60 s of the fast run, tag 0) through the range-log format. Measured
-# with this repository's estimator at its default tuning (mcc_kf, 20 Hz epochs, 2.5D fixes); the pins
-# allow 5 mm for changes of the estimator's numerics.
-LIAS_PINNED = {"mcc_kf": (0.186, 0.158, 0.310), "kf": (0.201, 0.158, 0.312)}
+# The LIAS recording (tests/data/lias: 60 s of the fast run, tag 0) through the range-log format, with this
+# repository's estimators: range_mcc (the default) on the replay's range-log configuration
+# (flight/replay.py RANGE_LOG_TUNING, 2D at the fix's altitude), the paper's at their default tuning (20 Hz
+# epochs, 2.5D fixes); the per-epoch least-squares fix beside them. (RMSE, median, p95) m, measured; the
+# pins allow 5 mm for changes of the estimators' numerics.
+LIAS_PINNED = {"range_mcc": (0.082, 0.066, 0.128), "mcc_kf": (0.186, 0.158, 0.310), "kf": (0.201, 0.158, 0.312)}
+LIAS_FIX = (0.201, 0.158, 0.312)
+
+
+def _lias_numbers(text: str, what: str) -> tuple[float, float, float, int]:
+    m = re.search(what + r": RMSE ([\d.]+) m, median ([\d.]+) m, p95 ([\d.]+) m over (\d+)", text)
+    assert m is not None, text
+    return float(m.group(1)), float(m.group(2)), float(m.group(3)), int(m.group(4))
 
 
 @pytest.mark.parametrize("kind", sorted(LIAS_PINNED))
 def test_replay_of_the_lias_range_log_prints_the_error_against_motion_capture(
         kind: str, lias_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    code, out, _ = _cli(["replay", str(lias_log), "--fast", "--estimator", kind, "--out", str(tmp_path)], capsys)
+    # The stack's default estimator needs no --estimator.
+    choose = [] if kind == StackConfig().estimator.kind else ["--estimator", kind]
+    code, out, _ = _cli(["replay", str(lias_log), "--fast", *choose, "--out", str(tmp_path)], capsys)
     assert code == 0
-    m = re.search(r"RMSE ([\d.]+) m, median ([\d.]+) m, p95 ([\d.]+) m over (\d+) estimates", out)
-    assert m is not None, out
-    rmse, median, p95 = (float(m.group(i)) for i in (1, 2, 3))
+    rmse, median, p95, n = _lias_numbers(out, "against the recorded truth")
     assert (rmse, median, p95) == pytest.approx(LIAS_PINNED[kind], abs=0.005)
-    assert int(m.group(4)) > 1000
+    assert n > 1000
+    fix = _lias_numbers(out, "the per-epoch least-squares fix against the same truth")
+    assert fix[:3] == pytest.approx(LIAS_FIX, abs=0.005) and fix[3] > 1000
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["fix_mode"] == "2.5d" and summary["failed_fixes"] == 0 and summary["skipped"] == {}
+    assert summary["estimator"] == kind
+
+
+def test_on_the_lias_recording_range_mcc_is_within_0_6_of_the_least_squares_fix(lias_log: Path) -> None:
+    # The goal for the range estimator on real ranges; its bias states take up the links' +0.16 to
+    # +0.31 m (without them it does worse than the fix: tests/unit/test_range_filter_real_data.py).
+    s = replay(lias_log).summary
+    assert s["estimator"] == "range_mcc"
+    assert s["horizontal_error"]["rmse_m"] <= 0.6 * s["fix_error"]["rmse_m"]  # measured 0.41
+
+
+def test_a_range_log_replayed_with_the_stacks_calibrated_bias_prior_cannot_start_range_mcc(lias_log: Path) -> None:
+    # Why the range-log replay has its own tuning: with the stack's bias prior (0.02 m) the start's fix
+    # check finds the LIAS fixes inconsistent with ranges that all read 0.16-0.31 m long.
+    s = replay(lias_log, cfg=StackConfig()).summary
+    assert s["estimator"] == "range_mcc" and s["estimates"] == 0 and s["fix_error"]["n"] > 1000
 
 
 def test_the_lias_converter_writes_the_documented_format(lias_log: Path) -> None:
@@ -306,9 +333,6 @@ def test_a_node_following_the_replay_hears_what_a_dashboard_shows(which: str, fl
                                 (Topic.ESTIMATE, Estimate)):
             bus.subscribe(topic, msg_type, lambda m, t=topic: heard.__setitem__(t, heard.get(t, 0) + 1))
 
-    # The range log with the paper's MCC-KF: range_mcc does not start on this recording yet (its fix check
-    # expects calibrated ranges; the LIAS links read 0.16-0.31 m long).
-    result = (replay(flight, observe=observe) if which == "mcap"
-              else replay(lias_log, estimator="mcc_kf", observe=observe))
+    result = replay(flight, observe=observe) if which == "mcap" else replay(lias_log, observe=observe)
     assert heard[Topic.ESTIMATE] == result.summary["estimates"]
     assert heard[Topic.TRUTH] > 100 and heard[Topic.RANGES] > 100 and heard[Topic.ANCHORS] >= 1
