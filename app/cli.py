@@ -276,7 +276,9 @@ def _cmd_record(ns: argparse.Namespace) -> int:
     with session:
         stats = record_session(session, cfg, out, stop.event, time_scale=ns.time_scale, epoch=ns.epoch or 0.0)
     print(f"uwbquad record: wrote {out}: {sum(stats.raw.values())} messages on {len(stats.raw)} keys"
-          + (f", {stats.undecodable} undecodable" if stats.undecodable else ""), flush=True)
+          + (f", {stats.undecodable} undecodable" if stats.undecodable else "")
+          + (f"; {stats.dropped_messages} messages ({stats.dropped_bytes} bytes) left out, the writer being behind"
+             if stats.dropped else ""), flush=True)
     return 0
 
 
@@ -344,6 +346,8 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
         first = f" (first: {s['first_skipped']})" if s.get("first_skipped") else ""
         print(f"uwbquad replay: skipped {skipped} invalid entries: "
               + ", ".join(f"{n} {why}" for why, n in sorted(result.skipped.items())) + first)
+    if s.get("dropped_by_recorder"):
+        print(f"uwbquad replay: the recorder left out {s['dropped_by_recorder']} messages (its writer was behind)")
     if s.get("cut"):
         print(f"uwbquad replay: the recording is cut short ({s['cut']}): replayed up to its last complete chunk")
     vs = s.get("vs_recorded")

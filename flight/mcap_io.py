@@ -15,9 +15,15 @@ A recording (`McapRecorder`) holds, for one vehicle:
 - metadata "uwbquad": the schema version, root, vehicle, and the StackConfig when the recorder knows it.
 
 Writing happens in the recorder's own thread: `put` only appends to a queue, so the loop it listens to
-is never held up. Chunks are closed every `chunk_period` s of recorded time (and when the queue runs
-dry) and flushed to the OS, so a recording cut by kill -9 is readable up to its last complete chunk
-(`read_recording` reads it record by record and says it was cut).
+is never held up. The queue is bounded to `max_queued_bytes` of payloads in flight (`QUEUE_BYTES`):
+what overflows is, with overflow "drop" (a live stack: the loop must not wait), left out and counted
+per key (RecorderStats.dropped), logged as it starts and at close, and written into the file as the
+metadata record "uwbquad.recorder" (`dropped_messages`, `dropped_bytes`, `dropped_by_key`), which a
+replay reports; with overflow "wait" (the deterministic transport, which has no deadline: a `sim` flies
+faster than it is written), `put` waits for room, so nothing is lost and memory stays bounded. Chunks
+are closed every `chunk_period` s of recorded time (and when the queue runs dry) and flushed to the
+OS, so a recording cut by kill -9 is readable up to its last complete chunk (`read_recording` reads
+it record by record and says it was cut).
 """
 
 from __future__ import annotations
@@ -52,6 +58,9 @@ log = logging.getLogger(__name__)
 
 WIRE_ENCODING = "msgpack"
 METADATA_NAME = "uwbquad"
+RECORDER_METADATA = "uwbquad.recorder"  # written at close: what the recorder had to leave out
+QUEUE_BYTES = 64 * 1024 * 1024  # payload bytes in flight: minutes of a stack's traffic (about 100 kB/s)
+_ITEM_BYTES = 100  # what a queued item costs beside its payload (tuple, key, float), counted against the bound
 PROFILE = ""  # no MCAP profile: the raw channels are this project's own
 
 
@@ -77,18 +86,35 @@ class RecorderStats:
     views: dict[str, int] = field(default_factory=dict)
     undecodable: int = 0
     chunks_flushed: int = 0
+    dropped: dict[str, int] = field(default_factory=dict)  # by key: left out, the queue full (overflow "drop")
+    dropped_bytes: int = 0
+
+    @property
+    def dropped_messages(self) -> int:
+        return sum(self.dropped.values())
 
 
 class McapRecorder:
     """Writes the payloads given to `put` (from any thread) into an MCAP file at `path` from its own thread.
 
     `keys` names the vehicle; `metadata` goes into the file's "uwbquad" metadata record beside the schema
-    version. Close it (or leave its context) to finish the file with its summary and index."""
+    version. At most `max_queued_bytes` of payloads wait for the writer; beyond that `overflow` "drop"
+    leaves a payload out and counts it, "wait" blocks `put` until there is room (module docstring).
+    Close it (or leave its context) to finish the file with its summary and index."""
 
     def __init__(self, path: str | Path, keys: Keys, *, metadata: dict[str, str] | None = None,
-                 chunk_period: float = 1.0, chunk_size: int = 256 * 1024) -> None:
+                 chunk_period: float = 1.0, chunk_size: int = 256 * 1024, max_queued_bytes: int = QUEUE_BYTES,
+                 overflow: str = "drop") -> None:
         if not chunk_period > 0:
             raise ConfigError(f"chunk_period must be > 0 s, got {chunk_period!r}")
+        if isinstance(max_queued_bytes, bool) or not isinstance(max_queued_bytes, int) or max_queued_bytes < 1:
+            raise ConfigError(f"max_queued_bytes must be an integer >= 1, got {max_queued_bytes!r}")
+        if overflow not in ("drop", "wait"):
+            raise ConfigError(f"overflow must be 'drop' or 'wait', got {overflow!r}")
+        self.max_queued_bytes = max_queued_bytes
+        self._wait = overflow == "wait"
+        self._queued = 0  # bytes in flight, under _room's lock
+        self._room = threading.Condition()
         self.path = Path(path)
         self.keys = keys
         self.stats = RecorderStats()
@@ -111,8 +137,26 @@ class McapRecorder:
         self._thread.start()
 
     def put(self, key: str, payload: bytes, t: float) -> None:
-        """Record `payload` seen on `key` at bus time `t` (s). Cheap and thread-safe: the work is the thread's."""
-        self._queue.put((key, payload, t))
+        """Record `payload` seen on `key` at bus time `t` (s). Cheap and thread-safe: the work is the
+        thread's. With the queue full: left out and counted (overflow "drop"), or wait for room ("wait")."""
+        n = len(payload) + _ITEM_BYTES
+        with self._room:
+            # One item is always let in, however big, so that an empty queue never refuses.
+            while self._queued and self._queued + n > self.max_queued_bytes:
+                if not self._wait or self._error is not None or not self._thread.is_alive():
+                    self._drop(key, len(payload))
+                    return
+                self._room.wait()
+            self._queued += n
+        self._queue.put((key, payload, t, n))
+
+    def _drop(self, key: str, size: int) -> None:
+        stats = self.stats
+        if not stats.dropped:
+            log.warning("recording to %s: the writer is behind by %d bytes; leaving out what overflows, counted",
+                        self.path, self._queued)
+        stats.dropped[key] = stats.dropped.get(key, 0) + 1
+        stats.dropped_bytes += size
 
     def close(self) -> None:
         """Write what is queued, then the summary; idempotent. Raises what the writer thread failed with."""
@@ -121,8 +165,15 @@ class McapRecorder:
         self._closed = True
         self._queue.put(_STOP)
         self._thread.join()
+        stats = self.stats
+        if stats.dropped:
+            log.warning("recording to %s: %d messages (%d bytes) left out, the writer being behind: %s", self.path,
+                        stats.dropped_messages, stats.dropped_bytes, dict(sorted(stats.dropped.items())))
         try:
             if self._error is None:
+                self._writer.add_metadata(RECORDER_METADATA, {
+                    "dropped_messages": str(stats.dropped_messages), "dropped_bytes": str(stats.dropped_bytes),
+                    "dropped_by_key": json.dumps(stats.dropped, sort_keys=True)})
                 self._writer.finish()
         finally:
             self._file.close()
@@ -147,10 +198,16 @@ class McapRecorder:
                     continue
                 if item is _STOP:
                     return
-                self._write(*item)
+                key, payload, t, n = item
+                self._write(key, payload, t)
+                with self._room:
+                    self._queued -= n
+                    self._room.notify_all()
         except BaseException as exc:  # reported by close(); the loop keeps running meanwhile
             log.exception("recording to %s failed", self.path)
-            self._error = exc
+            with self._room:
+                self._error = exc
+                self._room.notify_all()  # a waiting put drops from now on
 
     def _flush(self) -> None:
         self._writer.flush()
@@ -205,7 +262,8 @@ class RecordedMessage:
 class Recording:
     """What `read_recording` found: metadata "uwbquad", channels (topic -> (encoding, schema name,
     metadata)), schemas (name -> (encoding, data)), the messages in file order; `cut` tells why
-    reading stopped early (None for a complete file with its footer)."""
+    reading stopped early (None for a complete file with its footer); `recorder`: the metadata record
+    "uwbquad.recorder" written at close (what the recorder left out; empty for a cut file)."""
 
     path: Path
     metadata: dict[str, str]
@@ -213,6 +271,13 @@ class Recording:
     schemas: dict[str, tuple[str, bytes]]
     messages: list[RecordedMessage]
     cut: str | None
+    recorder: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def dropped_by_recorder(self) -> int | None:
+        """Messages the recorder left out (its queue full), None when the file does not say (cut short)."""
+        n = self.recorder.get("dropped_messages")
+        return int(n) if n is not None and n.isdigit() else None
 
     def on(self, channel: str) -> Iterator[RecordedMessage]:
         return (m for m in self.messages if m.channel == channel)
@@ -229,6 +294,7 @@ def read_recording(path: str | Path) -> Recording:
     hold). ConfigError naming the file when it is not MCAP at all."""
     p = Path(path)
     metadata: dict[str, str] = {}
+    recorder: dict[str, str] = {}
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     messages: list[RecordedMessage] = []
@@ -246,6 +312,8 @@ def read_recording(path: str | Path) -> Recording:
                         channels[record.id] = record
                     elif isinstance(record, Metadata) and record.name == METADATA_NAME:
                         metadata = dict(record.metadata)
+                    elif isinstance(record, Metadata) and record.name == RECORDER_METADATA:
+                        recorder = dict(record.metadata)
                     elif isinstance(record, Message):
                         ch = channels.get(record.channel_id)
                         if ch is None:
@@ -260,7 +328,7 @@ def read_recording(path: str | Path) -> Recording:
         raise ConfigError(f"{p}: no such file") from None
     return Recording(p, metadata, {c.topic: (c.message_encoding, schemas[c.schema_id].name if c.schema_id in schemas
                                              else "", dict(c.metadata)) for c in channels.values()},
-                     {s.name: (s.encoding, s.data) for s in schemas.values()}, messages, cut)
+                     {s.name: (s.encoding, s.data) for s in schemas.values()}, messages, cut, recorder)
 
 
 def sim_tap(recorder: McapRecorder) -> Callable[[str, bytes, float], None]:

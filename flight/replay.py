@@ -240,7 +240,8 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
         "source": "mcap", "recording": str(rec.path), "estimator": str(cfg.estimator.kind),
         "recorded_estimator": meta.get("estimator", ""), "estimates": len(table),
         "horizontal_error": _error_metrics(table[:, 11]) if truth is not None else None,
-        "skipped": skipped, "cut": rec.cut, "fixes_before_the_recorded_start": left_out,
+        "skipped": skipped, "cut": rec.cut, "dropped_by_recorder": rec.dropped_by_recorder,
+        "fixes_before_the_recorded_start": left_out,
         "reordered_as_consumed": moved, "vs_recorded": _vs_recorded(collector.rows, recorded),
     }
     return ReplayResult("mcap", str(cfg.estimator.kind), table, summary, skipped)

@@ -43,7 +43,8 @@ def simulate(cfg: StackConfig, seconds: float = 60.0, *, record: str | Path | No
         return _fly(cfg, seconds, keys, loop)
     from uwbquad.flight.mcap_io import McapRecorder, config_metadata
 
-    with McapRecorder(record, keys, metadata=config_metadata(cfg, loop.mission_start)) as recorder:
+    # overflow "wait": the simulated loop has no deadline, so it waits for the writer rather than lose data.
+    with McapRecorder(record, keys, metadata=config_metadata(cfg, loop.mission_start), overflow="wait") as recorder:
         loop.tap(recorder.put)
         return _fly(cfg, seconds, keys, loop)
 

@@ -176,3 +176,61 @@ def test_ctrl_c_closes_the_recording_cleanly(tmp_path: Path) -> None:
     assert summary is not None and summary.statistics is not None
     assert summary.statistics.message_count == len(rec.messages) > 0
     assert np.all(np.diff([m.log_time for m in rec.on("uwbquad/uav0/truth")]) > 0)
+
+
+def _held_writer(recorder: McapRecorder) -> Any:
+    """Hold `recorder`'s writer thread at its first message until the returned event is set: a writer
+    that cannot keep up."""
+    import threading
+
+    release = threading.Event()
+    write = recorder._write
+
+    def slow(key: str, payload: bytes, t: float) -> None:
+        release.wait()
+        write(key, payload, t)
+
+    recorder._write = slow  # type: ignore[method-assign]
+    return release
+
+
+def _put_in_a_thread(recorder: McapRecorder, n: int, size: int) -> Any:
+    import threading
+
+    thread = threading.Thread(target=lambda: [recorder.put("uwbquad/uav0/uwb/fix", bytes(size), 0.01 * i)
+                                              for i in range(n)], daemon=True)
+    thread.start()
+    return thread
+
+
+def test_a_recorder_whose_writer_is_behind_never_waits_and_counts_what_it_leaves_out(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    path = tmp_path / "behind.mcap"
+    recorder = McapRecorder(path, Keys(), max_queued_bytes=10_000)
+    release = _held_writer(recorder)
+    puts = _put_in_a_thread(recorder, 100, 1000)
+    wait_for(lambda: not puts.is_alive(), 60.0, "100 puts returning while the writer is held")
+    release.set()
+    with caplog.at_level("WARNING"):
+        recorder.close()
+    # 1100 bytes each with the item's cost: 9 fit in 10 000 bytes, the other 91 are left out and counted.
+    assert recorder.stats.raw == {"uwbquad/uav0/uwb/fix": 9}
+    assert recorder.stats.dropped == {"uwbquad/uav0/uwb/fix": 91} and recorder.stats.dropped_bytes == 91_000
+    assert "91 messages (91000 bytes) left out" in caplog.text
+    rec = read_recording(path)
+    assert len(list(rec.on("uwbquad/uav0/uwb/fix"))) == 9
+    assert rec.dropped_by_recorder == 91 and rec.recorder["dropped_bytes"] == "91000"
+
+
+def test_a_recorder_that_waits_for_its_writer_loses_nothing_and_holds_its_bound(tmp_path: Path) -> None:
+    path = tmp_path / "waited.mcap"
+    recorder = McapRecorder(path, Keys(), max_queued_bytes=10_000, overflow="wait")
+    release = _held_writer(recorder)
+    puts = _put_in_a_thread(recorder, 30, 1000)
+    wait_for(lambda: recorder._queued == 9 * 1100, 60.0, "the queue full")
+    assert puts.is_alive()  # waiting for room: the writer is held, and the queue is at its bound
+    release.set()
+    wait_for(lambda: not puts.is_alive(), 60.0, "the puts to finish once the writer runs")
+    recorder.close()
+    assert recorder.stats.raw == {"uwbquad/uav0/uwb/fix": 30} and recorder.stats.dropped == {}
+    assert read_recording(path).dropped_by_recorder == 0
