@@ -130,6 +130,23 @@ def test_inputs_the_recorder_heard_late_are_replayed_in_the_order_the_estimator_
     assert vs["max_abs_state_diff"] == 0.0
 
 
+def test_estimates_the_recording_stopped_before_are_counted_apart(flight: Path, tmp_path: Path) -> None:
+    # The recorder stopped before the live estimator answered its last inputs: the replay's answers to
+    # them are no mismatch, and are counted.
+    rec = read_recording(flight)
+    est_key = "uwbquad/uav0/estimate"
+    last = [i for i, m in enumerate(rec.messages) if m.channel == est_key][-3]
+    path = tmp_path / "stopped.mcap"
+    meta = {k: v for k, v in rec.metadata.items() if k not in ("schema_version", "root", "vehicle")}
+    with McapRecorder(path, Keys(), metadata=meta) as w:
+        for i, m in enumerate(rec.messages):
+            if m.encoding == "msgpack" and not (m.channel == est_key and i >= last):
+                w.put(m.channel, m.data, m.log_time / 1e9)
+    vs = replay(path).summary["vs_recorded"]
+    assert vs["replayed_after_the_recorded_end"] == 3
+    assert vs["matched"] == vs["recorded"] == vs["replayed"] and vs["max_abs_state_diff"] == 0.0
+
+
 def test_a_recording_of_another_message_schema_is_refused_in_one_line_naming_it(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "old.mcap"
