@@ -582,7 +582,8 @@ def build_parser() -> argparse.ArgumentParser:
                             "recorded flight; FILE is an MCAP recording of uwbquad or a range-log folder "
                             "(docs/RECORDINGS.md). Writes OUT/estimates.csv and OUT/summary.json and, where the "
                             "recording has truth, the error's RMSE, median and p95 and OUT/error.png and "
-                            "OUT/trajectory.png.")
+                            "OUT/trajectory.png. A range log without --config is replayed with the range "
+                            "estimator tuned for real, uncalibrated radios (docs/RECORDINGS.md).")
     p.add_argument("file", metavar="FILE", help="an MCAP recording, or a range-log folder")
     p.add_argument("--estimator", choices=[str(k) for k in EstimatorKind], default=None,
                    help="estimator kind (default: the recorded one; a range log: the configuration's)")
