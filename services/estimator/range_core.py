@@ -72,7 +72,8 @@ def range_params(cfg: EstimatorConfig) -> RangeFilterParams:
     q = cfg.range_hover_accel_noise if cfg.range_motion == RangeMotion.HOVER else cfg.range_accel_noise
     return RangeFilterParams(dim=cfg.range_dim, altitude=cfg.range_altitude, accel_noise=q,
                              range_std=cfg.range_std, estimate_biases=cfg.range_estimate_biases,
-                             kernel_efficiency=cfg.range_kernel_efficiency, gate_prob=cfg.range_gate_prob)
+                             kernel_efficiency=cfg.range_kernel_efficiency, gate_prob=cfg.range_gate_prob,
+                             bias_prior_std=cfg.range_bias_prior_std)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
