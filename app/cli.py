@@ -280,7 +280,9 @@ def _cmd_record(ns: argparse.Namespace) -> int:
     with session:
         stats = record_session(session, cfg, out, stop.event, time_scale=ns.time_scale, epoch=ns.epoch or 0.0)
     print(f"uwbquad record: wrote {out}: {sum(stats.raw.values())} messages on {len(stats.raw)} keys"
-          + (f", {stats.undecodable} undecodable" if stats.undecodable else ""), flush=True)
+          + (f", {stats.undecodable} undecodable" if stats.undecodable else "")
+          + (f"; {stats.dropped_messages} messages ({stats.dropped_bytes} bytes) left out, the writer being behind"
+             if stats.dropped else ""), flush=True)
     return 0
 
 
@@ -339,17 +341,24 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
         line += (f"; horizontal error against the recorded truth: RMSE {err['rmse_m']:.3f} m, median "
                  f"{err['median_m']:.3f} m, p95 {err['p95_m']:.3f} m over {err['n']} estimates")
     print(line)
+    fix = s.get("fix_error")
+    if fix and fix.get("n"):
+        print(f"uwbquad replay: the per-epoch least-squares fix against the same truth: RMSE {fix['rmse_m']:.3f} m, "
+              f"median {fix['median_m']:.3f} m, p95 {fix['p95_m']:.3f} m over {fix['n']} fixes")
     skipped = sum(result.skipped.values())
     if skipped:
         first = f" (first: {s['first_skipped']})" if s.get("first_skipped") else ""
         print(f"uwbquad replay: skipped {skipped} invalid entries: "
               + ", ".join(f"{n} {why}" for why, n in sorted(result.skipped.items())) + first)
+    if s.get("dropped_by_recorder"):
+        print(f"uwbquad replay: the recorder left out {s['dropped_by_recorder']} messages (its writer was behind)")
     if s.get("cut"):
         print(f"uwbquad replay: the recording is cut short ({s['cut']}): replayed up to its last complete chunk")
     vs = s.get("vs_recorded")
     if vs and vs.get("max_abs_diff_m") is not None:
-        print(f"uwbquad replay: against the recorded estimates: {vs['matched']} matched, largest difference "
-              f"{vs['max_abs_diff_m']:.3g} m")
+        print(f"uwbquad replay: against the recorded estimates: {vs['matched']} of {vs['recorded']} matched by "
+              f"stamp, largest difference {vs['max_abs_diff_m']:.3g} m in x, y and {vs['max_abs_state_diff']:.3g} "
+              "over the state and covariance")
     print("wrote " + ", ".join(str(p) for p in written))
     return (130 if stop.signum == signal.SIGINT else 0) if stop.event.is_set() else 0
 
@@ -595,7 +604,8 @@ def build_parser() -> argparse.ArgumentParser:
                             "recorded flight; FILE is an MCAP recording of uwbquad or a range-log folder "
                             "(docs/RECORDINGS.md). Writes OUT/estimates.csv and OUT/summary.json and, where the "
                             "recording has truth, the error's RMSE, median and p95 and OUT/error.png and "
-                            "OUT/trajectory.png.")
+                            "OUT/trajectory.png. A range log without --config is replayed with the range "
+                            "estimator tuned for real, uncalibrated radios (docs/RECORDINGS.md).")
     p.add_argument("file", metavar="FILE", help="an MCAP recording, or a range-log folder")
     p.add_argument("--estimator", choices=[str(k) for k in EstimatorKind], default=None,
                    help="estimator kind (default: the recorded one; a range log: the configuration's)")
