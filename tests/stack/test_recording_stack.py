@@ -36,18 +36,21 @@ def test_up_record_writes_every_channel_and_the_replay_reproduces_its_estimates(
     config_file = tmp_path / "stack.json"
     config_file.write_text(json.dumps({"root": cfg.root, "estimator": {"kind": kind}}))
     path = tmp_path / "flight.mcap"
+    log_file = tmp_path / "up.log"
+    err = log_file.open("wb")
     up = subprocess.Popen([sys.executable, "-m", "uwbquad.app.cli", "--log-level", "WARNING", "up", "--record",
                            str(path), "--no-dashboard", "--config", str(config_file),
                            "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"],
-                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                          stdout=subprocess.DEVNULL, stderr=err)
     try:
         wait_for(lambda: _estimates_on_disk(path) >= 100, 120, "100 estimates recorded")
         up.send_signal(signal.SIGINT)
-        assert up.wait(timeout=60) == 130
+        assert up.wait(timeout=60) == 130, log_file.read_text()[-3000:]
     finally:
         if up.poll() is None:
             up.kill()
             up.wait()
+        err.close()
     rec = read_recording(path)
     assert rec.cut is None  # closed cleanly, with its summary
     keys = Keys(cfg.root, cfg.vehicle)
