@@ -119,6 +119,20 @@ def writable_file(path: str | Path, flag: str) -> Path:
     return p
 
 
+def _fleet(cfg: StackConfig, ns: argparse.Namespace) -> StackConfig:
+    """cfg with --vehicles N laid out on the grid (common.config.grid_fleet), when given."""
+    from uwbquad.common.config import grid_fleet
+
+    vehicles = getattr(ns, "vehicles", None)
+    return cfg if vehicles is None else grid_fleet(cfg, vehicles)
+
+
+def _add_vehicles_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vehicles", type=positive_int, default=None, metavar="N",
+                   help="fly N vehicles uav0..uavN-1 on a grid in the room (common.config.grid_fleet); "
+                        "default: the configuration's [[vehicles]], or its one vehicle")
+
+
 def _cfg_sets(ns: argparse.Namespace, key: str) -> bool:
     return any(item.partition(":")[0].strip() == key for item in ns.cfg)
 
@@ -167,12 +181,14 @@ def _cmd_up(ns: argparse.Namespace) -> int:
                           "(or this manifest) it hosts none")
     if ns.connect:
         machine = replace(machine, connect=ns.connect[0])
-    cfg = _config(config)
+    cfg = _fleet(_config(config), ns)
+    if ns.record and cfg.vehicles:
+        raise ConfigError("--record records one vehicle; a fleet is not recorded yet")
     recorder = _record_child(ns, config, machine.endpoint) if ns.record else None
     try:
         return up(cfg, Path(config).resolve() if config else None, machine, router_conf,
                   connect=ns.connect, mission_start=ns.mission_start, stop=stop,
-                  allow_remote=ns.allow_remote)
+                  allow_remote=ns.allow_remote, vehicles=ns.vehicles)
     finally:
         if recorder is not None:
             _stop_child(recorder)
@@ -214,7 +230,7 @@ def _cmd_run(ns: argparse.Namespace) -> int:
     stop = StopRequest().install()  # before the heavy imports, so a signal while starting is honoured
     from uwbquad.app.launcher import run_service
 
-    cfg = _config(ns.config)
+    cfg = _fleet(_config(ns.config), ns)
     conf = _zenoh_conf(ns)
     return run_service(ns.service, cfg, conf, time_scale=ns.time_scale, epoch=ns.epoch,
                        mission_start=ns.mission_start, stop=stop,
@@ -243,18 +259,38 @@ def _cmd_sim(ns: argparse.Namespace) -> int:
 
     from uwbquad.flight.sim import simulate, write_outputs
 
-    cfg = _config(ns.config)
+    cfg = _fleet(_config(ns.config), ns)
     out = writable_dir(ns.out, "--out")
     if ns.seed is not None:
         cfg = replace(cfg, seed=ns.seed)
     if ns.estimator is not None:
         cfg = replace(cfg, estimator=replace(cfg.estimator, kind=ns.estimator))
+    if cfg.vehicles:
+        if ns.record:
+            raise ConfigError("--record records one vehicle; a fleet is not recorded yet")
+        return _sim_fleet(cfg, ns.seconds, out)
     record = writable_file(ns.record, "--record") if ns.record else None
     result = simulate(cfg, ns.seconds, record=record)
     write_outputs(result, out, cfg, ns.seconds)
     shown = {k: v for k, v in result.summary.items() if k != "dropped"}
     print(json.dumps(shown, indent=2, sort_keys=True))
     print(f"wrote {out / 'flight.csv'} and {out / 'summary.json'}" + (f" and {record}" if record else ""))
+    return 0
+
+
+def _sim_fleet(cfg: StackConfig, seconds: float, out: Path) -> int:
+    """`sim` of a fleet: OUT/<vehicle>/flight.csv and summary.json per vehicle, a line each printed."""
+    from uwbquad.flight.sim import simulate_fleet, write_outputs
+
+    results = simulate_fleet(cfg, seconds)
+    print(f"{'vehicle':<8} {'setpoint x, y (m)':<18} {'final error (m)':>15} {'rmse est-true (m)':>17}")
+    for vcfg in cfg.fleet():
+        res = results[vcfg.vehicle]
+        write_outputs(res, out / vcfg.vehicle, vcfg, seconds)
+        ref = vcfg.controller.reference
+        print(f"{vcfg.vehicle:<8} {f'{ref[0]:.2f}, {ref[1]:.2f}':<18} {res.summary['final_position_error']:>15.3f} "
+              f"{res.summary['rmse_est_vs_true']:>17.3f}")
+    print(f"wrote {out}/<vehicle>/flight.csv and summary.json for {len(results)} vehicles")
     return 0
 
 
@@ -477,6 +513,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_dashboard_bind_args(p)
     p.add_argument("--machine", metavar="FILE",
                    help="a launch manifest (deploy/machines/*.toml): run only what it lists")
+    _add_vehicles_arg(p)
     p.add_argument("--record", metavar="FILE.mcap", default=None,
                    help="also record every message of the vehicle to this MCAP file (uwbquad record)")
     add_zenoh_args(p, default_mode="router")
@@ -493,6 +530,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_epoch_arg(p)
     _add_mission_start_arg(p)
     _add_dashboard_bind_args(p, only="dashboard only: ")
+    _add_vehicles_arg(p)
     _add_supervision_args(p)
     add_zenoh_args(p, default_mode="client")
     p.set_defaults(func=_cmd_run)
@@ -528,6 +566,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=nonneg_int, default=None, help="noise seed (default: the configuration's)")
     p.add_argument("--estimator", choices=[str(k) for k in EstimatorKind], default=None,
                    help="estimator kind (default: the configuration's)")
+    _add_vehicles_arg(p)
     p.add_argument("--out", default="out/sim", metavar="DIR", help="folder for flight.csv and summary.json")
     p.add_argument("--record", metavar="FILE.mcap", default=None,
                    help="also record every message of the flight to this MCAP file")

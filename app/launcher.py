@@ -28,6 +28,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -43,6 +44,7 @@ from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import TOPIC_MESSAGES, decode
 from uwbquad.common.vocabulary import NodeName, ServiceName
 from uwbquad.flight.nodes import build_node, check_port_free
+from uwbquad.services.graph import link_seed
 
 log = logging.getLogger(__name__)
 
@@ -160,7 +162,9 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
     stands). `mission_start`: bus time (s) the mission began (`uwbquad up` passes its own); default now.
     ready_fd: write "NAME URL" there once the node runs (how `up` learns it serves). resume: the
     payload a restarted node continues from (RESUMES_FROM: a plant's last truth, an estimator's last
-    estimate) instead of starting afresh."""
+    estimate) instead of starting afresh.
+    A fleet (cfg.vehicles): this one process hosts node `name` of every vehicle, each on its own bus
+    view of one session (ZenohBus.view), all spun by one thread; the dashboard shows them all."""
     node_name = NodeName(name)
     if parent_pid is not None:
         _die_with_parent(parent_pid)
@@ -181,15 +185,28 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
     if session is None:
         log.info("%s stopped before it connected", node_name)
         return 0
+    fleet = cfg.fleet()
+    if resume is not None and len(fleet) > 1:
+        raise ConfigError("--resume continues one vehicle; a fleet's nodes restart afresh")
     with contextlib.ExitStack() as running:
         running.callback(session.close)
-        bus = running.enter_context(ZenohBus.from_config(who, cfg, session=session, time_scale=time_scale,
+        bus = running.enter_context(ZenohBus.from_config(who, fleet[0], session=session, time_scale=time_scale,
                                                          epoch=epoch, mission_start=mission_start))
+        # Views close before the bus whose session and thread they share (the ExitStack unwinds LIFO).
+        buses = [bus, *(running.enter_context(bus.view(who, v, seed=link_seed(cfg.seed, k)))
+                        for k, v in enumerate(fleet[1:], 1))]
         if mission_start is None:
             log.info("%s: the mission starts now, at bus time %r s (pass --mission-start to join another)",
                      who, bus.mission_start)
-        node = running.enter_context(build_node(node_name, bus, cfg, host=dashboard_bind[0], port=dashboard_bind[1],
-                                                allow_remote=allow_remote))
+        node: Any
+        if node_name is NodeName.DASHBOARD and len(fleet) > 1:
+            node = running.enter_context(_build_fleet_dashboard(buses, fleet, dashboard_bind, allow_remote))
+        else:
+            node = running.enter_context(build_node(node_name, bus, fleet[0], host=dashboard_bind[0],
+                                                    port=dashboard_bind[1], allow_remote=allow_remote,
+                                                    fleet=len(fleet)))
+            for k, (view, vcfg) in enumerate(zip(buses[1:], fleet[1:], strict=True), 1):
+                running.enter_context(build_node(node_name, view, vcfg, vehicle=k, fleet=len(fleet)))
         if resume is not None:
             topic = RESUMES_FROM.get(node_name)
             if topic is None:
@@ -202,13 +219,27 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
         if node_name is NodeName.DASHBOARD:
             url = served_url(dashboard_bind[0], int(node.port))
             log.info("dashboard serving on %s", url)
-        log.info("%s running for vehicle %s under %s/%s", node_name, cfg.vehicle, cfg.root, cfg.vehicle)
+        log.info("%s running for %s under %s/", node_name, _vehicles_text(fleet), cfg.root)
         if ready_fd is not None:
             os.write(ready_fd, f"{node_name} {url}\n".encode())
             os.close(ready_fd)
         _spin_off_main_thread(bus, stop, who)
     log.info("%s stopped", node_name)
     return 0
+
+
+def _vehicles_text(fleet: Sequence[StackConfig]) -> str:
+    if len(fleet) == 1:
+        return f"vehicle {fleet[0].vehicle}"
+    return f"{len(fleet)} vehicles ({fleet[0].vehicle} to {fleet[-1].vehicle})"
+
+
+def _build_fleet_dashboard(buses: Sequence[ZenohBus], fleet: Sequence[StackConfig], bind: tuple[str, int],
+                           allow_remote: bool) -> contextlib.AbstractContextManager[object]:
+    from uwbquad.dashboard.node import build_fleet_dashboard
+
+    check_port_free(*bind, what="dashboard", flag="--port")
+    return build_fleet_dashboard(list(buses), list(fleet), bind[0], bind[1], allow_remote=allow_remote)
 
 
 def _check_dashboard_host(host: str, allow_remote: bool) -> None:
@@ -262,14 +293,15 @@ def run_router(conf: zenoh.Config, stop: StopRequest | threading.Event | None = 
 
 def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, router_conf: zenoh.Config | None = None,
        *, connect: Sequence[str] = (), mission_start: float | None = None, stop: StopRequest | None = None,
-       ready_timeout: float = 60.0, allow_remote: bool = False) -> int:
+       ready_timeout: float = 60.0, allow_remote: bool = False, vehicles: int | None = None) -> int:
     """Run what `machine` lists on this machine: a router in this process if it hosts one (router_conf,
     default: listening on machine.router_listen), and each node as its own OS process connected to
     `connect` (default: machine.endpoint). Prints the banner once every node runs; blocks until SIGINT,
     SIGTERM or SIGHUP. A node that exits by itself once running is restarted (module docstring).
     Exit code: 130 after Ctrl-C, 0 after SIGTERM or SIGHUP, 1 when a node fails to start or does not
     stop cleanly. Every child gets one `mission_start` (bus time,
-    s; default: MISSION_LEAD s of wall time from now)."""
+    s; default: MISSION_LEAD s of wall time from now). `vehicles`: the `--vehicles N` each child is
+    given (cfg is then already common.config.grid_fleet's); each node process hosts every vehicle."""
     stop = stop or StopRequest().install()
     whole_stack = set(machine.services) == set(ServiceName)
     if not whole_stack and machine.time_scale != 1.0:
@@ -293,9 +325,10 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
             if router is None:
                 return _stopped_code(stop)
             stack.callback(router.close)
-            keys = Keys(cfg.root, cfg.vehicle)
-            last_seen = _Latest(router, {topic: keys.key(topic) for topic in RESUMES_FROM.values()})
-            stack.callback(last_seen.close)
+            if not cfg.vehicles:  # a fleet's restarted nodes start afresh (run_service)
+                keys = Keys(cfg.root, cfg.vehicle)
+                last_seen = _Latest(router, {topic: keys.key(topic) for topic in RESUMES_FROM.values()})
+                stack.callback(last_seen.close)
         if machine.dashboard:
             check_port_free(machine.dashboard_host, machine.dashboard_port, what="dashboard", flag="--port")
         read_end, write_end = os.pipe()
@@ -307,6 +340,8 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
             common += ["--connect", endpoint]
         if config_path is not None:
             common += ["--config", str(config_path)]
+        if vehicles is not None:
+            common += ["--vehicles", str(vehicles)]
         try:
             for name in names:
                 extra = (["--host", machine.dashboard_host, "--port", str(machine.dashboard_port)]
@@ -321,7 +356,7 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
             where = (f"router on {machine.router_listen}" if machine.router_listen
                      else f"router at {machine.endpoint}")
             print(f"uwbquad up ({machine.name}): {where}; running {', '.join(names) or 'nothing else'}; "
-                  f"vehicle {cfg.vehicle} under {cfg.root}/")
+                  f"{_vehicles_text(cfg.fleet())} under {cfg.root}/")
             if machine.dashboard:
                 print(f"dashboard: {served_url(machine.dashboard_host, machine.dashboard_port)}")
             joining = f"--mission-start {mission_start!r}" + (f" --epoch {epoch!r}" if epoch else "")

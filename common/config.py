@@ -32,6 +32,8 @@ from uwbquad.common.constraints import (
     LQR_INPUT_WEIGHT,
     LQR_WEIGHT,
     MAX_ANCHORS,
+    MAX_VEHICLES,
+    MIN_VEHICLE_SPACING,
     NLOS_BIAS,
     NLOS_DROPOUT,
     NLOS_SPREAD,
@@ -47,12 +49,13 @@ from uwbquad.common.constraints import (
     TILT_LIMIT,
     TIMEOUT,
     VARIANCE,
+    VEHICLES,
     WINDOW,
     YAW_RATE_LIMIT,
 )
 from uwbquad.common.errors import ConfigError
-from uwbquad.common.keys import Topic
-from uwbquad.common.model import VehicleParams
+from uwbquad.common.keys import Keys, Topic
+from uwbquad.common.model import VehicleParams, X, Y
 from uwbquad.common.vocabulary import (
     ControllerForm,
     Eq13Denominator,
@@ -386,6 +389,21 @@ RATE_TOLERANCE = 0.01
 
 
 @dataclass(frozen=True)
+class VehicleConfig:
+    """One vehicle of a fleet (`[[vehicles]]` in TOML): its id (the key segment, "uav3"), where its
+    plant starts (m, ENU) and its setpoint (x m, y m, psi rad)."""
+
+    id: str
+    start: tuple[float, float, float]
+    setpoint: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        Keys("uwbquad", self.id)  # a key segment: letters, digits, '_' or '-'
+        FINITE.check_all(f"vehicle {self.id}.start", self.start)
+        FINITE.check_all(f"vehicle {self.id}.setpoint", self.setpoint)
+
+
+@dataclass(frozen=True)
 class StackConfig:
     root: str = "uwbquad"
     vehicle: str = "uav0"
@@ -397,9 +415,13 @@ class StackConfig:
     links: tuple[LinkConfig, ...] = ()
     bus: BusConfig = field(default_factory=BusConfig)
     room: RoomConfig = field(default_factory=RoomConfig)
+    # A fleet under one root; empty: the one vehicle `vehicle`, starting at plant.initial_position and
+    # flying to controller.reference (fleet() gives each vehicle's own StackConfig).
+    vehicles: tuple[VehicleConfig, ...] = ()
 
     def __post_init__(self) -> None:
         COUNT.check("seed", self.seed)
+        self._check_vehicles()
         # Fields each valid alone, impossible together.
         est, uwb = self.estimator.rate_hz, self.uwb.rate_hz
         if abs(est - uwb) > RATE_TOLERANCE * uwb:
@@ -423,6 +445,81 @@ class StackConfig:
     def room_box(self) -> tuple[float, float, float, float]:
         """(x_min, x_max, y_min, y_max) m: where setpoints are accepted (room, from uwb.anchors)."""
         return self.room.box(self.uwb.anchors)
+
+    def _check_vehicles(self) -> None:
+        if not self.vehicles:
+            return
+        if len(self.vehicles) > MAX_VEHICLES:
+            raise ConfigError(f"vehicles lists {len(self.vehicles)} vehicles; at most {MAX_VEHICLES} fly on one bus")
+        ids = [v.id for v in self.vehicles]
+        if len(set(ids)) != len(ids):
+            raise ConfigError(f"vehicles has duplicate ids {sorted({i for i in ids if ids.count(i) > 1})}")
+        x_min, x_max, y_min, y_max = self.room_box
+        for v in self.vehicles:
+            for what, (px, py) in (("setpoint", v.setpoint[:2]), ("start", v.start[:2])):
+                if not (x_min <= px <= x_max and y_min <= py <= y_max):
+                    raise ConfigError(f"vehicle {v.id}.{what} ({px:g}, {py:g}) m is outside the room (x in "
+                                      f"[{x_min:g}, {x_max:g}] m, y in [{y_min:g}, {y_max:g}] m)")
+
+    @property
+    def fleet_size(self) -> int:
+        return max(1, len(self.vehicles))
+
+    def fleet(self) -> tuple[StackConfig, ...]:
+        """Each vehicle's own configuration, in fleet order (the index that derives its random
+        streams and its ranging slot): `vehicles` empty, just this one; else this configuration with
+        the vehicle's id, start (plant.initial_position, the estimator's initial x, y and its
+        altitude, estimator.range_altitude and uwb.known_altitude) and setpoint (controller.reference)."""
+        if not self.vehicles:
+            return (self,)
+        out = []
+        for v in self.vehicles:
+            state = list(self.estimator.initial_state)
+            state[X], state[Y] = v.start[0], v.start[1]
+            out.append(replace(
+                self, vehicle=v.id, vehicles=(),
+                plant=replace(self.plant, initial_position=v.start),
+                estimator=replace(self.estimator, initial_state=tuple(state), range_altitude=v.start[2]),
+                uwb=replace(self.uwb, known_altitude=v.start[2]),
+                controller=replace(self.controller, reference=v.setpoint)))
+        return tuple(out)
+
+
+# Cells of a generated grid keep this far (m) inside the room's box: the anchors' edges give poor fixes.
+GRID_INSET = 1.0
+
+
+def grid_fleet(cfg: StackConfig, n: int) -> StackConfig:
+    """cfg with `n` vehicles laid out on a grid (`uwbquad up --vehicles N`); n = 1 is cfg itself,
+    today's one vehicle.
+
+    The rule: the room's box (StackConfig.room_box) less GRID_INSET m on every side is cut into
+    cols = ceil(sqrt(n)) by rows = ceil(n / cols) equal cells, filled row by row from (x_min, y_min).
+    Vehicle k ("uav<k>") starts a quarter cell right of and below its cell's centre, at cfg's start
+    altitude, and its setpoint is a quarter cell left of and above it (the paper's -x, +y move, half a
+    cell long), at heading 0; so setpoints (and starts) are a cell apart. Refused (ConfigError): a
+    config that lists vehicles already, n beyond common.constraints.VEHICLES, and cells smaller than
+    MIN_VEHICLE_SPACING m."""
+    VEHICLES.check("--vehicles", n)
+    if cfg.vehicles:
+        raise ConfigError(f"--vehicles {n}: the configuration lists its own {len(cfg.vehicles)} vehicles; "
+                          "give one or the other")
+    if n == 1:
+        return cfg
+    x_min, x_max, y_min, y_max = cfg.room_box
+    x_min, x_max, y_min, y_max = x_min + GRID_INSET, x_max - GRID_INSET, y_min + GRID_INSET, y_max - GRID_INSET
+    cols = math.ceil(math.sqrt(n))
+    rows = math.ceil(n / cols)
+    cw, ch = (x_max - x_min) / cols, (y_max - y_min) / rows
+    if min(cw, ch) < MIN_VEHICLE_SPACING:
+        raise ConfigError(f"--vehicles {n} does not fit the room: a {cols} x {rows} grid leaves cells of "
+                          f"{cw:.2f} m x {ch:.2f} m, under the {MIN_VEHICLE_SPACING:g} m vehicles keep apart")
+    z = cfg.plant.initial_position[2]
+    vehicles = []
+    for k in range(n):
+        cx, cy = x_min + (k % cols + 0.5) * cw, y_min + (k // cols + 0.5) * ch
+        vehicles.append(VehicleConfig(f"uav{k}", (cx + cw / 4, cy - ch / 4, z), (cx - cw / 4, cy + ch / 4, 0.0)))
+    return replace(cfg, vehicles=tuple(vehicles))
 
 
 def _convert(tp: Any, value: Any, path: str) -> Any:

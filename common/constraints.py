@@ -116,6 +116,12 @@ BOOT = Constraint("boot id of a publishing instance", ge=0, lt=2**31, integer=Tr
 # Sizes: the most anchors one layout (or one round of ranges) may list; a real installation has a
 # handful, and the dashboard draws each one.
 MAX_ANCHORS = 64
+# A fleet on one bus: at most MAX_VEHICLES vehicles. Two-way ranging shares each UWB period between the
+# tags (services/uwb/service.py): at the default 20 Hz, 100 tags leave each one a 0.5 ms slot.
+MAX_VEHICLES = 100
+VEHICLES = Constraint("number of vehicles in one fleet", ge=1, le=MAX_VEHICLES, integer=True)
+# m: the closest two setpoints (or starts) of a generated grid may be (`uwbquad up --vehicles N`).
+MIN_VEHICLE_SPACING = 0.5
 
 # Physical quantities with their unit.
 RANGE = Constraint("two-way range", unit="m", ge=0.0)

@@ -22,6 +22,7 @@ import time
 from collections.abc import Callable
 from typing import Any, Literal
 
+import numpy as np
 import viser
 
 from uwbquad.common.bus.base import Bus
@@ -37,10 +38,11 @@ from uwbquad.dashboard.panels import (
     gate_note,
     services_table,
 )
-from uwbquad.dashboard.scene import RoomBounds, SceneView
+from uwbquad.dashboard.scene import FleetView, RoomBounds, SceneView
 from uwbquad.dashboard.state import (
     DashboardState,
     EstimatorRequest,
+    FleetState,
     LayoutUpdate,
     LinkRequest,
     NlosRequest,
@@ -92,7 +94,7 @@ class Dashboard:
             log.warning("dashboard port %d was taken; serving on %d instead", port, self.port)
         log.info("dashboard for %s on http://%s:%d/", cfg.vehicle, host, self.port)
 
-        self.state.attach(bus)
+        self._attach()
         bus.every(scale / SCENE_HZ, self._tick)
 
     @property
@@ -133,6 +135,7 @@ class Dashboard:
         # size), then the log of sent and refused commands. Right: everything that updates live.
         link = next(((lk.delay, lk.jitter, lk.loss) for lk in self.cfg.links
                      if lk.service == commands.LINK_SERVICE and lk.topic == commands.LINK_TOPIC), (0.0, 0.0, 0.0))
+        self._add_picker(gui)
         self.controls = build_controls(gui, self.cfg, link)
         self._wire(self.controls)
         with gui.add_folder("Messages"):
@@ -150,6 +153,26 @@ class Dashboard:
         gui.main_panel.dock_left()
         live.dock_right()
         live.set_width(440)
+
+    # Hooks a fleet's dashboard (FleetDashboard) fills in.
+
+    def _attach(self) -> None:
+        self.state.attach(self.bus)
+
+    def _add_picker(self, gui: viser.GuiApi) -> None:
+        """Nothing for one vehicle."""
+
+    def _update_fleet(self) -> None:
+        """Nothing for one vehicle (called inside server.atomic() each scene frame)."""
+
+    def _update_fleet_labels(self) -> None:
+        """Nothing for one vehicle (called at PANEL_HZ)."""
+
+    def _request(self, req: Request, client: viser.ClientHandle) -> None:
+        self.state.request(req, origin=client, now=self.bus.now())
+
+    def _drain(self) -> list[Refusal]:
+        return self.state.drain(self.bus)
 
     def _wire(self, c: Controls) -> None:
         c.move_setpoint.on_click(self._gui(self._on_move_setpoint))
@@ -199,7 +222,7 @@ class Dashboard:
     def _queue(self, req: Request, client: viser.ClientHandle) -> None:
         if self._closed:
             return
-        self.state.request(req, origin=client, now=self.bus.now())
+        self._request(req, client)
         self.bus.call_soon(self._drain_commands)  # checked and published in the bus thread
 
     # Bus thread.
@@ -207,7 +230,7 @@ class Dashboard:
     def _drain_commands(self) -> None:
         if self._closed:
             return
-        for refusal in self.state.drain(self.bus):
+        for refusal in self._drain():
             self._tell(refusal)
 
     def _tell(self, r: Refusal) -> None:
@@ -243,6 +266,7 @@ class Dashboard:
         frame = state.scene_frame()
         with self.server.atomic():
             self.scene.update(frame)
+            self._update_fleet()
         self.frames += 1
         self.frame_seconds += time.perf_counter() - started
         if state.rows_changed and self._due("plots", PLOT_HZ):
@@ -264,6 +288,7 @@ class Dashboard:
                 _show(box, occ)
 
     def _push_panels(self, now: float) -> None:
+        self._update_fleet_labels()
         state = self.state
         self.services_md.content = services_table(state.service_rows(now))
         label = state.estimator_to_show(now)
@@ -288,3 +313,72 @@ def _show(handle: Any, value: Any) -> None:
     """Set a widget to what a service reports. viser calls the widget's callbacks with client None,
     which the dashboard ignores, so this sends no command."""
     handle.value = value
+
+
+class FleetDashboard(Dashboard):
+    """The dashboard of a fleet: `buses` and `cfgs` are every vehicle's (StackConfig.fleet() order),
+    sharing one thread of control (ZenohBus views, or one SimLoop). The scene shows every vehicle
+    (dashboard.scene.FleetView: a point in the vehicle's colour, its trail, its setpoint); a
+    "Vehicle" dropdown picks the one the quadrotor model, plots, header and the setpoint and
+    estimator controls follow; occlusion, NLOS and link commands act on every vehicle
+    (dashboard.state.FleetState)."""
+
+    def __init__(self, buses: list[Bus], cfgs: list[StackConfig], *, host: str = "127.0.0.1", port: int = 8080,
+                 time_scale: float | None = None) -> None:
+        if len(buses) != len(cfgs) or not buses:
+            raise ConfigError(f"a fleet dashboard needs one bus per vehicle, got {len(buses)} for {len(cfgs)}")
+        scale = time_scale if time_scale is not None else buses[0].time_scale
+        self.buses = list(buses)
+        self.cfgs = list(cfgs)
+        self.fleet = FleetState(self.cfgs, mission_start=buses[0].mission_start, time_scale=scale)
+        super().__init__(buses[0], cfgs[0], host=host, port=port, time_scale=time_scale)
+        self.state = self.fleet.state  # the base built its own: the fleet's selected one stands
+
+    def _attach(self) -> None:
+        self.state = self.fleet.state
+        self.fleet.attach(self.buses)
+
+    def _add_picker(self, gui: viser.GuiApi) -> None:
+        self.fleet_view = FleetView(self.server.scene, self.fleet.vehicles)
+        self._fleet_positions: np.ndarray | None = None
+        with gui.add_folder("Vehicle"):
+            self.picker = gui.add_dropdown("vehicle", self.fleet.vehicles, initial_value=self.fleet.selected)
+            self.picker_md = gui.add_markdown(self._picker_note())
+        self.picker.on_update(self._gui(lambda client: self.bus.call_soon(self._apply_pick)))
+
+    def _picker_note(self) -> str:
+        return (f"{len(self.fleet.vehicles)} vehicles; plots and the setpoint and estimator controls follow "
+                f"**{self.fleet.selected}**; anchor and link controls act on every vehicle")
+
+    def _apply_pick(self) -> None:
+        """Bus thread: follow the picked vehicle (its state, bus and configuration)."""
+        vehicle = str(self.picker.value)
+        if vehicle == self.fleet.selected or vehicle not in self.fleet.states:
+            return
+        self.state = self.fleet.select(vehicle)
+        k = self.fleet.selected_index
+        self.bus, self.cfg = self.buses[k], self.cfgs[k]
+        r = self.state.reference
+        for handle, value in zip((self.controls.setpoint_x, self.controls.setpoint_y, self.controls.setpoint_psi),
+                                 r, strict=True):
+            _show(handle, float(value))
+        label = self.state.estimator_to_show(self.bus.now())
+        if label is not None:
+            _show(self.controls.estimator, label)
+        self.plots.update(self.state.plot_rows())
+        self.picker_md.content = self._picker_note()
+
+    def _request(self, req: Request, client: viser.ClientHandle) -> None:
+        self.fleet.request(req, origin=client, now=self.bus.now())
+
+    def _drain(self) -> list[Refusal]:
+        return self.fleet.drain(self.buses)
+
+    def _update_fleet(self) -> None:
+        f = self.fleet.fleet_frame()
+        self._fleet_positions = f.positions
+        self.fleet_view.update(f.positions, f.colours, f.trails, f.trail_colours, f.setpoints)
+
+    def _update_fleet_labels(self) -> None:
+        if self._fleet_positions is not None:
+            self.fleet_view.update_labels(self._fleet_positions)

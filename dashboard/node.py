@@ -11,7 +11,7 @@ import ipaddress
 from uwbquad.common.bus.base import Bus
 from uwbquad.common.config import StackConfig
 from uwbquad.common.errors import ConfigError
-from uwbquad.dashboard.app import Dashboard
+from uwbquad.dashboard.app import Dashboard, FleetDashboard
 
 DEFAULT_HOST = "127.0.0.1"  # loopback: the page controls the vehicle, so it is not served outside by default
 DEFAULT_PORT = 8080
@@ -44,3 +44,10 @@ def build_dashboard(bus: Bus, cfg: StackConfig, host: str = DEFAULT_HOST, port: 
     --allow-remote) says the network is trusted."""
     check_dashboard_host(host, allow_remote)
     return Dashboard(bus, cfg, host=host, port=port)
+
+
+def build_fleet_dashboard(buses: list[Bus], cfgs: list[StackConfig], host: str = DEFAULT_HOST,
+                          port: int = DEFAULT_PORT, *, allow_remote: bool = False) -> FleetDashboard:
+    """build_dashboard for a fleet: one bus per vehicle config (StackConfig.fleet() order)."""
+    check_dashboard_host(host, allow_remote)
+    return FleetDashboard(buses, cfgs, host=host, port=port)

@@ -331,6 +331,46 @@ class SceneView:
                 self._anchor_labelled[aid] = text
 
 
+class FleetView:
+    """Every vehicle of a fleet: a coloured point at its true position with its truth trail (one
+    point cloud and one set of segments for the whole fleet: one message per frame however many
+    vehicles), a coloured marker on each setpoint, and a label naming each vehicle, moved at the
+    panels' rate (a label is a DOM node)."""
+
+    def __init__(self, scene: viser.SceneApi, vehicles: Sequence[str]) -> None:
+        self.scene = scene
+        one = np.zeros((1, 3), dtype=np.float32)
+        self.points = scene.add_point_cloud("/fleet/vehicles", one, (0, 0, 0), point_size=0.12,
+                                            point_shape="circle", precision="float32", visible=False)
+        self.setpoints = scene.add_point_cloud("/fleet/setpoints", one, (0, 0, 0), point_size=0.07,
+                                               point_shape="square", precision="float32", visible=False)
+        self.trails = scene.add_line_segments("/fleet/trails", np.zeros((1, 2, 3), dtype=np.float32), (0, 0, 0),
+                                              thickness=0.008, visible=False)
+        self.labels = {v: scene.add_label(f"/fleet/labels/{v}", v, position=(0.0, 0.0, 0.0), visible=False)
+                       for v in vehicles}
+
+    def update(self, positions: np.ndarray, colours: np.ndarray, trails: np.ndarray, trail_colours: np.ndarray,
+               setpoints: np.ndarray) -> None:
+        """Apply one frame (m ENU; colours uint8); the caller wraps it in server.atomic()."""
+        seen = np.all(np.isfinite(positions), axis=1)
+        if seen.any():
+            self.points.points = positions[seen].astype(np.float32)
+            self.points.colors = colours[seen].astype(np.uint8)
+            self.points.visible = True
+        floor = np.column_stack([setpoints[:, 0], setpoints[:, 1], np.full(len(setpoints), 0.01)])
+        self.setpoints.points = floor.astype(np.float32)
+        self.setpoints.colors = colours.astype(np.uint8)
+        self.setpoints.visible = True
+        _set_segments(self.trails, trails.astype(np.float32), trail_colours)
+
+    def update_labels(self, positions: np.ndarray) -> None:
+        """Move each vehicle's label just above it (a DOM update: the caller does it at a low rate)."""
+        for label, p in zip(self.labels.values(), positions, strict=True):
+            if np.all(np.isfinite(p)):
+                label.position = (float(p[0]), float(p[1]), float(p[2]) + 0.2)
+                label.visible = True
+
+
 def _set_segments(handle: viser.LineSegmentsHandle, points: np.ndarray, colours: np.ndarray | None) -> None:
     if points.shape[0] == 0:
         handle.visible = False

@@ -603,3 +603,135 @@ class DashboardState:
             return None
         return (f"{POSITION_LOST_MARK} **POSITION LOST**: no usable UWB information; the controller holds "
                 "level attitude and zero yaw rate until validated fixes return")
+
+
+# A fleet (several vehicles under one root): one DashboardState per vehicle, one of them selected for
+# the plots and the per-vehicle controls; the room's and the network's commands go to every vehicle.
+
+# Commands that act on the room (the anchors every tag ranges to) or the network, not on one vehicle.
+ROOM_REQUESTS = (OcclusionRequest, NlosRequest, LinkRequest)
+GOLDEN = 0.618033988749895  # hue step between consecutive vehicles: neighbours get far-apart hues
+
+
+def vehicle_colour(index: int) -> tuple[int, int, int]:
+    """The colour (RGB 0-255) of vehicle `index` of a fleet: hues a golden-ratio turn apart, at one
+    saturation and value, so every vehicle's differs from its neighbours' in fleet order."""
+    h = (index * GOLDEN) % 1.0
+    i = int(h * 6.0)
+    f = h * 6.0 - i
+    v, s = 0.85, 0.75
+    p, q, t = v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))
+    r, g, b = [(v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q)][i % 6]
+    return (round(255 * r), round(255 * g), round(255 * b))
+
+
+@dataclass(frozen=True)
+class FleetFrame:
+    """Every vehicle of the fleet in one scene update (m ENU), in fleet order: `positions` (n, 3) the
+    true positions (NaN before the first truth), `colours` (n, 3) uint8, `trails` (m, 2, 3) the
+    segments of every truth trail with `trail_colours` (m, 2, 3), `setpoints` (n, 3) x, y, psi,
+    `selected` the index of the vehicle the plots and controls follow."""
+
+    vehicles: tuple[str, ...]
+    positions: np.ndarray
+    colours: np.ndarray
+    trails: np.ndarray
+    trail_colours: np.ndarray
+    setpoints: np.ndarray
+    selected: int
+
+
+class FleetState:
+    """The dashboard's model of a fleet: a DashboardState per vehicle config (StackConfig.fleet()
+    order), one selected. `request` sends what acts on the room or the network (occlusion, NLOS,
+    links) to every vehicle and the rest (setpoint, estimator) to the selected one."""
+
+    def __init__(self, cfgs: list[StackConfig], *, mission_start: float, time_scale: float = 1.0) -> None:
+        if not cfgs:
+            raise ConfigError("a fleet dashboard needs at least one vehicle")
+        self.states: dict[str, DashboardState] = {
+            c.vehicle: DashboardState(c, mission_start=mission_start, time_scale=time_scale) for c in cfgs}
+        if len(self.states) != len(cfgs):
+            raise ConfigError(f"fleet vehicles must have distinct ids, got {[c.vehicle for c in cfgs]}")
+        self.vehicles = tuple(self.states)
+        self.colours = np.array([vehicle_colour(k) for k in range(len(cfgs))], dtype=np.uint8)
+        self._selected = 0
+        self._trails: list[deque[np.ndarray]] = [deque(maxlen=TRAIL_POINTS) for _ in cfgs]
+
+    @property
+    def selected(self) -> str:
+        return self.vehicles[self._selected]
+
+    @property
+    def selected_index(self) -> int:
+        return self._selected
+
+    @property
+    def state(self) -> DashboardState:
+        """The selected vehicle's model."""
+        return self.states[self.selected]
+
+    def select(self, vehicle: str) -> DashboardState:
+        """Select `vehicle` for the plots and controls; ConfigError for one not in the fleet."""
+        if vehicle not in self.states:
+            raise ConfigError(f"vehicle {vehicle!r} is not in the fleet ({', '.join(self.vehicles)})")
+        self._selected = self.vehicles.index(vehicle)
+        return self.state
+
+    def attach(self, buses: list[Bus]) -> None:
+        """Each vehicle's state on its own bus (fleet order); callbacks run in the buses' thread."""
+        if len(buses) != len(self.vehicles):
+            raise ConfigError(f"a fleet of {len(self.vehicles)} vehicles needs as many buses, got {len(buses)}")
+        for state, bus in zip(self.states.values(), buses, strict=True):
+            state.attach(bus)
+
+    def targets(self, req: Request) -> list[str]:
+        """The vehicles `req` goes to: every one for the room and the network, else the selected."""
+        return list(self.vehicles) if isinstance(req, ROOM_REQUESTS) else [self.selected]
+
+    def request(self, req: Request, *, origin: object | None = None, now: float | None = None) -> None:
+        """Queue `req` (any thread) in the state of every vehicle it goes to (`targets`)."""
+        for vehicle in self.targets(req):
+            self.states[vehicle].request(req, origin=origin, now=now)
+
+    def pending(self) -> bool:
+        return any(s.pending() for s in self.states.values())
+
+    def drain(self, buses: list[Bus]) -> list[Refusal]:
+        """Publish every vehicle's queued requests on its bus (bus thread); the refusals, each told
+        once however many vehicles refused it alike."""
+        seen: set[tuple[str, str]] = set()
+        out = []
+        for state, bus in zip(self.states.values(), buses, strict=True):
+            for r in state.drain(bus):
+                if (r.what, r.reason) not in seen:
+                    seen.add((r.what, r.reason))
+                    out.append(r)
+        return out
+
+    def fleet_frame(self) -> FleetFrame:
+        """Every vehicle's pose, trail and setpoint now; each call adds the current positions to the
+        trails (one point per frame, as DashboardState.scene_frame)."""
+        n = len(self.vehicles)
+        positions = np.full((n, 3), np.nan)
+        setpoints = np.zeros((n, 3))
+        segments: list[np.ndarray] = []
+        colours: list[np.ndarray] = []
+        for k, state in enumerate(self.states.values()):
+            setpoints[k] = state.reference
+            truth = state.truth
+            if truth is None:
+                continue
+            p = np.asarray(truth.position, dtype=float)
+            positions[k] = p
+            trail = self._trails[k]
+            if not trail or not np.array_equal(trail[-1], p):
+                trail.append(p)
+            if len(trail) >= 2:
+                pts = np.array(trail)
+                segs = np.stack([pts[:-1], pts[1:]], axis=1)
+                segments.append(segs)
+                colours.append(np.broadcast_to(self.colours[k], segs.shape).astype(np.uint8))
+        trails = np.concatenate(segments) if segments else np.zeros((0, 2, 3))
+        trail_colours = np.concatenate(colours) if colours else np.zeros((0, 2, 3), dtype=np.uint8)
+        return FleetFrame(self.vehicles, positions, self.colours, trails, trail_colours, setpoints, self._selected)

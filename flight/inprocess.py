@@ -26,7 +26,7 @@ from uwbquad.common.bus.zenoh_config import make_config
 from uwbquad.common.config import StackConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Keys
-from uwbquad.services.graph import SERVICE_NAMES, build_service
+from uwbquad.services.graph import SERVICE_NAMES, build_service, link_seed
 
 log = logging.getLogger(__name__)
 
@@ -40,13 +40,16 @@ def free_tcp_port() -> int:
 
 @dataclass
 class Node:
-    """One bus with its spinning thread."""
+    """One bus with its spinning thread; for a fleet, `views` are the other vehicles' buses sharing
+    the bus's session and thread, and `services` every vehicle's service in fleet order."""
 
     name: str
     bus: ZenohBus
     stop: threading.Event
     thread: threading.Thread
     service: Any = None
+    views: list[ZenohBus] = field(default_factory=list)
+    services: list[Any] = field(default_factory=list)
 
 
 @dataclass
@@ -70,13 +73,25 @@ class InProcessStack:
 
     def add(self, name: str, make: Callable[[ZenohBus], Any] | None = None) -> Node:
         """Start a bus named `name` spinning in a thread; `make(bus)` builds what runs on it
-        (default: the service of that name). Build happens before spinning starts."""
-        bus = ZenohBus.from_config(name, self.cfg, conf=self.client_config(), time_scale=self.time_scale,
+        (default: the service of that name, for every vehicle of a fleet on one session and thread;
+        `make` gets vehicle 0's bus). Build happens before spinning starts."""
+        fleet = self.cfg.fleet()
+        bus = ZenohBus.from_config(name, fleet[0], conf=self.client_config(), time_scale=self.time_scale,
                                    epoch=self.epoch, mission_start=self.mission_start)
-        service = make(bus) if make is not None else build_service(name, bus, self.cfg)
+        views: list[ZenohBus] = []
+        services: list[Any] = []
+        if make is not None:
+            service = make(bus)
+        else:
+            service = build_service(name, bus, fleet[0], fleet=len(fleet))
+            services.append(service)
+            for k, vcfg in enumerate(fleet[1:], 1):
+                view = bus.view(name, vcfg, seed=link_seed(self.cfg.seed, k))
+                views.append(view)
+                services.append(build_service(name, view, vcfg, vehicle=k, fleet=len(fleet)))
         stop = threading.Event()
         thread = threading.Thread(target=bus.spin, args=(stop,), name=f"bus-{name}", daemon=True)
-        node = Node(name, bus, stop, thread, service)
+        node = Node(name, bus, stop, thread, service, views, services)
         self.nodes[name] = node
         thread.start()
         return node
@@ -86,6 +101,8 @@ class InProcessStack:
         node.stop.set()
         node.bus.stop()
         node.thread.join(timeout=5.0)
+        for view in node.views:
+            view.close()
         node.bus.close()
 
 

@@ -21,7 +21,8 @@ from uwbquad.services.graph import build_service
 
 
 def build_node(name: NodeName | str, bus: Bus, cfg: StackConfig, *, host: str = "127.0.0.1",
-               port: int = 8080, allow_remote: bool = False) -> AbstractContextManager[Any]:
+               port: int = 8080, allow_remote: bool = False, vehicle: int = 0,
+               fleet: int = 1) -> AbstractContextManager[Any]:
     """Build node `name` on `bus`; it subscribes and schedules its timers at once. Enter the returned
     context to get the node (a service object, or the dashboard); leaving it releases what the node
     holds (the dashboard's web server). host, port: where the dashboard serves HTTP (port 0: any free
@@ -32,7 +33,7 @@ def build_node(name: NodeName | str, bus: Bus, cfg: StackConfig, *, host: str = 
         raise ConfigError(f"unknown node {name!r}; nodes are {choices(NodeName)}") from None
     if node is NodeName.DASHBOARD:
         return _build_dashboard(bus, cfg, host, port, allow_remote)
-    return contextlib.nullcontext(build_service(ServiceName(node), bus, cfg))
+    return contextlib.nullcontext(build_service(ServiceName(node), bus, cfg, vehicle=vehicle, fleet=fleet))
 
 
 def _build_dashboard(bus: Bus, cfg: StackConfig, host: str, port: int,

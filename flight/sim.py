@@ -17,7 +17,7 @@ from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import Setpoint
 from uwbquad.flight.recorder import FlightRecorder, summarize, write_csv
-from uwbquad.services.graph import SERVICE_NAMES, build_service
+from uwbquad.services.graph import SERVICE_NAMES, build_service, link_seed
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +37,8 @@ def simulate(cfg: StackConfig, seconds: float = 60.0, *, record: str | Path | No
     with its summary) however the flight ends, Ctrl-C included."""
     if not seconds > 0:
         raise ConfigError(f"seconds must be > 0, got {seconds!r}")
+    if cfg.vehicles:
+        raise ConfigError("simulate flies one vehicle; a configuration with vehicles flies with simulate_fleet")
     keys = Keys(cfg.root, cfg.vehicle)
     loop = SimLoop(cfg.seed)
     if record is None:
@@ -60,6 +62,41 @@ def _fly(cfg: StackConfig, seconds: float, keys: Keys, loop: SimLoop) -> SimResu
     summary = summarize(data)
     summary["dropped"] = dropped
     return SimResult(data, summary, dropped, services)
+
+
+def simulate_fleet(cfg: StackConfig, seconds: float = 60.0, *, record_rows: bool = True) -> dict[str, SimResult]:
+    """Fly every vehicle of cfg (StackConfig.fleet()) on one SimLoop for `seconds` of simulated time:
+    each its own four services (own plant, ranging, estimator and controller state; random streams
+    and link Generators from (seed, vehicle index), services.graph) on its own Keys, the tags sharing
+    the UWB period (UwbService). Vehicle id -> its result (record_rows False: no recorder, empty
+    data and summary, for timing the services alone). Bit-for-bit repeatable; vehicle 0 flies exactly
+    as fleet()[0] flown alone by `simulate` (the vehicles share nothing that changes a draw)."""
+    if not seconds > 0:
+        raise ConfigError(f"seconds must be > 0, got {seconds!r}")
+    loop = SimLoop(cfg.seed)
+    fleet = cfg.fleet()
+    flown = []
+    for k, vcfg in enumerate(fleet):
+        keys = Keys(vcfg.root, vcfg.vehicle)
+        buses = {name: loop.bus(name, keys, links=vcfg.links, bus_cfg=vcfg.bus, link_seed=link_seed(cfg.seed, k))
+                 for name in SERVICE_NAMES}
+        services = {name: build_service(name, buses[name], vcfg, vehicle=k, fleet=len(fleet))
+                    for name in SERVICE_NAMES}
+        recorder = None
+        if record_rows:
+            recorder_bus = loop.bus("recorder", keys, bus_cfg=vcfg.bus)
+            recorder = FlightRecorder(recorder_bus, vcfg.controller.reference)
+            recorder_bus.publish(Topic.SETPOINT, Setpoint(stamp=0.0, reference=list(vcfg.controller.reference)))
+        flown.append((vcfg, buses, services, recorder))
+    loop.run_until(seconds)
+    results = {}
+    for vcfg, buses, services, recorder in flown:
+        data = recorder.array() if recorder is not None else np.zeros((0, 0))
+        dropped = {name: bus.drop_counts() for name, bus in buses.items()}
+        summary = summarize(data) if recorder is not None else {}
+        summary["dropped"] = dropped
+        results[vcfg.vehicle] = SimResult(data, summary, dropped, services)
+    return results
 
 
 def write_outputs(result: SimResult, out: Path, cfg: StackConfig, seconds: float) -> None:

@@ -106,13 +106,15 @@ class SimLoop:
         return list(self._buses)
 
     def bus(self, service: str, keys: Keys, links: Iterable[LinkConfig] = (),
-            bus_cfg: BusConfig = BusConfig()) -> SimBus:  # noqa: B008 (BusConfig is frozen)
-        """A new bus for `service` on this loop."""
+            bus_cfg: BusConfig = BusConfig(),  # noqa: B008 (BusConfig is frozen)
+            *, link_seed: int | None = None) -> SimBus:
+        """A new bus for `service` on this loop; its link Generators seeded from `link_seed`
+        (default: the loop's seed; a fleet gives each vehicle its own, services.graph.link_seed)."""
         boot = int(self._rng.integers(0, 2**31))
         while boot in self._boots:  # distinct publishers must not share a boot id
             boot = int(self._rng.integers(0, 2**31))
         self._boots.add(boot)
-        bus = SimBus(self, service, keys, links=links, bus_cfg=bus_cfg, boot=boot)
+        bus = SimBus(self, service, keys, links=links, bus_cfg=bus_cfg, boot=boot, link_seed=link_seed)
         self._buses.append(bus)
         self._token(keys, str(service), +1)
         return bus
@@ -255,8 +257,9 @@ class SimBus(BusCore):
     """A service's bus on a SimLoop; make it with `loop.bus(...)`."""
 
     def __init__(self, loop: SimLoop, service: str, keys: Keys, *, links: Iterable[LinkConfig],
-                 bus_cfg: BusConfig, boot: int) -> None:
-        super().__init__(service, keys, links=links, bus_cfg=bus_cfg, link_seed=loop.seed, boot=boot)
+                 bus_cfg: BusConfig, boot: int, link_seed: int | None = None) -> None:
+        super().__init__(service, keys, links=links, bus_cfg=bus_cfg,
+                         link_seed=loop.seed if link_seed is None else link_seed, boot=boot)
         self.loop = loop
         self._timers: list[_Timer] = []
         self._closed = False

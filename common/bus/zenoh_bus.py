@@ -10,6 +10,11 @@ refusal is counted). The service's thread runs
 and does all decoding, callbacks and publishing, so service code is single-threaded. `publish` and
 `stop` are also safe from other threads; use `call_soon` to run anything else in the service thread.
 
+A fleet in one process (`share=`): the buses of one service for many vehicles share the first one's
+session, receive queue, timer heap and thread of control; each is a view with its own Keys, sequence
+numbers, boot id, links, counters and liveliness token. Queue items carry the view they are for, so one
+spin() runs every vehicle's callbacks and timers, in the order they fall due.
+
 Publishers use CongestionControl.BLOCK: all message loss is meant to come from the link emulation,
 where it is drawn, counted and reproducible. DROP silently lost about half of a flood when we
 measured it, BLOCK none; BLOCK only waits when zenoh's transmit queue is full, which our subscribers
@@ -49,9 +54,9 @@ MAX_QUEUE_BYTES = 16 * 2**20  # their payload bytes
 MAX_DELAYED = 65536           # deliveries held back by link delays (a flood on a delayed link)
 LIVELINESS = "alive"
 
-# Queue items: (subscription, receipt bus time, key, payload) for samples; (None, what, fn, args) for
-# work to run in the service thread; None to wake spin.
-_Item = tuple[Any, Any, Any, Any] | None
+# Queue items: (bus, subscription, receipt bus time, key, payload) for samples; (bus, None, what, fn,
+# args) for work to run in the service thread; None to wake spin.
+_Item = tuple[Any, Any, Any, Any, Any] | None
 
 
 class _Timer:
@@ -70,13 +75,14 @@ class ZenohBus(BusCore):
     `epoch` the wall-clock time (s since 1970) of bus time 0, `mission_start` the bus time (s) the
     mission began (default: now, as this bus is built). `seed` seeds the link Generators (a stack
     passes its configuration's seed: `from_config`); the boot id is always fresh OS entropy, since it
-    exists to tell restarts apart."""
+    exists to tell restarts apart. `share`: another vehicle's bus of this process whose session, queue,
+    timers and spin() this one joins (module docstring); its clock settings must be the same."""
 
     def __init__(self, service: str, keys: Keys, session: zenoh.Session | None = None,
                  conf: zenoh.Config | None = None, links: Iterable[LinkConfig] = (),
                  bus_cfg: BusConfig = BusConfig(),  # noqa: B008 (BusConfig is frozen)
                  time_scale: float = 1.0, epoch: float = 0.0, *, seed: int = 0,
-                 mission_start: float | None = None) -> None:
+                 mission_start: float | None = None, share: ZenohBus | None = None) -> None:
         if not (math.isfinite(time_scale) and time_scale > 0):
             raise ConfigError(f"time_scale must be a positive finite number, got {time_scale!r}")
         check_time("epoch", epoch)
@@ -84,20 +90,27 @@ class ZenohBus(BusCore):
             check_time("mission_start", mission_start)
         if session is not None and conf is not None:
             raise ConfigError("ZenohBus takes a session or a conf, not both")
+        if share is not None:
+            if session is not None or conf is not None:
+                raise ConfigError("a ZenohBus that shares another's takes no session or conf of its own")
+            if (time_scale, epoch) != (share.time_scale, share.epoch):
+                raise ConfigError("a ZenohBus shares another's thread only with the same time_scale and epoch")
+            session = share.session
         super().__init__(service, keys, links=links, bus_cfg=bus_cfg, link_seed=seed,
                          boot=secrets.randbits(31))
         self._time_scale = float(time_scale)
-        self.epoch = float(epoch)
+        self.epoch: float = float(epoch)
         self._mission_start = self.now() if mission_start is None else float(mission_start)
-        self._queue: queue.SimpleQueue[_Item] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[_Item] = queue.SimpleQueue() if share is None else share._queue
         # Samples and bytes on the queue, and refusals by zenoh's threads ("topic/reason" -> n), folded
         # into the drop counts by the service thread; all under _backlog_lock.
         self._backlog = 0
         self._backlog_bytes = 0
         self._refused: dict[str, int] = {}
         self._backlog_lock = threading.Lock()
-        self._heap: list[tuple[float, int, Callable[..., None], tuple[Any, ...]]] = []
-        self._counter = itertools.count()
+        self._heap: list[tuple[float, int, Callable[..., None], tuple[Any, ...]]] = (
+            [] if share is None else share._heap)
+        self._counter: itertools.count[int] = itertools.count() if share is None else share._counter
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._closed = False
@@ -106,8 +119,8 @@ class ZenohBus(BusCore):
         self._liveliness: Any = None
         self._liveliness_callbacks: list[LivelinessCallback] = []
         self._alive: set[str] = set()
-        self._owns_session = session is None
-        self.session = session if session is not None else zenoh.open(conf if conf is not None
+        self._owns_session = session is None and share is None
+        self.session: zenoh.Session = session if session is not None else zenoh.open(conf if conf is not None
                                                                        else make_config())
         try:
             self._token = self.session.liveliness().declare_token(keys.key(Topic.ALIVE, service))
@@ -126,6 +139,13 @@ class ZenohBus(BusCore):
         return cls(service, Keys(cfg.root, cfg.vehicle), session=session, conf=conf,
                    links=cfg.links if links else (), bus_cfg=cfg.bus, time_scale=time_scale, epoch=epoch,
                    seed=cfg.seed, mission_start=mission_start)
+
+    def view(self, service: str, cfg: StackConfig, *, seed: int, links: bool = True) -> ZenohBus:
+        """A bus of node `service` for the vehicle of `cfg` (one of a fleet's, StackConfig.fleet())
+        sharing this bus's session, queue, timers and thread; link Generators seeded from `seed`."""
+        return ZenohBus(service, Keys(cfg.root, cfg.vehicle), links=cfg.links if links else (), bus_cfg=cfg.bus,
+                        time_scale=self._time_scale, epoch=self.epoch, seed=seed,
+                        mission_start=self._mission_start, share=self)
 
     # Clock and timers.
 
@@ -152,6 +172,8 @@ class ZenohBus(BusCore):
         heapq.heappush(self._heap, (t, next(self._counter), fn, args))
 
     def _tick(self, timer: _Timer) -> None:
+        if self._closed:
+            return  # a closed view's timers leave the shared heap here
         now = self.now()
         self._run_timer(timer.callback, now)
         # Next tick on the first + k period grid; ticks missed while late are skipped, not bunched.
@@ -200,7 +222,7 @@ class ZenohBus(BusCore):
                 if reason:
                     refused[reason] = refused.get(reason, 0) + 1
                     return
-            put((sub, now(), str(sample.key_expr), sample.payload.to_bytes()))
+            put((self, sub, now(), str(sample.key_expr), sample.payload.to_bytes()))
 
         sub.handle = self.session.declare_subscriber(sub.key, on_sample)
         self._handles.append(sub.handle)
@@ -217,7 +239,7 @@ class ZenohBus(BusCore):
 
         def on_token(sample: zenoh.Sample) -> None:  # zenoh's thread: enqueue only
             name = str(sample.key_expr).rsplit("/", 1)[-1]
-            put((None, LIVELINESS, self._on_liveliness, (name, sample.kind == zenoh.SampleKind.PUT)))
+            put((self, None, LIVELINESS, self._on_liveliness, (name, sample.kind == zenoh.SampleKind.PUT)))
 
         # A subscription with history rather than liveliness().get(): in zenoh 1.10 the query
         # sometimes returned before every reply had arrived (seen here through a router).
@@ -241,7 +263,7 @@ class ZenohBus(BusCore):
 
     def call_soon(self, fn: Callable[[], None]) -> None:
         """Run fn() in the service thread (thread-safe): the next time spin() looks at its queue."""
-        self._queue.put((None, CALL, fn, ()))
+        self._queue.put((self, None, CALL, fn, ()))
 
     # The service thread.
 
@@ -265,13 +287,15 @@ class ZenohBus(BusCore):
                 item = q.get(timeout=wait) if wait > 0 else q.get_nowait()
             except queue.Empty:
                 continue
-            self._handle(item)
+            if item is not None:
+                item[0]._handle(item)
             for _ in range(DRAIN_BATCH):
                 try:
                     item = q.get_nowait()
                 except queue.Empty:
                     break
-                self._handle(item)
+                if item is not None:
+                    item[0]._handle(item)
 
     def _run_due(self) -> None:
         heap = self._heap
@@ -282,7 +306,7 @@ class ZenohBus(BusCore):
     def _handle(self, item: _Item) -> None:
         if item is None or self._closed:
             return
-        sub, t, key, payload = item
+        _, sub, t, key, payload = item
         if sub is None:
             self._call(t, key, payload)
             return

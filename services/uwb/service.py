@@ -29,9 +29,15 @@ class UwbService:
     anchor's range per RangeSet every cfg.slot_period s, in turn, each with its own stamp, and the fix
     of each completed cycle.
     Ticks at whole periods of mission time, and the occlusion schedule counts mission time, so a
-    service restarted mid-mission keeps the mission's schedule."""
+    service restarted mid-mission keeps the mission's schedule.
+    A fleet's tags share the radio channel (two-way ranging serves one tag at a time): tag `tag` of
+    `tags` ranges `tag / tags` of a period (a round of "all", a slot of "slot") after the period's
+    start, so each period is cut into `tags` equal tag slots in fleet order (TDMA); tag 0 keeps the
+    one-tag timing."""
 
-    def __init__(self, bus: Bus, cfg: UwbConfig, rng: np.random.Generator):
+    def __init__(self, bus: Bus, cfg: UwbConfig, rng: np.random.Generator, *, tag: int = 0, tags: int = 1):
+        if not 0 <= tag < tags:
+            raise ConfigError(f"UWB tag {tag} is not among the {tags} tags sharing the anchors")
         self.bus = bus
         self.core = UwbCore(cfg, rng)
         self.tag: np.ndarray | None = None
@@ -41,9 +47,10 @@ class UwbService:
         if cfg.schedule == RangingSchedule.SLOT:
             # One anchor per slot, each range with its own stamp; the fix once per cycle of the anchors.
             slot = cfg.slot_period
-            bus.every(slot, self._tick_slot, start=bus.mission_tick(slot))
+            bus.every(slot, self._tick_slot, start=bus.mission_tick(slot) + slot * tag / tags)
         else:
-            bus.every(1.0 / cfg.rate_hz, self._tick, start=bus.mission_tick(1.0 / cfg.rate_hz))
+            period = 1.0 / cfg.rate_hz
+            bus.every(period, self._tick, start=bus.mission_tick(period) + period * tag / tags)
         bus.every(LAYOUT_PERIOD, self._publish_layout, start=bus.now())
 
     def _on_truth(self, truth: TruthState) -> None:
