@@ -406,6 +406,8 @@ def _cmd_bench(ns: argparse.Namespace) -> int:
 
         print(report(run_perf(ns.quick, Path(ns.json) if ns.json else None)))
         return 0
+    if ns.bench == "fleet":
+        return _bench_fleet(ns)
     writable_dir(ns.out, "--out")  # before the flights, so that a bad path loses nothing
     from uwbquad.bench.montecarlo import Transport, default_jobs
 
@@ -434,6 +436,33 @@ def _cmd_bench(ns: argparse.Namespace) -> int:
                             q_integrals=sigma.parse_grid(ns.q_integrals, sigma.Q_INTEGRALS, "--q-integrals"),
                             rounds=ns.rounds, seconds=ns.seconds, config=config)
     print(sigma.report(sweep, out))
+    return 0
+
+
+def _counts(text: str | None, default: tuple[int, ...], flag: str) -> tuple[int, ...]:
+    if text is None:
+        return default
+    try:
+        counts = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ConfigError(f"{flag} must be comma-separated whole numbers, got {text!r}") from None
+    if not counts:
+        raise ConfigError(f"{flag} lists no vehicle count")
+    return counts
+
+
+def _bench_fleet(ns: argparse.Namespace) -> int:
+    from uwbquad.bench import fleet
+
+    if ns.json:
+        writable_file(ns.json, "--json")
+    steps = _counts(ns.steps, fleet.STEPS, "--steps")
+    sim_steps = _counts(ns.sim_steps, fleet.SIM_STEPS, "--sim-steps")
+    res = fleet.run_fleet(steps, sim_steps, window=ns.window, sim_seconds=ns.sim_seconds, profile=ns.profile,
+                          zenoh=not ns.no_zenoh, cfg=_config(ns.config))
+    print(fleet.report(res))
+    if ns.json:
+        fleet.write_json(res, Path(ns.json))
     return 0
 
 
@@ -614,11 +643,24 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--out", required=True, metavar="DIR", help="the range-log folder to write")
     p.set_defaults(func=_cmd_convert)
 
-    p = command(sub, "bench", help="benchmarks: perf, paper, sigma, nlos")
+    p = command(sub, "bench", help="benchmarks: perf, fleet, paper, sigma, nlos")
     bench = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
     bp = command(bench, "perf", help="end-to-end speeds and latencies, with ratios measured in one run")
     bp.add_argument("--json", metavar="FILE", help="also write the figures to this file")
     bp.add_argument("--quick", action="store_true", help="fewer repetitions")
+    bp = command(bench, "fleet", help="how many vehicles hold real time over zenoh, and the deterministic speed of N")
+    _add_config_arg(bp)
+    bp.add_argument("--steps", default=None, metavar="LIST",
+                    help="comma-separated vehicle counts flown over zenoh until one does not hold "
+                         "(default 1,2,5,10,20,50,100)")
+    bp.add_argument("--sim-steps", default=None, metavar="LIST",
+                    help="comma-separated vehicle counts timed on the deterministic transport (default 1,5,10,20,50)")
+    bp.add_argument("--window", type=positive_seconds, default=10.0, help="s of wall time measured per zenoh step")
+    bp.add_argument("--sim-seconds", type=positive_seconds, default=10.0,
+                    help="simulated s of each deterministic flight")
+    bp.add_argument("--profile", action="store_true", help="also profile the deterministic 50-vehicle flight")
+    bp.add_argument("--no-zenoh", action="store_true", help="the deterministic part only")
+    bp.add_argument("--json", metavar="FILE", help="also write the figures to this file")
     bp = command(bench, "paper", help="reproduce Table II and Figures 4-5")
     _add_config_arg(bp)
     bp.add_argument("--seeds", type=at_least_two, default=None,
