@@ -8,6 +8,7 @@ import json
 import signal
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -49,6 +50,7 @@ def test_up_with_two_vehicles_flies_both_to_their_setpoints_with_one_process_per
         banner = next(line for line in lines if line.startswith("uwbquad up ("))
         assert "2 vehicles (uav0 to uav1)" in banner, banner
         epoch = float(next(line for line in lines if "--epoch" in line).split("--epoch ")[1])
+        threading.Thread(target=lambda: all(True for _ in lines), daemon=True).start()  # keep the pipe drained
         with (probe_on(endpoint, fleet[0], TIME_SCALE, epoch) as p0,
               probe_on(endpoint, fleet[1], TIME_SCALE, epoch) as p1):
             for probe, vcfg in ((p0, fleet[0]), (p1, fleet[1])):

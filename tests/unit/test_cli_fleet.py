@@ -1,0 +1,64 @@
+"""`--vehicles N` on the command line: a fleet that cannot fly is one line and exit code 2, before
+anything starts; `sim --vehicles N` writes each vehicle's flight."""
+
+from __future__ import annotations
+
+import json
+import signal
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from uwbquad.app.cli import main
+
+
+@pytest.fixture(autouse=True)
+def _keep_signal_handlers() -> Iterator[None]:
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    yield
+    for s, handler in saved.items():
+        signal.signal(s, handler)
+
+
+def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    try:
+        code = main(argv)
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    return code, capsys.readouterr().err
+
+
+@pytest.fixture
+def listed(tmp_path: Path) -> Path:
+    path = tmp_path / "fleet.json"
+    path.write_text(json.dumps({"vehicles": [{"id": "a", "start": [1, 1, 1], "setpoint": [1.5, 1.5, 0]}]}))
+    return path
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["sim", "--vehicles", "101"], "--vehicles must be in [1, 100], got 101"),
+    (["up", "--vehicles", "0"], "is not a whole number of 1 or more"),
+    (["run", "plant", "--vehicles", "500"], "--vehicles must be in [1, 100], got 500"),
+    (["up", "--vehicles", "2", "--record", "x.mcap"], "--record records one vehicle"),
+    (["sim", "--vehicles", "3", "--config", "LISTED"], "lists its own 1 vehicles; give one or the other"),
+    (["bench", "fleet", "--steps", "1,x"], "--steps must be comma-separated whole numbers"),
+    (["bench", "fleet", "--no-zenoh", "--sim-steps", "200"], "bench fleet steps must be in [1, 100], got 200"),
+])
+def test_a_fleet_that_cannot_fly_is_one_line_and_exit_code_2(argv: list[str], words: str, listed: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    code, err = _run([str(listed) if a == "LISTED" else a for a in argv], capsys)
+    assert code == 2
+    assert err.count("\n") == 1, err
+    assert words in err
+
+
+def test_sim_with_vehicles_writes_each_vehicles_flight(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["sim", "--vehicles", "2", "--seconds", "2", "--out", str(tmp_path)])
+    assert code == 0
+    out = capsys.readouterr().out
+    for v in ("uav0", "uav1"):
+        assert (tmp_path / v / "flight.csv").is_file()
+        summary = json.loads((tmp_path / v / "summary.json").read_text())
+        assert summary["config"]["vehicle"] == v
+        assert v in out
