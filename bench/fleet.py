@@ -323,8 +323,8 @@ def report(res: FleetResults) -> str:
                 + " ".join(f"{n[:5] + ' %':>8}" for n in names) + f" {'CPU %':>7} {'msg/s':>8}")
         lines.append(head)
         for s in res.zenoh:
-            lines.append(f"{s.n:>4} {s.tries:>5} {('yes' if s.holds else 'no'):>5} {s.periods_missed:>7} {s.periods_expected:>6} "
-                         f"{s.fix_to_cmd_p50_ms:>7.1f} {s.fix_to_cmd_p99_ms:>7.1f} "
+            lines.append(f"{s.n:>4} {s.tries:>5} {('yes' if s.holds else 'no'):>5} {s.periods_missed:>7} "
+                         f"{s.periods_expected:>6} {s.fix_to_cmd_p50_ms:>7.1f} {s.fix_to_cmd_p99_ms:>7.1f} "
                          + " ".join(f"{s.cpu_percent.get(n, math.nan):>8.0f}" for n in names)
                          + f" {s.cpu_total:>7.0f} {s.published_per_s:>8.0f}")
         lines.append(f"holding: no UWB period missed and fix-to-command p99 <= one UWB period "
