@@ -43,7 +43,7 @@ from uwbquad.common.errors import ConfigError, MessageError
 from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import TOPIC_MESSAGES, decode
 from uwbquad.common.vocabulary import NodeName, ServiceName
-from uwbquad.flight.nodes import build_node, check_port_free
+from uwbquad.flight.nodes import build_node, check_port_free, port_taken_message
 from uwbquad.services.graph import link_seed
 
 log = logging.getLogger(__name__)
@@ -239,7 +239,11 @@ def _build_fleet_dashboard(buses: Sequence[ZenohBus], fleet: Sequence[StackConfi
     from uwbquad.dashboard.node import build_fleet_dashboard
 
     check_port_free(*bind, what="dashboard", flag="--port")
-    return build_fleet_dashboard(list(buses), list(fleet), bind[0], bind[1], allow_remote=allow_remote)
+    dashboard = build_fleet_dashboard(list(buses), list(fleet), bind[0], bind[1], allow_remote=allow_remote)
+    if bind[1] and dashboard.port != bind[1]:  # a raced port is refused, as for one vehicle (flight.nodes)
+        dashboard.close()
+        raise ConfigError(port_taken_message(bind[1], bind[0], what="dashboard", flag="--port"))
+    return dashboard
 
 
 def _check_dashboard_host(host: str, allow_remote: bool) -> None:

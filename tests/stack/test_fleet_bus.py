@@ -73,3 +73,22 @@ def test_views_share_a_session_and_a_thread_and_keep_their_own_keys_sequence_and
         spinner.join(5)
         for b in (*others, publisher, *views, hub):
             b.close()
+
+
+def test_the_in_process_stack_flies_a_fleet_with_one_session_per_service(zenoh_router: Router) -> None:
+    from tests.stack.conftest import Probe, horizontal_error, unique_config
+    from uwbquad.flight.inprocess import start_stack
+
+    cfg = grid_fleet(unique_config(), 2)
+    fleet = cfg.fleet()
+    with start_stack(cfg, time_scale=4.0) as stack:
+        assert all(len(stack.nodes[name].services) == 2 and len(stack.nodes[name].views) == 1
+                   for name in ("plant", "uwb", "estimator", "controller"))
+        node = stack.add("probe", Probe)
+        view = node.bus.view("probe", fleet[1], seed=0)  # vehicle 1's probe, spun by the same thread
+        node.views.append(view)  # closed with the node
+        probes = [node.service, Probe(view)]
+        for probe, vcfg in zip(probes, fleet, strict=True):
+            ref = vcfg.controller.reference[:2]
+            wait_for(lambda probe=probe, ref=ref: horizontal_error(probe, ref) < 0.15, 90,
+                     f"{vcfg.vehicle} to reach {ref} within 0.15 m")
