@@ -592,6 +592,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_epoch_arg(p)
     _add_mission_start_arg(p)
     _add_dashboard_bind_args(p)
+    _add_vehicles_arg(p)
     _add_supervision_args(p)
     add_zenoh_args(p, default_mode="client")
     p.set_defaults(func=lambda ns: _cmd_run(argparse.Namespace(**vars(ns), service=str(NodeName.DASHBOARD))))
