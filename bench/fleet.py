@@ -72,6 +72,7 @@ class ZenohStep:
     ranges_seen: int
     fix_to_cmd_p50_ms: float
     fix_to_cmd_p99_ms: float
+    computed_p99_ms: float   # fix stamp to the command's own stamp (the controller's publish): the chain alone
     commands_seen: int
     cpu_percent: dict[str, float]  # service (and "router") -> % of one core
     published_per_s: float         # every service bus of every vehicle, health included
@@ -213,12 +214,14 @@ def measure_zenoh(n: int, window: float = WINDOW, cfg: StackConfig | None = None
         gaps = np.diff(np.sort(np.array(series))) / period
         missed += int(np.sum(np.round(gaps[gaps > MISSED_GAP]) - 1))
     missed += sum(1 for v in fleet_cfg.fleet() if f"{root}/{v.vehicle}/uwb/ranges" not in stamps) * int(span / period)
-    latencies = []
+    latencies, computed = [], []
     for arrival, payload in cmds:
         cmd = decode(payload, Command)
         if cmd.fix_stamp >= 0:
             latencies.append(arrival - cmd.fix_stamp)
+            computed.append(cmd.stamp - cmd.fix_stamp)
     lat = np.array(latencies) * 1e3 if latencies else np.array([math.nan])
+    comp = np.array(computed) * 1e3 if computed else np.array([math.nan])
     # (c) published messages per second: each bus's counter, first and last health of the window.
     first: dict[str, ServiceHealth] = {}
     last: dict[str, ServiceHealth] = {}
@@ -230,7 +233,8 @@ def measure_zenoh(n: int, window: float = WINDOW, cfg: StackConfig | None = None
                for k in first if last[k].stamp > first[k].stamp)
     cpu = {name: 100.0 * (cpu1[name] - cpu0[name]) / CLK_TCK / span for name in cpu0}
     return ZenohStep(n, span, n * int(span / period), missed, len(ranges), float(np.percentile(lat, 50)),
-                     float(np.percentile(lat, 99)), len(latencies), cpu, float(rate), 1e3 * period)
+                     float(np.percentile(lat, 99)), float(np.percentile(comp, 99)), len(latencies), cpu, float(rate),
+                     1e3 * period)
 
 
 def measure_sim(n: int, seconds: float = 10.0, cfg: StackConfig | None = None,
@@ -320,15 +324,17 @@ def report(res: FleetResults) -> str:
         names = [*SERVICE_NAMES, "router"]
         lines.append("(a, c) real time over zenoh: router + 4 service processes, each hosting every vehicle")
         head = (f"{'N':>4} {'tries':>5} {'holds':>5} {'missed':>7} {'of':>6} {'p50 ms':>7} {'p99 ms':>7} "
-                + " ".join(f"{n[:5] + ' %':>8}" for n in names) + f" {'CPU %':>7} {'msg/s':>8}")
+                f"{'ctl p99':>7} " + " ".join(f"{n[:5] + ' %':>8}" for n in names) + f" {'CPU %':>7} {'msg/s':>8}")
         lines.append(head)
         for s in res.zenoh:
             lines.append(f"{s.n:>4} {s.tries:>5} {('yes' if s.holds else 'no'):>5} {s.periods_missed:>7} "
                          f"{s.periods_expected:>6} {s.fix_to_cmd_p50_ms:>7.1f} {s.fix_to_cmd_p99_ms:>7.1f} "
+                         f"{s.computed_p99_ms:>7.1f} "
                          + " ".join(f"{s.cpu_percent.get(n, math.nan):>8.0f}" for n in names)
                          + f" {s.cpu_total:>7.0f} {s.published_per_s:>8.0f}")
-        lines.append(f"holding: no UWB period missed and fix-to-command p99 <= one UWB period "
-                     f"({res.zenoh[0].uwb_period_ms:.0f} ms); CPU in % of one core over the window")
+        lines.append(f"holding: no UWB period missed and fix-to-command p99 (to arrival here) <= one UWB period "
+                     f"({res.zenoh[0].uwb_period_ms:.0f} ms); ctl p99: to the command's own stamp (the chain "
+                     "without the last hop); CPU in % of one core over the window")
         lines.append("")
     if res.sim:
         lines.append("(b, c) deterministic transport, one process")
