@@ -1,0 +1,43 @@
+"""bench fleet's deterministic part and its report: N vehicles publish N times one vehicle's
+messages, and the report sets each goal beside the measured value."""
+
+from __future__ import annotations
+
+import json
+
+from uwbquad.bench.fleet import (
+    GOAL_SIM_N,
+    FleetResults,
+    SimStep,
+    ZenohStep,
+    fleet_json,
+    measure_sim,
+    report,
+)
+
+
+def test_n_vehicles_publish_n_times_one_vehicles_messages() -> None:
+    one, _ = measure_sim(1, 2.0)
+    three, _ = measure_sim(3, 2.0)
+    assert one.published > 500
+    # Within 2 %: tags 1 and 2 range a third and two thirds of a period later, so a 2 s flight ends
+    # before their 40th round, and their own noise decides which of their fixes are published.
+    assert abs(three.published - 3 * one.published) <= 0.02 * 3 * one.published
+
+
+def _zenoh(n: int, missed: int, p99: float) -> ZenohStep:
+    return ZenohStep(n, 10.0, 200 * n, missed, 200 * n, 3.0, p99, p99, 200 * n,
+                     {"plant": 5.0 * n, "router": 2.0}, 305.0 * n, 50.0)
+
+
+def test_the_report_gives_the_largest_holding_n_and_each_goal_beside_its_measured_value() -> None:
+    res = FleetResults((_zenoh(1, 0, 6.0), _zenoh(5, 0, 7.0), _zenoh(10, 0, 80.0)),
+                       (SimStep(GOAL_SIM_N, 10.0, 4.0, 4.0, 1000),), "", 2, 1.0, 1.0)
+    assert [s.holds for s in res.zenoh] == [True, True, False]  # p99 beyond one 50 ms period
+    assert not _zenoh(5, 1, 7.0).holds  # one missed period is enough
+    assert res.zenoh_largest_holding == 5
+    text = report(res)
+    assert "measured 5 (steps tried 1, 5, 10) -> NOT met" in text
+    assert "measured 2.50x -> NOT met" in text
+    data = json.loads(json.dumps(fleet_json(res)))
+    assert data["zenoh_largest_holding"] == 5 and data["sim_speed_at_goal_n"] == 2.5
