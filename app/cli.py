@@ -238,7 +238,7 @@ def _cmd_run(ns: argparse.Namespace) -> int:
     return run_service(ns.service, cfg, conf, time_scale=ns.time_scale, epoch=ns.epoch,
                        mission_start=ns.mission_start, stop=stop,
                        dashboard_bind=(ns.host, ns.port), ready_fd=ns.ready_fd, parent_pid=ns.parent,
-                       retry=not _cfg_sets(ns, "connect/timeout_ms"), resume=ns.resume,
+                       retry=not _cfg_sets(ns, "connect/timeout_ms"), resume=_resumes(ns.resume),
                        allow_remote=ns.allow_remote)
 
 
@@ -527,11 +527,28 @@ def _hex_bytes(text: str) -> bytes:
         raise argparse.ArgumentTypeError(f"not hexadecimal bytes: {text[:20]!r}") from None
 
 
+def _resume_arg(text: str) -> tuple[str, bytes]:
+    """HEX (the one vehicle's payload) or VEHICLE:HEX (a fleet's vehicle's)."""
+    vehicle, _, data = text.rpartition(":")
+    return vehicle, _hex_bytes(data)
+
+
+def _resumes(items: list[tuple[str, bytes]] | None) -> bytes | dict[str, bytes] | None:
+    if not items:
+        return None
+    if len(items) == 1 and not items[0][0]:
+        return items[0][1]
+    if any(not vehicle for vehicle, _ in items):
+        raise ConfigError("--resume: a fleet's payloads each name their vehicle (VEHICLE:HEX)")
+    return dict(items)
+
+
 def _add_supervision_args(p: argparse.ArgumentParser) -> None:
     # How `up` watches its children; not for people.
     p.add_argument("--ready-fd", type=nonneg_int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--parent", type=positive_int, default=None, help=argparse.SUPPRESS)
-    p.add_argument("--resume", type=_hex_bytes, default=None, help=argparse.SUPPRESS)  # a restarted node's last state
+    # A restarted node's last state: HEX, or VEHICLE:HEX once per vehicle of a fleet.
+    p.add_argument("--resume", type=_resume_arg, action="append", default=None, help=argparse.SUPPRESS)
 
 
 def build_parser() -> argparse.ArgumentParser:

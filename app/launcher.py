@@ -26,7 +26,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -155,14 +155,16 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
                 epoch: float | None = None, mission_start: float | None = None,
                 stop: StopRequest | threading.Event | None = None,
                 dashboard_bind: tuple[str, int] = ("127.0.0.1", 8080), ready_fd: int | None = None,
-                parent_pid: int | None = None, retry: bool = True, resume: bytes | None = None,
+                parent_pid: int | None = None, retry: bool = True,
+                resume: bytes | Mapping[str, bytes] | None = None,
                 allow_remote: bool = False) -> int:
     """Run node `name` on a zenoh session until `stop` (default: SIGINT, SIGTERM or SIGHUP in the main
     thread). A client retries until its router answers (retry=False: zenoh's own connect timeout
     stands). `mission_start`: bus time (s) the mission began (`uwbquad up` passes its own); default now.
     ready_fd: write "NAME URL" there once the node runs (how `up` learns it serves). resume: the
     payload a restarted node continues from (RESUMES_FROM: a plant's last truth, an estimator's last
-    estimate) instead of starting afresh.
+    estimate) instead of starting afresh; for a fleet, a payload per vehicle id (vehicles left out
+    start afresh).
     A fleet (cfg.vehicles): this one process hosts node `name` of every vehicle, each on its own bus
     view of one session (ZenohBus.view), all spun by one thread; the dashboard shows them all."""
     node_name = NodeName(name)
@@ -186,8 +188,7 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
         log.info("%s stopped before it connected", node_name)
         return 0
     fleet = cfg.fleet()
-    if resume is not None and len(fleet) > 1:
-        raise ConfigError("--resume continues one vehicle; a fleet's nodes restart afresh")
+    resumes = _resumes(resume, fleet)
     with contextlib.ExitStack() as running:
         running.callback(session.close)
         bus = running.enter_context(ZenohBus.from_config(who, fleet[0], session=session, time_scale=time_scale,
@@ -199,22 +200,26 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
             log.info("%s: the mission starts now, at bus time %r s (pass --mission-start to join another)",
                      who, bus.mission_start)
         node: Any
+        nodes: dict[str, Any] = {}  # vehicle -> its node (a fleet's dashboard is one node for all)
         if node_name is NodeName.DASHBOARD and len(fleet) > 1:
             node = running.enter_context(_build_fleet_dashboard(buses, fleet, dashboard_bind, allow_remote))
         else:
             node = running.enter_context(build_node(node_name, bus, fleet[0], host=dashboard_bind[0],
                                                     port=dashboard_bind[1], allow_remote=allow_remote,
                                                     fleet=len(fleet)))
+            nodes[fleet[0].vehicle] = node
             for k, (view, vcfg) in enumerate(zip(buses[1:], fleet[1:], strict=True), 1):
-                running.enter_context(build_node(node_name, view, vcfg, vehicle=k, fleet=len(fleet)))
-        if resume is not None:
+                nodes[vcfg.vehicle] = running.enter_context(build_node(node_name, view, vcfg, vehicle=k,
+                                                                       fleet=len(fleet)))
+        if resumes:
             topic = RESUMES_FROM.get(node_name)
             if topic is None:
                 raise ConfigError(f"--resume is for {', '.join(RESUMES_FROM)}, not the {node_name}")
-            try:
-                node.resume(decode(resume, TOPIC_MESSAGES[topic]))
-            except MessageError as exc:
-                raise ConfigError(f"--resume: not a {topic} message: {exc}") from None
+            for vehicle, payload in resumes.items():
+                try:
+                    nodes[vehicle].resume(decode(payload, TOPIC_MESSAGES[topic]))
+                except MessageError as exc:
+                    raise ConfigError(f"--resume: not a {topic} message: {exc}") from None
         url = ""
         if node_name is NodeName.DASHBOARD:
             url = served_url(dashboard_bind[0], int(node.port))
@@ -226,6 +231,20 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
         _spin_off_main_thread(bus, stop, who)
     log.info("%s stopped", node_name)
     return 0
+
+
+def _resumes(resume: bytes | Mapping[str, bytes] | None, fleet: Sequence[StackConfig]) -> dict[str, bytes]:
+    """What each vehicle's node continues from: `resume` is one vehicle's payload (bytes: the first
+    vehicle's) or a payload per vehicle id; a vehicle not in the fleet is refused."""
+    if resume is None:
+        return {}
+    if isinstance(resume, bytes):
+        return {fleet[0].vehicle: resume}
+    ids = [v.vehicle for v in fleet]
+    unknown = sorted(set(resume) - set(ids))
+    if unknown:
+        raise ConfigError(f"--resume names vehicles {unknown}, not in the fleet ({', '.join(ids)})")
+    return dict(resume)
 
 
 def _vehicles_text(fleet: Sequence[StackConfig]) -> str:
@@ -329,10 +348,9 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
             if router is None:
                 return _stopped_code(stop)
             stack.callback(router.close)
-            if not cfg.vehicles:  # a fleet's restarted nodes start afresh (run_service)
-                keys = Keys(cfg.root, cfg.vehicle)
-                last_seen = _Latest(router, {topic: keys.key(topic) for topic in RESUMES_FROM.values()})
-                stack.callback(last_seen.close)
+            last_seen = _Latest(router, {(topic, v.vehicle): Keys(v.root, v.vehicle).key(topic)
+                                         for v in cfg.fleet() for topic in RESUMES_FROM.values()})
+            stack.callback(last_seen.close)
         if machine.dashboard:
             check_port_free(machine.dashboard_host, machine.dashboard_port, what="dashboard", flag="--port")
         read_end, write_end = os.pipe()
@@ -366,7 +384,7 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
             joining = f"--mission-start {mission_start!r}" + (f" --epoch {epoch!r}" if epoch else "")
             print(f"the mission starts at bus time {mission_start!r} s: processes that join it need {joining}")
             print("Ctrl-C stops everything", flush=True)
-            code = _Supervisor(children, commands, last_seen).watch(stop)
+            code = _Supervisor(children, commands, last_seen, fleet=bool(cfg.vehicles)).watch(stop)
         if not _terminate(children):
             code = 1
     print(f"uwbquad up: stopped (exit code {code})", flush=True)
@@ -411,17 +429,21 @@ def _await_ready(children: dict[str, subprocess.Popen[bytes]], read_end: int, st
 
 
 class _Latest:
-    """The newest payload of each topic, seen by `up`'s own router session (kept as bytes: the zenoh
-    callback does no work), for a restarted node to resume from."""
+    """The newest payload of each (topic, vehicle), seen by `up`'s own router session (kept as bytes:
+    the zenoh callback does no work), for a restarted node to resume from."""
 
-    def __init__(self, session: zenoh.Session, keys: dict[Topic, str]) -> None:
-        self.payloads: dict[Topic, bytes] = {}
-        self._subs = [session.declare_subscriber(key, self._keeper(topic)) for topic, key in keys.items()]
+    def __init__(self, session: zenoh.Session, keys: dict[tuple[Topic, str], str]) -> None:
+        self.payloads: dict[tuple[Topic, str], bytes] = {}
+        self._subs = [session.declare_subscriber(key, self._keeper(what)) for what, key in keys.items()]
 
-    def _keeper(self, topic: Topic) -> Callable[[zenoh.Sample], None]:
+    def _keeper(self, what: tuple[Topic, str]) -> Callable[[zenoh.Sample], None]:
         def keep(sample: zenoh.Sample) -> None:
-            self.payloads[topic] = sample.payload.to_bytes()
+            self.payloads[what] = sample.payload.to_bytes()
         return keep
+
+    def of(self, topic: Topic) -> dict[str, bytes]:
+        """Vehicle id -> the newest payload of `topic` from it."""
+        return {vehicle: payload for (t, vehicle), payload in list(self.payloads.items()) if t is topic}
 
     def close(self) -> None:
         for sub in self._subs:
@@ -433,8 +455,9 @@ class _Supervisor:
     """Restarts a child that dies by itself, with backoff (module docstring); the rest fly on."""
 
     def __init__(self, children: dict[str, subprocess.Popen[bytes]], commands: dict[str, list[str]],
-                 latest: _Latest | None) -> None:
+                 latest: _Latest | None, *, fleet: bool = False) -> None:
         self.children, self.commands, self.latest = children, commands, latest
+        self.fleet = fleet  # resume as --resume VEHICLE:HEX, one per vehicle
         now = time.monotonic()
         self.started = dict.fromkeys(children, now)
         self.delay = dict.fromkeys(children, RESTART_DELAY)
@@ -468,14 +491,18 @@ class _Supervisor:
                   self.lived[name])
         cmd = list(self.commands[name])
         topic = RESUMES_FROM.get(NodeName(name))
-        payload = self.latest.payloads.get(topic) if self.latest is not None and topic is not None else None
-        if payload is not None:
-            cmd += ["--resume", payload.hex()]
+        payloads = self.latest.of(topic) if self.latest is not None and topic is not None else {}
+        if self.fleet:
+            for vehicle, data in payloads.items():
+                cmd += ["--resume", f"{vehicle}:{data.hex()}"]
+        elif payloads:
+            cmd += ["--resume", next(iter(payloads.values())).hex()]
+        payload = bool(payloads)
         self.children[name] = subprocess.Popen(cmd, env=dict(os.environ, PYTHONUNBUFFERED="1"))
         self.started[name] = time.monotonic()
         self.restarts[name] += 1
         log.warning("uwbquad up: %s restarted (restart %d)%s", name, self.restarts[name],
-                    f", resuming from the last {topic}" if payload is not None else "")
+                    f", resuming from the last {topic}" if payload else "")
 
 
 def _terminate(children: dict[str, subprocess.Popen[bytes]]) -> bool:
