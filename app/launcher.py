@@ -6,7 +6,8 @@ RESTART_DELAY, the delay doubling up to MAX_RESTART_DELAY while it keeps dying w
 its start, and the others fly on; the dashboard is restarted the same way and never stops the flight.
 A restarted plant resumes from the last truth the stack published, not from its initial position,
 and a restarted estimator from the last estimate: `up` keeps the newest `truth` and `estimate`
-payloads its router session sees and hands the one a restarted node needs to it with --resume.
+payloads its router session sees and hands the one a restarted node needs to it with --resume (for a
+fleet, each vehicle's own, as --resume VEHICLE:HEX).
 
 Every blocking step listens to SIGINT, SIGTERM and SIGHUP: a client waiting for its router retries in
 the open with a line saying what it waits for, and stops at once when asked.
