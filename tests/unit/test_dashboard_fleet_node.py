@@ -3,6 +3,7 @@ the scene holds every vehicle, the picker moves the plots and controls to anothe
 
 from __future__ import annotations
 
+import http.client
 import urllib.request
 from dataclasses import replace
 
@@ -41,3 +42,25 @@ def test_the_fleet_dashboard_serves_every_vehicle_and_the_picker_follows_another
         assert dash.state is dash.fleet.states["uav2"] and dash.bus is buses[2]
         assert (dash.controls.setpoint_x.value, dash.controls.setpoint_y.value) == fleet[2].controller.reference[:2]
         assert "uav2" in dash.picker_md.content
+
+
+def test_a_fleet_dashboard_behind_a_token_serves_only_requests_that_carry_it() -> None:
+    from uwbquad.dashboard.gate import new_token
+    from uwbquad.dashboard.node import GatedDashboard
+
+    fleet = list(grid_fleet(StackConfig(), 2).fleet())
+    loop = SimLoop(0)
+    buses: list[Bus] = [loop.bus("dashboard", Keys(v.root, v.vehicle)) for v in fleet]
+    token = new_token()
+    with build_fleet_dashboard(buses, fleet, "127.0.0.1", 0, token=token) as dash:
+        assert isinstance(dash, GatedDashboard) and isinstance(dash.dashboard, FleetDashboard)
+        def status(path: str) -> int:
+            conn = http.client.HTTPConnection("127.0.0.1", dash.port, timeout=30)
+            try:
+                conn.request("GET", path)
+                return conn.getresponse().status
+            finally:
+                conn.close()
+
+        assert status(f"/?token={token}") == 303  # in: the gate sets its cookie and sends the page
+        assert status("/") == 401
