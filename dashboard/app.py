@@ -83,7 +83,7 @@ class Dashboard:
         self._rate_mark = (0, time.monotonic())  # (frames, wall) at the last status update
         self._last_push: dict[str, float] = {}
 
-        self.server = viser.ViserServer(host=host, port=port, label=f"uwbquad {cfg.vehicle}", verbose=False)
+        self.server = viser.ViserServer(host=host, port=port, label=self._label(), verbose=False)
         try:
             self._build_page()
         except BaseException:
@@ -96,6 +96,10 @@ class Dashboard:
 
         self._attach()
         bus.every(scale / SCENE_HZ, self._tick)
+
+    def _label(self) -> str:
+        """The page's title."""
+        return f"uwbquad {self.cfg.vehicle}"
 
     @property
     def url(self) -> str:
@@ -333,6 +337,9 @@ class FleetDashboard(Dashboard):
         self.fleet = FleetState(self.cfgs, mission_start=buses[0].mission_start, time_scale=scale)
         super().__init__(buses[0], cfgs[0], host=host, port=port, time_scale=time_scale)
         self.state = self.fleet.state  # the base built its own: the fleet's selected one stands
+
+    def _label(self) -> str:
+        return f"uwbquad fleet of {len(self.cfgs)}"
 
     def _attach(self) -> None:
         self.state = self.fleet.state
