@@ -122,6 +122,20 @@ def writable_file(path: str | Path, flag: str) -> Path:
     return p
 
 
+def _fleet(cfg: StackConfig, ns: argparse.Namespace) -> StackConfig:
+    """cfg with --vehicles N laid out on the grid (common.config.grid_fleet), when given."""
+    from uwbquad.common.config import grid_fleet
+
+    vehicles = getattr(ns, "vehicles", None)
+    return cfg if vehicles is None else grid_fleet(cfg, vehicles)
+
+
+def _add_vehicles_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vehicles", type=positive_int, default=None, metavar="N",
+                   help="fly N vehicles uav0..uavN-1 on a grid in the room (common.config.grid_fleet); "
+                        "default: the configuration's [[vehicles]], or its one vehicle")
+
+
 def _cfg_sets(ns: argparse.Namespace, key: str) -> bool:
     return any(item.partition(":")[0].strip() == key for item in ns.cfg)
 
@@ -170,12 +184,15 @@ def _cmd_up(ns: argparse.Namespace) -> int:
                           "(or this manifest) it hosts none")
     if ns.connect:
         machine = replace(machine, connect=ns.connect[0])
-    cfg = _config(config)
+    cfg = _fleet(_config(config), ns)
+    if ns.record and cfg.vehicles:
+        raise ConfigError("--record records one vehicle; a fleet is not recorded yet")
     recorder = _record_child(ns, config, machine.endpoint) if ns.record else None
     try:
         return up(cfg, Path(config).resolve() if config else None, machine, router_conf,
                   connect=ns.connect, mission_start=ns.mission_start, stop=stop,
-                  allow_remote=ns.allow_remote, token=_dashboard_token(ns) if machine.dashboard else None)
+                  allow_remote=ns.allow_remote, token=_dashboard_token(ns) if machine.dashboard else None,
+                  vehicles=ns.vehicles)
     finally:
         if recorder is not None:
             _stop_child(recorder)
@@ -217,12 +234,12 @@ def _cmd_run(ns: argparse.Namespace) -> int:
     stop = StopRequest().install()  # before the heavy imports, so a signal while starting is honoured
     from uwbquad.app.launcher import run_service
 
-    cfg = _config(ns.config)
+    cfg = _fleet(_config(ns.config), ns)
     conf = _zenoh_conf(ns)
     return run_service(ns.service, cfg, conf, time_scale=ns.time_scale, epoch=ns.epoch,
                        mission_start=ns.mission_start, stop=stop,
                        dashboard_bind=(ns.host, ns.port), ready_fd=ns.ready_fd, parent_pid=ns.parent,
-                       retry=not _cfg_sets(ns, "connect/timeout_ms"), resume=ns.resume,
+                       retry=not _cfg_sets(ns, "connect/timeout_ms"), resume=_resumes(ns.resume),
                        allow_remote=ns.allow_remote,
                        token=_dashboard_token(ns) if ns.service == str(NodeName.DASHBOARD) else None)
 
@@ -247,18 +264,38 @@ def _cmd_sim(ns: argparse.Namespace) -> int:
 
     from uwbquad.flight.sim import simulate, write_outputs
 
-    cfg = _config(ns.config)
+    cfg = _fleet(_config(ns.config), ns)
     out = writable_dir(ns.out, "--out")
     if ns.seed is not None:
         cfg = replace(cfg, seed=ns.seed)
     if ns.estimator is not None:
         cfg = replace(cfg, estimator=replace(cfg.estimator, kind=ns.estimator))
+    if cfg.vehicles:
+        if ns.record:
+            raise ConfigError("--record records one vehicle; a fleet is not recorded yet")
+        return _sim_fleet(cfg, ns.seconds, out)
     record = writable_file(ns.record, "--record") if ns.record else None
     result = simulate(cfg, ns.seconds, record=record)
     write_outputs(result, out, cfg, ns.seconds)
     shown = {k: v for k, v in result.summary.items() if k != "dropped"}
     print(json.dumps(shown, indent=2, sort_keys=True))
     print(f"wrote {out / 'flight.csv'} and {out / 'summary.json'}" + (f" and {record}" if record else ""))
+    return 0
+
+
+def _sim_fleet(cfg: StackConfig, seconds: float, out: Path) -> int:
+    """`sim` of a fleet: OUT/<vehicle>/flight.csv and summary.json per vehicle, a line each printed."""
+    from uwbquad.flight.sim import simulate_fleet, write_outputs
+
+    results = simulate_fleet(cfg, seconds)
+    print(f"{'vehicle':<8} {'setpoint x, y (m)':<18} {'final error (m)':>15} {'rmse est-true (m)':>17}")
+    for vcfg in cfg.fleet():
+        res = results[vcfg.vehicle]
+        write_outputs(res, out / vcfg.vehicle, vcfg, seconds)
+        ref = vcfg.controller.reference
+        print(f"{vcfg.vehicle:<8} {f'{ref[0]:.2f}, {ref[1]:.2f}':<18} {res.summary['final_position_error']:>15.3f} "
+              f"{res.summary['rmse_est_vs_true']:>17.3f}")
+    print(f"wrote {out}/<vehicle>/flight.csv and summary.json for {len(results)} vehicles")
     return 0
 
 
@@ -280,7 +317,9 @@ def _cmd_record(ns: argparse.Namespace) -> int:
     with session:
         stats = record_session(session, cfg, out, stop.event, time_scale=ns.time_scale, epoch=ns.epoch or 0.0)
     print(f"uwbquad record: wrote {out}: {sum(stats.raw.values())} messages on {len(stats.raw)} keys"
-          + (f", {stats.undecodable} undecodable" if stats.undecodable else ""), flush=True)
+          + (f", {stats.undecodable} undecodable" if stats.undecodable else "")
+          + (f"; {stats.dropped_messages} messages ({stats.dropped_bytes} bytes) left out, the writer being behind"
+             if stats.dropped else ""), flush=True)
     return 0
 
 
@@ -339,17 +378,24 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
         line += (f"; horizontal error against the recorded truth: RMSE {err['rmse_m']:.3f} m, median "
                  f"{err['median_m']:.3f} m, p95 {err['p95_m']:.3f} m over {err['n']} estimates")
     print(line)
+    fix = s.get("fix_error")
+    if fix and fix.get("n"):
+        print(f"uwbquad replay: the per-epoch least-squares fix against the same truth: RMSE {fix['rmse_m']:.3f} m, "
+              f"median {fix['median_m']:.3f} m, p95 {fix['p95_m']:.3f} m over {fix['n']} fixes")
     skipped = sum(result.skipped.values())
     if skipped:
         first = f" (first: {s['first_skipped']})" if s.get("first_skipped") else ""
         print(f"uwbquad replay: skipped {skipped} invalid entries: "
               + ", ".join(f"{n} {why}" for why, n in sorted(result.skipped.items())) + first)
+    if s.get("dropped_by_recorder"):
+        print(f"uwbquad replay: the recorder left out {s['dropped_by_recorder']} messages (its writer was behind)")
     if s.get("cut"):
         print(f"uwbquad replay: the recording is cut short ({s['cut']}): replayed up to its last complete chunk")
     vs = s.get("vs_recorded")
     if vs and vs.get("max_abs_diff_m") is not None:
-        print(f"uwbquad replay: against the recorded estimates: {vs['matched']} matched, largest difference "
-              f"{vs['max_abs_diff_m']:.3g} m")
+        print(f"uwbquad replay: against the recorded estimates: {vs['matched']} of {vs['recorded']} matched by "
+              f"stamp, largest difference {vs['max_abs_diff_m']:.3g} m in x, y and {vs['max_abs_state_diff']:.3g} "
+              "over the state and covariance")
     print("wrote " + ", ".join(str(p) for p in written))
     return (130 if stop.signum == signal.SIGINT else 0) if stop.event.is_set() else 0
 
@@ -382,6 +428,8 @@ def _cmd_bench(ns: argparse.Namespace) -> int:
 
         print(report(run_perf(ns.quick, Path(ns.json) if ns.json else None)))
         return 0
+    if ns.bench == "fleet":
+        return _bench_fleet(ns)
     writable_dir(ns.out, "--out")  # before the flights, so that a bad path loses nothing
     from uwbquad.bench.executors import open_executor
 
@@ -418,6 +466,33 @@ def _bench_montecarlo(ns: argparse.Namespace, executor: Executor) -> int:
                             q_integrals=sigma.parse_grid(ns.q_integrals, sigma.Q_INTEGRALS, "--q-integrals"),
                             rounds=ns.rounds, seconds=ns.seconds, config=config, executor=executor)
     print(sigma.report(sweep, out))
+    return 0
+
+
+def _counts(text: str | None, default: tuple[int, ...], flag: str) -> tuple[int, ...]:
+    if text is None:
+        return default
+    try:
+        counts = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ConfigError(f"{flag} must be comma-separated whole numbers, got {text!r}") from None
+    if not counts:
+        raise ConfigError(f"{flag} lists no vehicle count")
+    return counts
+
+
+def _bench_fleet(ns: argparse.Namespace) -> int:
+    from uwbquad.bench import fleet
+
+    if ns.json:
+        writable_file(ns.json, "--json")
+    steps = _counts(ns.steps, fleet.STEPS, "--steps")
+    sim_steps = _counts(ns.sim_steps, fleet.SIM_STEPS, "--sim-steps")
+    res = fleet.run_fleet(steps, sim_steps, window=ns.window, sim_seconds=ns.sim_seconds, profile=ns.profile,
+                          zenoh=not ns.no_zenoh, cfg=_config(ns.config))
+    print(fleet.report(res))
+    if ns.json:
+        fleet.write_json(res, Path(ns.json))
     return 0
 
 
@@ -484,11 +559,28 @@ def _hex_bytes(text: str) -> bytes:
         raise argparse.ArgumentTypeError(f"not hexadecimal bytes: {text[:20]!r}") from None
 
 
+def _resume_arg(text: str) -> tuple[str, bytes]:
+    """HEX (the one vehicle's payload) or VEHICLE:HEX (a fleet's vehicle's)."""
+    vehicle, _, data = text.rpartition(":")
+    return vehicle, _hex_bytes(data)
+
+
+def _resumes(items: list[tuple[str, bytes]] | None) -> bytes | dict[str, bytes] | None:
+    if not items:
+        return None
+    if len(items) == 1 and not items[0][0]:
+        return items[0][1]
+    if any(not vehicle for vehicle, _ in items):
+        raise ConfigError("--resume: a fleet's payloads each name their vehicle (VEHICLE:HEX)")
+    return dict(items)
+
+
 def _add_supervision_args(p: argparse.ArgumentParser) -> None:
     # How `up` watches its children; not for people.
     p.add_argument("--ready-fd", type=nonneg_int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--parent", type=positive_int, default=None, help=argparse.SUPPRESS)
-    p.add_argument("--resume", type=_hex_bytes, default=None, help=argparse.SUPPRESS)  # a restarted node's last state
+    # A restarted node's last state: HEX, or VEHICLE:HEX once per vehicle of a fleet.
+    p.add_argument("--resume", type=_resume_arg, action="append", default=None, help=argparse.SUPPRESS)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -520,6 +612,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_dashboard_bind_args(p)
     p.add_argument("--machine", metavar="FILE",
                    help="a launch manifest (deploy/machines/*.toml): run only what it lists")
+    _add_vehicles_arg(p)
     p.add_argument("--record", metavar="FILE.mcap", default=None,
                    help="also record every message of the vehicle to this MCAP file (uwbquad record)")
     add_zenoh_args(p, default_mode="router")
@@ -536,6 +629,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_epoch_arg(p)
     _add_mission_start_arg(p)
     _add_dashboard_bind_args(p, only="dashboard only: ")
+    _add_vehicles_arg(p)
     _add_supervision_args(p)
     add_zenoh_args(p, default_mode="client")
     p.set_defaults(func=_cmd_run)
@@ -547,6 +641,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_epoch_arg(p)
     _add_mission_start_arg(p)
     _add_dashboard_bind_args(p)
+    _add_vehicles_arg(p)
     _add_supervision_args(p)
     add_zenoh_args(p, default_mode="client")
     p.set_defaults(func=lambda ns: _cmd_run(argparse.Namespace(**vars(ns), service=str(NodeName.DASHBOARD))))
@@ -571,6 +666,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=nonneg_int, default=None, help="noise seed (default: the configuration's)")
     p.add_argument("--estimator", choices=[str(k) for k in EstimatorKind], default=None,
                    help="estimator kind (default: the configuration's)")
+    _add_vehicles_arg(p)
     p.add_argument("--out", default="out/sim", metavar="DIR", help="folder for flight.csv and summary.json")
     p.add_argument("--record", metavar="FILE.mcap", default=None,
                    help="also record every message of the flight to this MCAP file")
@@ -595,7 +691,8 @@ def build_parser() -> argparse.ArgumentParser:
                             "recorded flight; FILE is an MCAP recording of uwbquad or a range-log folder "
                             "(docs/RECORDINGS.md). Writes OUT/estimates.csv and OUT/summary.json and, where the "
                             "recording has truth, the error's RMSE, median and p95 and OUT/error.png and "
-                            "OUT/trajectory.png.")
+                            "OUT/trajectory.png. A range log without --config is replayed with the range "
+                            "estimator tuned for real, uncalibrated radios (docs/RECORDINGS.md).")
     p.add_argument("file", metavar="FILE", help="an MCAP recording, or a range-log folder")
     p.add_argument("--estimator", choices=[str(k) for k in EstimatorKind], default=None,
                    help="estimator kind (default: the recorded one; a range log: the configuration's)")
@@ -618,11 +715,24 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--out", required=True, metavar="DIR", help="the range-log folder to write")
     p.set_defaults(func=_cmd_convert)
 
-    p = command(sub, "bench", help="benchmarks: perf, paper, sigma, nlos, faults")
+    p = command(sub, "bench", help="benchmarks: perf, fleet, paper, sigma, nlos, faults")
     bench = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
     bp = command(bench, "perf", help="end-to-end speeds and latencies, with ratios measured in one run")
     bp.add_argument("--json", metavar="FILE", help="also write the figures to this file")
     bp.add_argument("--quick", action="store_true", help="fewer repetitions")
+    bp = command(bench, "fleet", help="how many vehicles hold real time over zenoh, and the deterministic speed of N")
+    _add_config_arg(bp)
+    bp.add_argument("--steps", default=None, metavar="LIST",
+                    help="comma-separated vehicle counts flown over zenoh until one does not hold "
+                         "(default 1,2,5,10,20,50,100)")
+    bp.add_argument("--sim-steps", default=None, metavar="LIST",
+                    help="comma-separated vehicle counts timed on the deterministic transport (default 1,5,10,20,50)")
+    bp.add_argument("--window", type=positive_seconds, default=10.0, help="s of wall time measured per zenoh step")
+    bp.add_argument("--sim-seconds", type=positive_seconds, default=10.0,
+                    help="simulated s of each deterministic flight")
+    bp.add_argument("--profile", action="store_true", help="also profile the deterministic 50-vehicle flight")
+    bp.add_argument("--no-zenoh", action="store_true", help="the deterministic part only")
+    bp.add_argument("--json", metavar="FILE", help="also write the figures to this file")
     bp = command(bench, "paper", help="reproduce Table II and Figures 4-5")
     _add_config_arg(bp)
     bp.add_argument("--seeds", type=at_least_two, default=None,

@@ -6,7 +6,8 @@ RESTART_DELAY, the delay doubling up to MAX_RESTART_DELAY while it keeps dying w
 its start, and the others fly on; the dashboard is restarted the same way and never stops the flight.
 A restarted plant resumes from the last truth the stack published, not from its initial position,
 and a restarted estimator from the last estimate: `up` keeps the newest `truth` and `estimate`
-payloads its router session sees and hands the one a restarted node needs to it with --resume.
+payloads its router session sees and hands the one a restarted node needs to it with --resume (for a
+fleet, each vehicle's own, as --resume VEHICLE:HEX).
 
 Every blocking step listens to SIGINT, SIGTERM and SIGHUP: a client waiting for its router retries in
 the open with a line saying what it waits for, and stops at once when asked.
@@ -26,8 +27,9 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -43,7 +45,8 @@ from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import TOPIC_MESSAGES, decode
 from uwbquad.common.vocabulary import NodeName, ServiceName
 from uwbquad.dashboard.gate import TOKEN_ENV
-from uwbquad.flight.nodes import build_node, check_port_free
+from uwbquad.flight.nodes import build_node, check_port_free, port_taken_message
+from uwbquad.services.graph import link_seed
 
 log = logging.getLogger(__name__)
 
@@ -160,15 +163,19 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
                 epoch: float | None = None, mission_start: float | None = None,
                 stop: StopRequest | threading.Event | None = None,
                 dashboard_bind: tuple[str, int] = ("127.0.0.1", 8080), ready_fd: int | None = None,
-                parent_pid: int | None = None, retry: bool = True, resume: bytes | None = None,
+                parent_pid: int | None = None, retry: bool = True,
+                resume: bytes | Mapping[str, bytes] | None = None,
                 allow_remote: bool = False, token: str | None = None) -> int:
     """Run node `name` on a zenoh session until `stop` (default: SIGINT, SIGTERM or SIGHUP in the main
     thread). A client retries until its router answers (retry=False: zenoh's own connect timeout
     stands). `mission_start`: bus time (s) the mission began (`uwbquad up` passes its own); default now.
     ready_fd: write "NAME URL" there once the node runs (how `up` learns it serves). resume: the
     payload a restarted node continues from (RESUMES_FROM: a plant's last truth, an estimator's last
-    estimate) instead of starting afresh. token: the dashboard serves behind a token gate
-    (dashboard/gate.py); its address with the token is printed once unless `up` prints it."""
+    estimate) instead of starting afresh; for a fleet, a payload per vehicle id (vehicles left out
+    start afresh). token: the dashboard serves behind a token gate (dashboard/gate.py); its address
+    with the token is printed once unless `up` prints it.
+    A fleet (cfg.vehicles): this one process hosts node `name` of every vehicle, each on its own bus
+    view of one session (ZenohBus.view), all spun by one thread; the dashboard shows them all."""
     node_name = NodeName(name)
     if parent_pid is not None:
         _die_with_parent(parent_pid)
@@ -191,36 +198,85 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
     if session is None:
         log.info("%s stopped before it connected", node_name)
         return 0
+    fleet = cfg.fleet()
+    resumes = _resumes(resume, fleet)
     with contextlib.ExitStack() as running:
         running.callback(session.close)
-        bus = running.enter_context(ZenohBus.from_config(who, cfg, session=session, time_scale=time_scale,
+        bus = running.enter_context(ZenohBus.from_config(who, fleet[0], session=session, time_scale=time_scale,
                                                          epoch=epoch, mission_start=mission_start))
+        # Views close before the bus whose session and thread they share (the ExitStack unwinds LIFO).
+        buses = [bus, *(running.enter_context(bus.view(who, v, seed=link_seed(cfg.seed, k)))
+                        for k, v in enumerate(fleet[1:], 1))]
         if mission_start is None:
             log.info("%s: the mission starts now, at bus time %r s (pass --mission-start to join another)",
                      who, bus.mission_start)
-        node = running.enter_context(build_node(node_name, bus, cfg, host=dashboard_bind[0], port=dashboard_bind[1],
-                                                allow_remote=allow_remote, token=token))
-        if resume is not None:
+        node: Any
+        nodes: dict[str, Any] = {}  # vehicle -> its node (a fleet's dashboard is one node for all)
+        if node_name is NodeName.DASHBOARD and len(fleet) > 1:
+            node = running.enter_context(_build_fleet_dashboard(buses, fleet, dashboard_bind, allow_remote, token))
+        else:
+            node = running.enter_context(build_node(node_name, bus, fleet[0], host=dashboard_bind[0],
+                                                    port=dashboard_bind[1], allow_remote=allow_remote, token=token,
+                                                    fleet=len(fleet)))
+            nodes[fleet[0].vehicle] = node
+            for k, (view, vcfg) in enumerate(zip(buses[1:], fleet[1:], strict=True), 1):
+                nodes[vcfg.vehicle] = running.enter_context(build_node(node_name, view, vcfg, vehicle=k,
+                                                                       fleet=len(fleet)))
+        if resumes:
             topic = RESUMES_FROM.get(node_name)
             if topic is None:
                 raise ConfigError(f"--resume is for {', '.join(RESUMES_FROM)}, not the {node_name}")
-            try:
-                node.resume(decode(resume, TOPIC_MESSAGES[topic]))
-            except MessageError as exc:
-                raise ConfigError(f"--resume: not a {topic} message: {exc}") from None
+            for vehicle, payload in resumes.items():
+                try:
+                    nodes[vehicle].resume(decode(payload, TOPIC_MESSAGES[topic]))
+                except MessageError as exc:
+                    raise ConfigError(f"--resume: not a {topic} message: {exc}") from None
         url = ""
         if node_name is NodeName.DASHBOARD:
             url = served_url(dashboard_bind[0], int(node.port), token)
             log.info("dashboard serving on %s", served_url(dashboard_bind[0], int(node.port)))
             if token and ready_fd is None:
                 print(f"dashboard: {url}", flush=True)
-        log.info("%s running for vehicle %s under %s/%s", node_name, cfg.vehicle, cfg.root, cfg.vehicle)
+        log.info("%s running for %s under %s/", node_name, _vehicles_text(fleet), cfg.root)
         if ready_fd is not None:
             os.write(ready_fd, f"{node_name} {url}\n".encode())
             os.close(ready_fd)
         _spin_off_main_thread(bus, stop, who)
     log.info("%s stopped", node_name)
     return 0
+
+
+def _resumes(resume: bytes | Mapping[str, bytes] | None, fleet: Sequence[StackConfig]) -> dict[str, bytes]:
+    """What each vehicle's node continues from: `resume` is one vehicle's payload (bytes: the first
+    vehicle's) or a payload per vehicle id; a vehicle not in the fleet is refused."""
+    if resume is None:
+        return {}
+    if isinstance(resume, bytes):
+        return {fleet[0].vehicle: resume}
+    ids = [v.vehicle for v in fleet]
+    unknown = sorted(set(resume) - set(ids))
+    if unknown:
+        raise ConfigError(f"--resume names vehicles {unknown}, not in the fleet ({', '.join(ids)})")
+    return dict(resume)
+
+
+def _vehicles_text(fleet: Sequence[StackConfig]) -> str:
+    if len(fleet) == 1:
+        return f"vehicle {fleet[0].vehicle}"
+    return f"{len(fleet)} vehicles ({fleet[0].vehicle} to {fleet[-1].vehicle})"
+
+
+def _build_fleet_dashboard(buses: Sequence[ZenohBus], fleet: Sequence[StackConfig], bind: tuple[str, int],
+                           allow_remote: bool, token: str | None) -> contextlib.AbstractContextManager[object]:
+    from uwbquad.dashboard.node import build_fleet_dashboard
+
+    check_port_free(*bind, what="dashboard", flag="--port")
+    dashboard = build_fleet_dashboard(list(buses), list(fleet), bind[0], bind[1], allow_remote=allow_remote,
+                                      token=token)
+    if bind[1] and dashboard.port != bind[1]:  # a raced port is refused, as for one vehicle (flight.nodes)
+        dashboard.close()
+        raise ConfigError(port_taken_message(bind[1], bind[0], what="dashboard", flag="--port"))
+    return dashboard
 
 
 def _check_dashboard_host(host: str, allow_remote: bool) -> None:
@@ -275,7 +331,8 @@ def run_router(conf: zenoh.Config, stop: StopRequest | threading.Event | None = 
 
 def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, router_conf: zenoh.Config | None = None,
        *, connect: Sequence[str] = (), mission_start: float | None = None, stop: StopRequest | None = None,
-       ready_timeout: float = 60.0, allow_remote: bool = False, token: str | None = None) -> int:
+       ready_timeout: float = 60.0, allow_remote: bool = False, token: str | None = None,
+       vehicles: int | None = None) -> int:
     """Run what `machine` lists on this machine: a router in this process if it hosts one (router_conf,
     default: listening on machine.router_listen), and each node as its own OS process connected to
     `connect` (default: machine.endpoint). Prints the banner once every node runs; blocks until SIGINT,
@@ -283,7 +340,9 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
     Exit code: 130 after Ctrl-C, 0 after SIGTERM or SIGHUP, 1 when a node fails to start or does not
     stop cleanly. Every child gets one `mission_start` (bus time,
     s; default: MISSION_LEAD s of wall time from now). token: the dashboard's (passed to it in
-    TOKEN_ENV, never on a command line others can read); the banner prints its address with it."""
+    TOKEN_ENV, never on a command line others can read); the banner prints its address with it.
+    `vehicles`: the `--vehicles N` each child is given (cfg is then already common.config.grid_fleet's);
+    each node process hosts every vehicle."""
     stop = stop or StopRequest().install()
     whole_stack = set(machine.services) == set(ServiceName)
     if not whole_stack and machine.time_scale != 1.0:
@@ -307,8 +366,8 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
             if router is None:
                 return _stopped_code(stop)
             stack.callback(router.close)
-            keys = Keys(cfg.root, cfg.vehicle)
-            last_seen = _Latest(router, {topic: keys.key(topic) for topic in RESUMES_FROM.values()})
+            last_seen = _Latest(router, {(topic, v.vehicle): Keys(v.root, v.vehicle).key(topic)
+                                         for v in cfg.fleet() for topic in RESUMES_FROM.values()})
             stack.callback(last_seen.close)
         if machine.dashboard:
             check_port_free(machine.dashboard_host, machine.dashboard_port, what="dashboard", flag="--port")
@@ -321,6 +380,8 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
             common += ["--connect", endpoint]
         if config_path is not None:
             common += ["--config", str(config_path)]
+        if vehicles is not None:
+            common += ["--vehicles", str(vehicles)]
         if token:  # the children and their restarts (_Supervisor starts them with os.environ) inherit it
             os.environ[TOKEN_ENV] = token
         try:
@@ -337,13 +398,13 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
             where = (f"router on {machine.router_listen}" if machine.router_listen
                      else f"router at {machine.endpoint}")
             print(f"uwbquad up ({machine.name}): {where}; running {', '.join(names) or 'nothing else'}; "
-                  f"vehicle {cfg.vehicle} under {cfg.root}/")
+                  f"{_vehicles_text(cfg.fleet())} under {cfg.root}/")
             if machine.dashboard:
                 print(f"dashboard: {served_url(machine.dashboard_host, machine.dashboard_port, token)}")
             joining = f"--mission-start {mission_start!r}" + (f" --epoch {epoch!r}" if epoch else "")
             print(f"the mission starts at bus time {mission_start!r} s: processes that join it need {joining}")
             print("Ctrl-C stops everything", flush=True)
-            code = _Supervisor(children, commands, last_seen).watch(stop)
+            code = _Supervisor(children, commands, last_seen, fleet=bool(cfg.vehicles)).watch(stop)
         if not _terminate(children):
             code = 1
     print(f"uwbquad up: stopped (exit code {code})", flush=True)
@@ -388,17 +449,21 @@ def _await_ready(children: dict[str, subprocess.Popen[bytes]], read_end: int, st
 
 
 class _Latest:
-    """The newest payload of each topic, seen by `up`'s own router session (kept as bytes: the zenoh
-    callback does no work), for a restarted node to resume from."""
+    """The newest payload of each (topic, vehicle), seen by `up`'s own router session (kept as bytes:
+    the zenoh callback does no work), for a restarted node to resume from."""
 
-    def __init__(self, session: zenoh.Session, keys: dict[Topic, str]) -> None:
-        self.payloads: dict[Topic, bytes] = {}
-        self._subs = [session.declare_subscriber(key, self._keeper(topic)) for topic, key in keys.items()]
+    def __init__(self, session: zenoh.Session, keys: dict[tuple[Topic, str], str]) -> None:
+        self.payloads: dict[tuple[Topic, str], bytes] = {}
+        self._subs = [session.declare_subscriber(key, self._keeper(what)) for what, key in keys.items()]
 
-    def _keeper(self, topic: Topic) -> Callable[[zenoh.Sample], None]:
+    def _keeper(self, what: tuple[Topic, str]) -> Callable[[zenoh.Sample], None]:
         def keep(sample: zenoh.Sample) -> None:
-            self.payloads[topic] = sample.payload.to_bytes()
+            self.payloads[what] = sample.payload.to_bytes()
         return keep
+
+    def of(self, topic: Topic) -> dict[str, bytes]:
+        """Vehicle id -> the newest payload of `topic` from it."""
+        return {vehicle: payload for (t, vehicle), payload in list(self.payloads.items()) if t is topic}
 
     def close(self) -> None:
         for sub in self._subs:
@@ -410,8 +475,9 @@ class _Supervisor:
     """Restarts a child that dies by itself, with backoff (module docstring); the rest fly on."""
 
     def __init__(self, children: dict[str, subprocess.Popen[bytes]], commands: dict[str, list[str]],
-                 latest: _Latest | None) -> None:
+                 latest: _Latest | None, *, fleet: bool = False) -> None:
         self.children, self.commands, self.latest = children, commands, latest
+        self.fleet = fleet  # resume as --resume VEHICLE:HEX, one per vehicle
         now = time.monotonic()
         self.started = dict.fromkeys(children, now)
         self.delay = dict.fromkeys(children, RESTART_DELAY)
@@ -445,14 +511,18 @@ class _Supervisor:
                   self.lived[name])
         cmd = list(self.commands[name])
         topic = RESUMES_FROM.get(NodeName(name))
-        payload = self.latest.payloads.get(topic) if self.latest is not None and topic is not None else None
-        if payload is not None:
-            cmd += ["--resume", payload.hex()]
+        payloads = self.latest.of(topic) if self.latest is not None and topic is not None else {}
+        if self.fleet:
+            for vehicle, data in payloads.items():
+                cmd += ["--resume", f"{vehicle}:{data.hex()}"]
+        elif payloads:
+            cmd += ["--resume", next(iter(payloads.values())).hex()]
+        payload = bool(payloads)
         self.children[name] = subprocess.Popen(cmd, env=dict(os.environ, PYTHONUNBUFFERED="1"))
         self.started[name] = time.monotonic()
         self.restarts[name] += 1
         log.warning("uwbquad up: %s restarted (restart %d)%s", name, self.restarts[name],
-                    f", resuming from the last {topic}" if payload is not None else "")
+                    f", resuming from the last {topic}" if payload else "")
 
 
 def _terminate(children: dict[str, subprocess.Popen[bytes]]) -> bool:

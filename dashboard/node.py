@@ -7,12 +7,13 @@ result is a context manager (and has close()) that stops the web server when the
 from __future__ import annotations
 
 import ipaddress
+from collections.abc import Callable
 from typing import Any
 
 from uwbquad.common.bus.base import Bus
 from uwbquad.common.config import StackConfig
 from uwbquad.common.errors import ConfigError
-from uwbquad.dashboard.app import Dashboard
+from uwbquad.dashboard.app import Dashboard, FleetDashboard
 from uwbquad.dashboard.gate import TokenGate, check_token
 
 DEFAULT_HOST = "127.0.0.1"  # loopback: the page controls the vehicle, so it is not served outside by default
@@ -72,13 +73,27 @@ def build_dashboard(bus: Bus, cfg: StackConfig, host: str = DEFAULT_HOST, port: 
     `token`: viser then serves loopback on a free port and a TokenGate (dashboard/gate.py) serves
     host:port, passing only requests that carry the token."""
     check_dashboard_host(host, allow_remote)
+    return _served(lambda h, p: Dashboard(bus, cfg, host=h, port=p), host, port, token)
+
+
+def build_fleet_dashboard(buses: list[Bus], cfgs: list[StackConfig], host: str = DEFAULT_HOST,
+                          port: int = DEFAULT_PORT, *, allow_remote: bool = False,
+                          token: str | None = None) -> Dashboard | GatedDashboard:
+    """build_dashboard for a fleet: one bus per vehicle config (StackConfig.fleet() order), the same
+    host rules and token gate."""
+    check_dashboard_host(host, allow_remote)
+    return _served(lambda h, p: FleetDashboard(buses, cfgs, host=h, port=p), host, port, token)
+
+
+def _served(make: Callable[[str, int], Dashboard], host: str, port: int,
+            token: str | None) -> Dashboard | GatedDashboard:
     if token is None:
         if not is_loopback(host):
             raise ConfigError(f"dashboard host {host!r} is reachable from other machines: it needs a token "
                               "(--token, or --allow-remote without one to have one generated)")
-        return Dashboard(bus, cfg, host=host, port=port)
+        return make(host, port)
     check_token(token)
-    inner = Dashboard(bus, cfg, host="127.0.0.1", port=0)
+    inner = make("127.0.0.1", 0)
     try:
         gate = TokenGate(host, port, ("127.0.0.1", inner.port), token)
     except BaseException:

@@ -4,7 +4,11 @@ Two kinds of recording:
 - an MCAP recording of this project (flight.mcap_io): its recorded IMU, command, UWB fix, estimator
   command and link command payloads are put back on the bus, byte for byte, each at the bus time it
   was recorded, so the estimator service (the recorded kind and tuning, or another) runs on exactly
-  the flight that was flown; the recorded truth is what its estimates are scored against;
+  the flight that was flown; the recorded truth is what its estimates are scored against. The order
+  is the one the live estimator took them in (`live_order`): each recorded Estimate and AnchorHealthSet
+  names the latest IMU sample and command it was made with, so an IMU sample or command that reached
+  the recorder on the other side of a fix (or range set) than it reached the estimator is moved
+  across it;
 - a range log (flight.rangelog): the ranges are gathered into epochs of one UWB period (the latest
   range of each anchor in (t - h, t], epochs at t0 + k h, h = 1 / uwb.rate_hz) and each epoch is
   published as a RangeSet and multilaterated (services.uwb.multilateration: 3d, or 2.5d at the
@@ -12,7 +16,10 @@ Two kinds of recording:
   UwbFix the paper's estimators take; the anchors are published as an AnchorLayout first (TDoA rows:
   flight.tdoa_replay, each difference at its stamp and a TDoA fix per epoch). A range log
   has no IMU or command: the attitude is taken as level with yaw 0 and the command as 0, so what is
-  evaluated is the horizontal position.
+  evaluated is the horizontal position. The range estimator (range_mcc) runs on the generic
+  constant-velocity model, in 2D at the fix's altitude when the fix is 2.5D, else in 3D
+  (`range_log_config`); without a configuration it is tuned for real, uncalibrated radios
+  (RANGE_LOG_TUNING). The per-epoch fixes are scored against the truth beside the estimates.
 
 Either way the replay runs on a SimLoop: `time_scale` None runs as fast as the CPU allows (--fast),
 a number paces the loop to the wall clock (bus s per wall s), which a dashboard needs to follow it.
@@ -22,6 +29,7 @@ interpolated linearly in time.
 
 from __future__ import annotations
 
+import bisect
 import csv
 import json
 import logging
@@ -39,9 +47,20 @@ from uwbquad.common.bus.sim_bus import SimBus, SimLoop
 from uwbquad.common.config import StackConfig, from_dict
 from uwbquad.common.errors import ConfigError, GeometryError, MessageError
 from uwbquad.common.keys import Keys, Topic
-from uwbquad.common.messages import AnchorLayout, Estimate, RangeSet, TruthState, UwbFix, decode
+from uwbquad.common.messages import (
+    SCHEMA_VERSION,
+    AnchorHealthSet,
+    AnchorLayout,
+    Command,
+    Estimate,
+    ImuSample,
+    RangeSet,
+    TruthState,
+    UwbFix,
+    decode,
+)
 from uwbquad.common.model import PSI, X_DOT, Y_DOT, X, Y
-from uwbquad.common.vocabulary import EstimatorKind, FixMode
+from uwbquad.common.vocabulary import EstimatorKind, FixMode, RangeMotion
 from uwbquad.flight.mcap_io import WIRE_ENCODING, read_recording, topic_of
 from uwbquad.flight.rangelog import RangeLog, RecordingError, is_range_log, read_range_log
 from uwbquad.services.graph import build_service
@@ -125,6 +144,28 @@ def _with_estimator(cfg: StackConfig, estimator: str | None) -> StackConfig:
 
 Observer = Callable[[SimBus, StackConfig], Any]
 
+# The range estimator's tuning for a range log replayed without a configuration: recorded ranges come
+# from real radios, not from the stack's emulator (whose defaults say a calibrated line-of-sight link).
+# range_std: the LIAS links' robust noise against motion capture is 0.054 to 0.072 m; range_accel_noise:
+# a hand-pushed trolley or a walking person, not a hovering vehicle; range_bias_prior_std: uncalibrated
+# radios read 0.1 to 0.3 m long per link (antenna delays), so each bias starts at N(0, 0.3^2) m^2, which
+# is also what lets the start's fix check (range_core.py) accept a fix whose ranges all read long.
+# These are the settings of tests/unit/test_range_filter_real_data.py, chosen before its errors were
+# measured (its docstring gives the sensitivity); docs/RECORDINGS.md.
+RANGE_LOG_TUNING: dict[str, Any] = {"range_std": 0.06, "range_accel_noise": 1.0, "range_bias_prior_std": 0.3}
+
+
+def range_log_config(cfg: StackConfig | None, fix_mode: str, altitude: float) -> StackConfig:
+    """The configuration a range log is replayed with: `cfg` (default: the stack's defaults with
+    RANGE_LOG_TUNING), its range estimator on the constant-velocity model (a log has no IMU), in 2D at
+    `altitude` (m) for a 2.5D fix, else in 3D."""
+    base = cfg or StackConfig()
+    tuning = {} if cfg is not None else RANGE_LOG_TUNING
+    two_d = fix_mode == FixMode.TWO_HALF_D
+    est = replace(base.estimator, **tuning, range_motion=RangeMotion.CONSTANT_VELOCITY, range_dim=2 if two_d else 3,
+                  range_altitude=altitude if two_d else base.estimator.range_altitude)
+    return replace(base, estimator=est)
+
 
 def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: float | None = None,
                 cfg: StackConfig | None = None, observe: Observer | None = None,
@@ -137,6 +178,9 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
     meta = rec.metadata
     if "root" not in meta or "vehicle" not in meta:
         raise RecordingError(f"{rec.path}: an MCAP file, but not a uwbquad recording (no 'uwbquad' metadata)")
+    if meta.get("schema_version") != str(SCHEMA_VERSION):
+        raise RecordingError(f"{rec.path}: recorded with message schema {meta.get('schema_version', '?')}; this "
+                             f"uwbquad reads schema {SCHEMA_VERSION} only (common/messages.py): record it again")
     keys = Keys(meta["root"], meta["vehicle"])
     if cfg is None:
         cfg = from_dict(StackConfig, json.loads(meta["config"])) if "config" in meta else StackConfig()
@@ -163,14 +207,15 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
     fix_key = keys.key(Topic.FIX)
     left_out = 0
     end = start
-    for m in wire:
-        t = m.log_time / 1e9
+    moved = 0
+    for m, t, was_moved in live_order(wire, keys):
         end = max(end, t)
         topic, msg_type = topic_of(keys, m.channel)
         if m.channel == fix_key and m.log_time < first_fix:
             left_out += 1
         elif m.channel in replayed:
             loop.schedule(t, loop.inject, m.channel, m.data)
+            moved += was_moved
         if msg_type in (TruthState, Estimate):
             try:
                 msg = decode(m.data, msg_type)
@@ -196,10 +241,88 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
         "source": "mcap", "recording": str(rec.path), "estimator": str(cfg.estimator.kind),
         "recorded_estimator": meta.get("estimator", ""), "estimates": len(table),
         "horizontal_error": _error_metrics(table[:, 11]) if truth is not None else None,
-        "skipped": skipped, "cut": rec.cut, "fixes_before_the_recorded_start": left_out,
-        "vs_recorded": _vs_recorded(collector.rows, recorded),
+        "skipped": skipped, "cut": rec.cut, "dropped_by_recorder": rec.dropped_by_recorder,
+        "fixes_before_the_recorded_start": left_out,
+        "reordered_as_consumed": moved, "vs_recorded": _vs_recorded(collector.rows, recorded),
     }
     return ReplayResult("mcap", str(cfg.estimator.kind), table, summary, skipped)
+
+
+def _stamp(m: Any, msg_type: type[Any]) -> float | None:
+    try:
+        return float(decode(m.data, msg_type).stamp)
+    except MessageError:
+        return None
+
+
+def live_order(wire: list[Any], keys: Keys) -> list[tuple[Any, float, bool]]:
+    """The recorded wire messages in the order the live estimator consumed them, as (message, bus time s,
+    moved): the recorder's order, except that each IMU sample and command is put on the side of each
+    fix or range set that the estimator took it on. An Estimate names the latest IMU sample
+    (imu_stamp) and command (cmd_stamp) it was made with and its fix or range set (fix_stamp; a range
+    set for range_mcc); an AnchorHealthSet names the range set it follows (its stamp) and its imu_stamp.
+    So an IMU sample of stamp s goes after every such trigger made with an older sample and before
+    every one made with s or a newer one; one already there stays where it was recorded. Bus times are
+    the log times, made non-decreasing along the new order (a moved message is delivered at its
+    neighbour's time: the estimator reads the stamps, not the clock)."""
+    imu_key, cmd_key = keys.key(Topic.IMU), keys.key(Topic.CMD)
+    fix_key, ranges_key = keys.key(Topic.FIX), keys.key(Topic.RANGES)
+    est_key, health_key = keys.key(Topic.ESTIMATE), keys.key(Topic.ANCHOR_HEALTH)
+    position: dict[tuple[str, float], int] = {}  # (trigger key, stamp) -> index in wire
+    stamps: dict[int, float] = {}  # index -> stamp of the IMU samples and commands
+    records: list[tuple[str, float, float, float | None]] = []  # (trigger key, its stamp, imu stamp, cmd stamp)
+    for i, m in enumerate(wire):
+        if m.channel in (fix_key, ranges_key):
+            st = _stamp(m, UwbFix if m.channel == fix_key else RangeSet)
+            if st is not None:
+                position.setdefault((m.channel, st), i)
+        elif m.channel in (imu_key, cmd_key):
+            st = _stamp(m, ImuSample if m.channel == imu_key else Command)
+            if st is not None:
+                stamps[i] = st
+        elif m.channel == est_key:
+            try:
+                e = decode(m.data, Estimate)
+            except MessageError:
+                continue
+            trigger = ranges_key if e.estimator == EstimatorKind.RANGE_MCC else fix_key
+            records.append((trigger, e.fix_stamp, e.imu_stamp, e.cmd_stamp))
+        elif m.channel == health_key:
+            try:
+                h = decode(m.data, AnchorHealthSet)
+            except MessageError:
+                continue
+            records.append((ranges_key, h.stamp, h.imu_stamp, None))
+    keyed: dict[int, tuple[int, int, int]] = {}
+    for stream, imu in ((imu_key, True), (cmd_key, False)):
+        bounds: dict[int, float] = {}
+        for trigger, stamp, imu_bound, cmd_bound in records:
+            at, bound = position.get((trigger, stamp)), imu_bound if imu else cmd_bound
+            if at is not None and bound is not None:
+                bounds[at] = bound
+        at_list: list[int] = []
+        bound_list: list[float] = []
+        for at in sorted(bounds):  # the live estimator took its inputs in order: a bound never goes back
+            if not bound_list or bounds[at] >= bound_list[-1]:
+                at_list.append(at)
+                bound_list.append(bounds[at])
+        for i, m in enumerate(wire):
+            if m.channel != stream or i not in stamps:
+                continue
+            j = bisect.bisect_left(bound_list, stamps[i])  # the first trigger made with this sample or a newer one
+            lo = at_list[j - 1] if j > 0 else -1
+            hi = at_list[j] if j < len(at_list) else len(wire)
+            if i > hi:
+                keyed[i] = (hi, -1, i)
+            elif i < lo:
+                keyed[i] = (lo, 1, i)
+    order = sorted(range(len(wire)), key=lambda i: keyed.get(i, (i, 0, i)))
+    out: list[tuple[Any, float, bool]] = []
+    t = -math.inf
+    for i in order:
+        t = max(t, wire[i].log_time / 1e9)
+        out.append((wire[i], t, i in keyed))
+    return out
 
 
 def _first_fix_used(wire: list[Any], keys: Keys) -> int:
@@ -233,12 +356,21 @@ def _first_fix_used(wire: list[Any], keys: Keys) -> int:
 
 
 def _vs_recorded(replayed: list[Estimate], recorded: list[Estimate]) -> dict[str, Any]:
-    """How far the replayed estimates are from the recorded ones at the same stamps (m, in x and y)."""
+    """How far the replayed estimates are from the recorded ones at the same stamps: max_abs_diff_m in x
+    and y (m), max_abs_state_diff over the whole 10-state and its covariance (their units). `replayed`
+    counts the replayed estimates up to the last recorded one; those after it (the recording stopped
+    before the live estimator answered its last inputs) are counted apart."""
     by_stamp = {e.stamp: e for e in recorded}
-    diffs = [max(abs(e.state[X] - r.state[X]), abs(e.state[Y] - r.state[Y]))
-             for e in replayed if (r := by_stamp.get(e.stamp)) is not None]
-    return {"matched": len(diffs), "recorded": len(recorded),
-            "max_abs_diff_m": float(max(diffs)) if diffs else None}
+    last = max(by_stamp) if by_stamp else -math.inf
+    after = sum(1 for e in replayed if e.stamp > last)
+    pairs = [(e, r) for e in replayed if (r := by_stamp.get(e.stamp)) is not None]
+    diffs = [max(abs(e.state[X] - r.state[X]), abs(e.state[Y] - r.state[Y])) for e, r in pairs]
+    state = [max(max(abs(a - b) for a, b in zip(e.state, r.state, strict=True)),
+                 max(abs(a - b) for a, b in zip(e.covariance, r.covariance, strict=True))) for e, r in pairs]
+    return {"matched": len(diffs), "recorded": len(recorded), "replayed": len(replayed) - after,
+            "replayed_after_the_recorded_end": after,
+            "max_abs_diff_m": float(max(diffs)) if diffs else None,
+            "max_abs_state_diff": float(max(state)) if state else None}
 
 
 def _epochs(rl: RangeLog, period: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -264,16 +396,15 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
     from uwbquad.services.uwb.multilateration import Multilaterator
 
     rl = read_range_log(folder)
-    cfg = _with_estimator(cfg or StackConfig(), estimator)
     if len(rl.tdoa_t):  # TDoA rows (tdoa.csv): flight/tdoa_replay.py
         from uwbquad.flight.tdoa_replay import replay_tdoa_log
 
-        result: ReplayResult = replay_tdoa_log(rl, cfg, time_scale=time_scale, observe=observe, stop=stop)
+        result: ReplayResult = replay_tdoa_log(rl, cfg, estimator=estimator, time_scale=time_scale,
+                                               observe=observe, stop=stop)
         return result
-    keys = Keys(cfg.root, cfg.vehicle)
-    period = 1.0 / cfg.uwb.rate_hz
     ids = list(rl.anchors)
     anchor_xyz = np.array([rl.anchors[a] for a in ids])
+    altitude = math.nan
     try:
         ml = Multilaterator(anchor_xyz, str(FixMode.THREE_D))
     except GeometryError:
@@ -282,6 +413,9 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
             ml = Multilaterator(anchor_xyz, str(FixMode.TWO_HALF_D), known_altitude=altitude)
         except GeometryError as exc:
             raise RecordingError(f"{rl.folder / 'anchors.csv'}: no fix possible from these anchors ({exc})") from None
+    cfg = _with_estimator(range_log_config(cfg, ml.mode, altitude), estimator)
+    keys = Keys(cfg.root, cfg.vehicle)
+    period = 1.0 / cfg.uwb.rate_hz
     stamps, ranges, valid = _epochs(rl, period)
     loop = SimLoop(cfg.seed, mission_start=float(stamps[0]))
     loop.run_until(float(stamps[0]) - period if stamps[0] - period > 0 else 0.0)
@@ -297,6 +431,7 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
                           nlos_dropout=[0.0] * n, heavy_tail=[False] * n)
     source.publish(Topic.ANCHORS, layout)
     failed = 0
+    fixes: list[tuple[float, float, float]] = []  # (t s, x m, y m) of the real fixes
 
     def epoch(k: int) -> None:
         nonlocal failed
@@ -306,6 +441,7 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
                                               nlos=[False] * n))
         fix = ml.solve(r, v)
         if fix.ok:
+            fixes.append((t, float(fix.position[0]), float(fix.position[1])))
             source.publish(Topic.FIX, UwbFix(stamp=t, position=fix.position.tolist(), n_used=fix.n_used,
                                              residual_rms=fix.residual_rms, filtered=False))
         else:  # published as zeros, as the Pozyx does; the estimator coasts
@@ -330,9 +466,19 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
         "measurements": len(rl.t), "epochs": int(valid.any(axis=1).sum()), "failed_fixes": failed,
         "fix_mode": ml.mode, "estimates": len(table),
         "horizontal_error": _error_metrics(table[:, 11]) if rl.truth is not None else None,
+        "fix_error": _fix_error(fixes, rl.truth) if rl.truth is not None else None,
         "skipped": dict(rl.skipped), "first_skipped": rl.first_skip or None,
     }
     return ReplayResult("rangelog", str(cfg.estimator.kind), table, summary, dict(rl.skipped))
+
+
+def _fix_error(fixes: list[tuple[float, float, float]], truth: tuple[np.ndarray, np.ndarray]) -> dict[str, float | int]:
+    """The horizontal error of the per-epoch least-squares fixes against the truth (as _table's)."""
+    f = np.array(fixes, dtype=float).reshape(-1, 3)
+    tt, pp = truth
+    f = f[(f[:, 0] >= tt[0]) & (f[:, 0] <= tt[-1])]
+    ex, ey = f[:, 1] - np.interp(f[:, 0], tt, pp[:, 0]), f[:, 2] - np.interp(f[:, 0], tt, pp[:, 1])
+    return _error_metrics(np.hypot(ex, ey))
 
 
 def replay(path: str | Path, **kw: Any) -> ReplayResult:

@@ -2,7 +2,9 @@
 
 Each TDoA row is published as a TdoaSet of one difference at its own stamp (as the TDoA emulator does,
 services/uwb/tdoa.py), so the range estimator ("range_mcc", the default) fuses every difference at its
-stamp. The rows are also gathered into epochs of one UWB period (h = 1 / uwb.rate_hz: epoch k at
+stamp, on the configuration of a two-way log's replay (flight.replay.range_log_config: the
+constant-velocity model, and without a configuration the tuning for real, uncalibrated radios). The
+rows are also gathered into epochs of one UWB period (h = 1 / uwb.rate_hz: epoch k at
 t0 + k h holds the latest difference of each anchor pair in (t0 + (k-1) h, t0 + k h]) and each epoch is
 multilaterated (services/uwb/multilateration.py, TdoaMultilaterator: 3d, or 2.5d when the anchors are
 coplanar, at the truth's median height, else the anchors' mean height) into the UwbFix that starts the
@@ -13,6 +15,7 @@ Scoring and outputs are flight.replay's.
 
 from __future__ import annotations
 
+import math
 import threading
 from typing import Any
 
@@ -40,17 +43,28 @@ def tdoa_epochs(rl: RangeLog, period: float, t0: float) -> tuple[np.ndarray, lis
     return t0 + np.arange(n) * period, epochs
 
 
-def replay_tdoa_log(rl: RangeLog, cfg: StackConfig, *, time_scale: float | None = None, observe: Any = None,
-                    stop: threading.Event | None = None) -> Any:
-    """Run the estimator service on `rl` (a range log with TDoA rows; module docstring) with `cfg`:
+def replay_tdoa_log(rl: RangeLog, cfg: StackConfig | None, *, estimator: str | None = None,
+                    time_scale: float | None = None, observe: Any = None, stop: threading.Event | None = None) -> Any:
+    """Run the estimator service on `rl` (a range log with TDoA rows; module docstring) with the
+    configuration of a range log's replay (flight.replay.range_log_config: `cfg`, or the stack's with
+    the tuning for real radios; the constant-velocity model), estimator kind `estimator` if given:
     a flight.replay.ReplayResult."""
-    from uwbquad.flight.replay import ReplayResult, _Collector, _epochs, _error_metrics, _run, _table
+    from uwbquad.flight.replay import (
+        ReplayResult,
+        _Collector,
+        _epochs,
+        _error_metrics,
+        _fix_error,
+        _run,
+        _table,
+        _with_estimator,
+        range_log_config,
+    )
 
-    keys = Keys(cfg.root, cfg.vehicle)
-    period = 1.0 / cfg.uwb.rate_hz
     ids = list(rl.anchors)
     col = {a: k for k, a in enumerate(ids)}
     anchor_xyz = np.array([rl.anchors[a] for a in ids])
+    altitude = math.nan
     try:
         ml = TdoaMultilaterator(anchor_xyz, str(FixMode.THREE_D))
     except GeometryError:
@@ -60,6 +74,9 @@ def replay_tdoa_log(rl: RangeLog, cfg: StackConfig, *, time_scale: float | None 
         except GeometryError as exc:
             raise RecordingError(f"{rl.folder / 'anchors.csv'}: no TDoA fix possible from these anchors ({exc})"
                                  ) from None
+    cfg = _with_estimator(range_log_config(cfg, ml.mode, altitude), estimator)
+    keys = Keys(cfg.root, cfg.vehicle)
+    period = 1.0 / cfg.uwb.rate_hz
     t0 = float(min(rl.tdoa_t[0], rl.t[0])) if len(rl.t) else float(rl.tdoa_t[0])
     stamps, epochs = tdoa_epochs(rl, period, t0)
     loop = SimLoop(cfg.seed, mission_start=t0)
@@ -74,6 +91,7 @@ def replay_tdoa_log(rl: RangeLog, cfg: StackConfig, *, time_scale: float | None 
         stamp=loop.now, anchor_ids=ids, positions=anchor_xyz.ravel().tolist(), occluded=[False] * n,
         nlos_bias=[0.0] * n, nlos_spread=[0.0] * n, nlos_dropout=[0.0] * n, heavy_tail=[False] * n))
     failed = 0
+    fixes: list[tuple[float, float, float]] = []  # (t s, x m, y m) of the real fixes
 
     def row(i: int, j: int, d: float) -> None:
         source.publish(Topic.TDOA, TdoaSet(stamp=loop.now, anchor_i=[i], anchor_j=[j], differences=[d],
@@ -86,6 +104,7 @@ def replay_tdoa_log(rl: RangeLog, cfg: StackConfig, *, time_scale: float | None 
         fix = ml.solve([col[i] for i, _ in pairs], [col[j] for _, j in pairs], list(pairs.values()),
                        [True] * len(pairs))
         if fix.ok:
+            fixes.append((t, float(fix.position[0]), float(fix.position[1])))
             source.publish(Topic.FIX, UwbFix(stamp=t, position=fix.position.tolist(), n_used=fix.n_used,
                                              residual_rms=fix.residual_rms, filtered=False))
         else:
@@ -123,6 +142,7 @@ def replay_tdoa_log(rl: RangeLog, cfg: StackConfig, *, time_scale: float | None 
         "epochs": sum(1 for e in epochs if e), "failed_fixes": failed, "fix_mode": ml.mode, "fix": "tdoa",
         "estimates": len(table),
         "horizontal_error": _error_metrics(table[:, 11]) if rl.truth is not None else None,
+        "fix_error": _fix_error(fixes, rl.truth) if rl.truth is not None else None,
         "skipped": dict(rl.skipped), "first_skipped": rl.first_skip or None,
     }
     return ReplayResult("rangelog", str(cfg.estimator.kind), table, summary, dict(rl.skipped))

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from uwbquad.app.cli import main
-from uwbquad.common.config import UwbConfig
+from uwbquad.common.config import StackConfig, UwbConfig
 from uwbquad.flight.rangelog import RecordingError, read_range_log, write_range_log
 from uwbquad.flight.replay import replay
 
@@ -84,18 +84,25 @@ def test_a_tdoa_file_with_another_header_or_no_rows_is_one_error(tmp_path: Path)
 
 
 def test_replaying_a_synthetic_tdoa_log_runs_range_mcc_within_its_pinned_error(tmp_path: Path) -> None:
-    result = replay(synthetic_tdoa_log(tmp_path / "log"))
-    s = result.summary
+    """The log is calibrated (no link biases), so it is replayed with the stack's configuration (bias
+    prior 0.02 m; measured 0.020 m RMSE, seeds 0-1). Without one, the replay's tuning for real,
+    uncalibrated radios (bias prior 0.3 m) gives 0.069 to 0.076 m: biases that loose are weakly
+    observable from differences alone (the fix's MCC-KF: 0.027 to 0.029 m)."""
+    folder = synthetic_tdoa_log(tmp_path / "log")
+    s = replay(folder, cfg=StackConfig()).summary
     assert s["estimator"] == "range_mcc" and s["fix"] == "tdoa" and s["tdoa_measurements"] == 2399
     err = s["horizontal_error"]
     assert err["n"] > 350  # 20 Hz estimates from the first validated fix on
-    assert err["rmse_m"] < 0.03
+    assert err["rmse_m"] < 0.025
+    assert replay(folder).summary["horizontal_error"]["rmse_m"] < 0.1
 
 
 def test_replaying_a_tdoa_log_with_one_anchor_nlos_keeps_range_mcc_near_the_truth(tmp_path: Path) -> None:
-    clean = replay(synthetic_tdoa_log(tmp_path / "a")).summary["horizontal_error"]
-    nlos = replay(synthetic_tdoa_log(tmp_path / "b", nlos=(2, 0.6))).summary["horizontal_error"]
-    assert nlos["rmse_m"] < 0.04 and nlos["rmse_m"] < 1.5 * clean["rmse_m"]
+    clean = replay(synthetic_tdoa_log(tmp_path / "a"), cfg=StackConfig()).summary["horizontal_error"]
+    nlos = replay(synthetic_tdoa_log(tmp_path / "b", nlos=(2, 0.6)), cfg=StackConfig()).summary
+    assert nlos["horizontal_error"]["rmse_m"] < 0.03 and nlos["horizontal_error"]["rmse_m"] < 1.3 * clean["rmse_m"]
+    fix = replay(synthetic_tdoa_log(tmp_path / "c", nlos=(2, 0.6)), estimator="mcc_kf").summary
+    assert fix["horizontal_error"]["rmse_m"] > 3 * nlos["horizontal_error"]["rmse_m"]  # the fix cannot tell
 
 
 def test_cli_replays_a_tdoa_log_and_writes_its_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -110,7 +117,6 @@ def test_cli_replays_a_tdoa_log_and_writes_its_summary(tmp_path: Path, capsys: p
 def test_a_recorded_tdoa_flight_replays_estimate_for_estimate(tmp_path: Path) -> None:
     from dataclasses import replace
 
-    from uwbquad.common.config import StackConfig
     from uwbquad.common.vocabulary import UwbMode
     from uwbquad.flight.mcap_io import read_recording
     from uwbquad.flight.sim import simulate
