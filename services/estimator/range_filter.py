@@ -73,18 +73,20 @@ serves every geometry, outage and rate: nothing else is hand-set.
 
 No lock-out (covariance inflation, never a silent freeze):
 - isolated disagreement: when one anchor's ranges have been rejected bias_inflate_after times in a row
-  while no more than max_nlos_anchors anchors are rejecting, and the rejected innovations average
-  more than -max_short_bias (an excess path, or a calibration residue of either sign), that anchor's
+  while no more than max_nlos_anchors anchors are rejecting, and the rejected ranges average no more
+  than max_short_bias short of the geometric distance ||p - a_i|| (mean e + b_i > -max_short_bias: an
+  excess path, a calibration residue of either sign, or a bias estimate that took up an outlier of a
+  heavy-tailed excess and now reads too high), that anchor's
   bias variance grows by max(bias_prior_std^2, mean e^2), unless the filter was lost or its position
   std above reacquire_std within the last settle_time (its misses would then be its own error):
   the next range of that anchor is absorbed by its bias state, not by the position. An anchor whose R
   is adapted (above) and whose last nlos_window innovations have a mean above 3 sqrt(R_i / nlos_window)
   (it reads long on average) gets the same inflation, and its innovation window starts again;
 - general disagreement: when more than max_nlos_anchors anchors (at most n - dim - 1, the number a fix
-  can outvote) are rejecting, or an anchor's rejected ranges read more than max_short_bias short
-  bias_inflate_after times in a row (an excess path cannot shorten a range, a calibration residue is
-  small: the state is wrong, e.g. in a mirror minimum of the geometry after an outage), after every
-  motion_inflate_after such updates the position-velocity block
+  can outvote) are rejecting, or an anchor's rejected ranges read more than max_short_bias short of
+  the geometric distance bias_inflate_after times in a row (an excess path cannot shorten a range, a
+  calibration residue is small: the state is wrong, e.g. in a mirror minimum of the geometry after an
+  outage), after every motion_inflate_after such updates the position-velocity block
   of P is scaled by motion_inflation^k at the k-th time (correlations kept), capped at
   max_position_std. The filter is then `lost`; the shell may re-initialise it with `reinitialise` at
   a least-squares fix of the recent ranges that `validate_fix` accepts (never otherwise).
@@ -707,12 +709,16 @@ class RangeFilter:
             tr.streak_sum += innovation
         seen = rejecting = 0
         short = False
-        for t in self._tracks.values():
+        biases = self._x[2 * self._d:].tolist()
+        for t, b in zip(self._tracks.values(), biases, strict=True):  # both in anchor_ids order
             seen += t.n_updates > 0
             rejecting += t.rejecting
-            # An anchor that keeps reading far short is no bias (an excess path only adds, a
-            # calibration residue is small): the state is wrong.
-            short = short or (t.streak >= p.bias_inflate_after and t.streak_sum < -p.max_short_bias * t.streak)
+            # An anchor that keeps reading far short of its geometric distance (e + b: the innovation
+            # with this anchor's bias estimate added back) is no bias (an excess path only adds, a
+            # calibration residue is small): the state is wrong. Short of h alone but not of the
+            # distance, the bias estimate itself is too high (it took up an outlier): re-open it.
+            short = short or (t.streak >= p.bias_inflate_after
+                              and t.streak_sum + b * t.streak < -p.max_short_bias * t.streak)
         isolated = min(p.max_nlos_anchors, max(seen - self._d - 1, 0))
         if rejecting <= isolated and not short:
             self._motion_count = 0

@@ -344,6 +344,23 @@ def test_an_anchor_reading_half_a_metre_short_is_absorbed_by_its_bias_too(dim: i
     assert not any(u.inflated == Inflation.MOTION for u in fl.updates)
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_bias_estimate_that_overshot_is_re_opened_not_taken_for_a_position_error(dim: int) -> None:
+    """Anchor 2 reads +2.6 m long for 5 s (its bias learns it: a heavy-tailed NLOS excess its bias took
+    up), then +1.0 m: its ranges now read 1.6 m short of h but 1 m long of the geometric distance, which
+    only a bias that is too high explains. Its bias re-opens to 1 m, the position stays as in line of
+    sight and the motion never inflates (before: the shortfall was taken for a state error, the motion
+    inflated and the position moved to fit the anchor: 39 m off in 2D, 2.9 m in 3D here, 3.4 m in
+    bench nlos, seed 20 of nlos1_b1_t3)."""
+    f = new_filter(dim)
+    t, a = slots(0.0, 25.0)
+    fl = fly(f, np.random.default_rng(0), t, a,
+             lambda t, i: 0.0 if i != 2 or t < 5.0 else (2.6 if t < 10.0 else 1.0))
+    assert abs(f.estimate().biases[2] - 1.0) < 0.15
+    assert np.max(fl.horizontal) < 0.1
+    assert not any(u.inflated == Inflation.MOTION for u in fl.updates)
+
+
 def test_without_bias_states_or_robust_weights_the_same_nlos_bias_moves_the_position() -> None:
     """The scenario above has teeth: a plain EKF on the same ranges is pulled off by the biased anchor."""
     rng = np.random.default_rng(0)
