@@ -289,9 +289,15 @@ class ControllerConfig:
     form: ControllerForm = ControllerForm.DEVIATION           # how eq. 17 is read
     prior_estimate: bool = False                              # eq. 17 on x_{k|k-1} (eq. 11), not x_{k|k}
     reference: tuple[float, float, float] = (2.0, 4.0, 0.0)   # x m, y m, psi rad
+    # Position failsafe (services/controller/service.py): after a loss the integrator is held until
+    # the estimate is back within recovery_error of the reference, for at most recovery_time.
+    recovery_error: float = 0.1                               # m
+    recovery_time: float = 3.0                                # s
 
     def __post_init__(self) -> None:
         RATE.check("controller.rate_hz", self.rate_hz)
+        POSITIVE.check("controller.recovery_error", self.recovery_error)
+        NON_NEGATIVE.check("controller.recovery_time", self.recovery_time)
         if len(self.q_state) != 10:
             raise ConfigError(f"controller.q_state must have 10 entries, got {len(self.q_state)}")
         LQR_WEIGHT.check_all("controller.q_state", self.q_state)

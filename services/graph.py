@@ -46,5 +46,6 @@ def build_service(name: str, bus: Bus, cfg: StackConfig) -> Any:
     if name == "controller":
         from uwbquad.services.controller.service import ControllerService
 
-        return ControllerService(bus, cfg.controller, cfg.plant.vehicle, room=cfg.room_box)
+        return ControllerService(bus, cfg.controller, cfg.plant.vehicle, room=cfg.room_box,
+                                 position_timeout=cfg.estimator.position_timeout)
     raise ConfigError(f"unknown service {name!r}; services are {SERVICE_NAMES}")

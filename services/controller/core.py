@@ -188,6 +188,14 @@ class LqrController:
     def integral(self) -> np.ndarray:
         return self._integral.copy()
 
+    def restore_integral(self, value: np.ndarray) -> None:
+        """Set the integrator i (3,) to an earlier value of it (the position failsafe rolls back what
+        it integrated from estimates no usable measurement backed)."""
+        v = np.asarray(value, dtype=float)
+        if v.shape != (N_TRACKED,) or not np.isfinite(v).all():
+            raise ConfigError(f"controller integral must be 3 finite numbers, got {value!r}")
+        self._integral = v.copy()
+
     def set_reference(self, r: np.ndarray) -> None:
         """Set r = [x m, y m, psi rad] (ENU); takes effect at the next step."""
         r = np.asarray(r, dtype=float)
@@ -210,11 +218,13 @@ class LqrController:
         self._previous = None
         return ControlOutput(u=np.zeros(N_INPUT), saturated=False, integral=self._integral.copy())
 
-    def step(self, t: float, x_hat: np.ndarray) -> ControlOutput:
+    def step(self, t: float, x_hat: np.ndarray, *, integrate: bool = True) -> ControlOutput:
         """One control period from the state estimate x_hat (10, model units) stamped t (s).
 
         The law is in discrete time: each call is one period of eq. 17 whatever t is, so a late or
-        reordered estimate is still used (t is only checked to be finite)."""
+        reordered estimate is still used (t is only checked to be finite). integrate False holds the
+        integrator (the position failsafe's dead reckoning and recovery: an error that no measurement
+        backs, or the return from a loss, is no steady disturbance to integrate)."""
         if not math.isfinite(t):
             raise ValueError(f"controller.step: t must be finite, got {t!r}")
         x_hat = np.asarray(x_hat, dtype=float)
@@ -233,7 +243,7 @@ class LqrController:
             u = -self._Lx @ x_hat - self._Li @ i  # (17) u_k = -L_x x_hat_k - L_i i_k
         clipped = np.minimum(np.maximum(u, -self._u_max), self._u_max)  # |u| <= u_max per channel
         saturated = bool((clipped != u).any())
-        if not (saturated and self._anti_windup):
+        if integrate and not (saturated and self._anti_windup):
             # (17) i_{k+1} = i_k + r_k - E x_hat_k; conditional integration holds i while saturated.
             self._integral = i + self._reference - x_hat[self._tracked]
         if self._prior:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 
 import numpy as np
 
@@ -12,7 +13,7 @@ from uwbquad.common.config import ControllerConfig, StackConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
 from uwbquad.common.messages import Command, Estimate, Setpoint
-from uwbquad.common.model import VehicleParams
+from uwbquad.common.model import VehicleParams, X, Y
 from uwbquad.services.controller.core import LqrController
 
 log = logging.getLogger(__name__)
@@ -22,14 +23,29 @@ class ControllerService:
     """Computes u from each estimate (eq. 17) and publishes it; the plant holds it until the next.
     A setpoint outside `room` (x_min, x_max, y_min, y_max m; StackConfig.room_box) or with
     |psi| > pi rad is refused and counted ("control/setpoint/outside_room", ".../bad_heading").
-    An estimate flagged position_lost gets the safe command instead (LqrController.hold)."""
+    Position failsafe, for an estimate flagged position_lost (no usable UWB information): level
+    attitude and zero yaw rate (LqrController.hold), the integrator held. At the loss the integrator
+    goes back to its value of the estimator's position_timeout (plus one period) before: the
+    estimates of that window were backed by no usable measurement (a fix estimator filters the failed
+    fixes until its timeout). After the loss it stays held until the estimate is back within
+    cfg.recovery_error of the reference, for at most cfg.recovery_time: the return from a loss is no
+    steady disturbance, and integrating it overshoots (range_mcc, all anchors lost 5 s, seeds 0-4:
+    0.17 to 0.30 m off the setpoint 3 s after the return with it, 0.03 to 0.10 m without; docs/FIDELITY.md)."""
 
     def __init__(self, bus: Bus, cfg: ControllerConfig, vehicle: VehicleParams | None = None,
-                 *, room: tuple[float, float, float, float] | None = None):
+                 *, room: tuple[float, float, float, float] | None = None, position_timeout: float = 0.25):
         self.bus = bus
         self.room = StackConfig().room_box if room is None else room
         self.core = LqrController.from_config(cfg, vehicle)
         self._holding = False  # the estimator's position failsafe holds the vehicle level
+        self._recovering = False  # back from a loss, integrator held until near the reference
+        self._recovery_error = cfg.recovery_error
+        self._recovery_time = cfg.recovery_time
+        self._back_at: float | None = None  # stamp of the first estimate after a loss, s
+        # (stamp s, integral) of the last estimates, back past the estimator's position_timeout (s): the
+        # estimates of that window before a loss were backed by no usable measurement.
+        self._rollback = position_timeout + 1.0 / cfg.rate_hz
+        self._integrals: deque[tuple[float, np.ndarray]] = deque()
         bus.subscribe(Topic.ESTIMATE, Estimate, self._on_estimate)
         bus.subscribe(Topic.SETPOINT, Setpoint, self._on_setpoint)
         self._report_state()
@@ -57,12 +73,34 @@ class ControllerService:
         log.info("setpoint now %s", sp.reference)
         self._report_state()
 
+    def _roll_back(self, t: float) -> None:
+        """At a loss declared at t (s): the integrator back to its value of position_timeout (plus one
+        period) before, the last that usable information backed (a fix estimator filters failed
+        fixes until its timeout, e.g. the KF the zeros)."""
+        if self._integrals and self._integrals[0][0] <= t - self._rollback:
+            self.core.restore_integral(self._integrals[0][1])
+        self._integrals.clear()
+
     def _on_estimate(self, est: Estimate) -> None:
+        state = np.asarray(est.state)
         if est.position_lost != self._holding:
             self._holding = est.position_lost
-            log.warning("position %s: %s", *(("lost", "holding level attitude and zero yaw rate") if self._holding
-                                              else ("back", "control resumes")))
+            log.warning("position %s", "lost: holding level attitude and zero yaw rate" if self._holding
+                        else "back: control resumes, integrator held until near the reference")
             self._report_state()
-        out = self.core.hold() if est.position_lost else self.core.step(est.stamp, np.asarray(est.state))
+        if est.position_lost:
+            if not self._recovering:
+                self._roll_back(est.stamp)
+            self._recovering, self._back_at = True, None
+        elif self._recovering:
+            self._back_at = est.stamp if self._back_at is None else self._back_at
+            r = self.core.reference
+            self._recovering = (math.hypot(state[X] - r[0], state[Y] - r[1]) > self._recovery_error
+                                and est.stamp - self._back_at < self._recovery_time)
+        out = self.core.hold() if est.position_lost else self.core.step(est.stamp, state,
+                                                                         integrate=not self._recovering)
+        self._integrals.append((est.stamp, out.integral))
+        while len(self._integrals) > 1 and self._integrals[1][0] <= est.stamp - self._rollback:
+            self._integrals.popleft()
         self.bus.publish(Topic.CMD, Command(stamp=self.bus.now(), u=out.u.tolist(), saturated=bool(out.saturated),
                                             fix_stamp=est.fix_stamp))
