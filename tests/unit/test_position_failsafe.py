@@ -152,3 +152,20 @@ def test_the_range_estimator_loses_the_position_without_anchors_and_takes_it_bac
     drift = np.hypot(start[x] - before[x], start[y] - before[y]) / 0.1 * (RETURN - LOSS)
     assert np.hypot(end[x] - start[x], end[y] - start[y]) < 0.5 + drift
     assert distance_to_setpoint(row_at(data, RETURN + 3.0)[None, :])[0] < 0.1
+
+
+def test_the_recovery_settings_are_checked_and_the_integrator_restores_only_three_finite_numbers() -> None:
+    from uwbquad.common.config import ControllerConfig
+    from uwbquad.common.errors import ConfigError
+    from uwbquad.services.controller.core import LqrController
+
+    with pytest.raises(ConfigError, match=r"controller\.recovery_error"):
+        ControllerConfig(recovery_error=0.0)
+    with pytest.raises(ConfigError, match=r"controller\.recovery_time"):
+        ControllerConfig(recovery_time=-1.0)
+    core = LqrController.from_config(ControllerConfig())
+    core.restore_integral(np.array([1.0, -2.0, 0.5]))
+    assert core.integral.tolist() == [1.0, -2.0, 0.5]
+    for bad in (np.zeros(2), np.array([0.0, np.nan, 0.0])):
+        with pytest.raises(ConfigError, match="controller integral"):
+            core.restore_integral(bad)
