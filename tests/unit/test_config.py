@@ -71,3 +71,19 @@ def test_the_defaults_and_a_room_given_explicitly_load(tmp_path: Path) -> None:
                                        "[controller]\nreference = [9.0, -9.0, 0.0]\n"))
     assert cfg.room_box == (-10.0, 10.0, -10.0, 10.0)
     assert load_config(_write(tmp_path, "")).room_box == (-0.5, 6.5, -1.0, 7.0)  # anchors + 0.5 m
+
+
+EXAMPLES = sorted((Path(__file__).parents[2] / "examples").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=[p.name for p in EXAMPLES])
+def test_every_shipped_example_configuration_loads_and_changes_the_defaults(path: Path) -> None:
+    from uwbquad.common.config import StackConfig
+
+    assert load_config(path) != StackConfig()
+
+
+def test_the_tdoa_example_flies_tdoa() -> None:
+    from uwbquad.common.vocabulary import UwbMode
+
+    assert load_config(Path(__file__).parents[2] / "examples" / "tdoa.toml").uwb.mode == UwbMode.TDOA
