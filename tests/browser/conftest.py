@@ -137,7 +137,8 @@ def live(browser: Browser) -> Iterator[LiveDashboard]:
             page = context.new_page()
             page.on("request", lambda r: requests.append(r.url))
             page.goto(dash.url)
-            page.wait_for_selector("canvas", timeout=UI_TIMEOUT)
+            # the scene's canvas: a plot's 0 x 0 canvas can come first in the page
+            page.wait_for_selector("canvas >> visible=true", timeout=UI_TIMEOUT)
             for name in SERVICE_NAMES:
                 expect(service_row(page, name)).to_be_visible(timeout=UI_TIMEOUT)
             expect(page.get_by_text(f"estimator {cfg.estimator.kind}")).to_be_visible(timeout=UI_TIMEOUT)

@@ -41,7 +41,8 @@ def test_the_fleet_page_picks_a_vehicle_flies_it_alone_and_occludes_for_every_ve
         try:
             page = context.new_page()
             page.goto(dash.url)
-            page.wait_for_selector("canvas", timeout=UI_TIMEOUT)
+            # the scene's canvas: a plot's 0 x 0 canvas can come first in the page
+            page.wait_for_selector("canvas >> visible=true", timeout=UI_TIMEOUT)
             expect(page.get_by_text(re.compile(r"3 vehicles; plots .* follow uav0"))).to_be_visible(timeout=UI_TIMEOUT)
             page.get_by_role("combobox", name="vehicle").click(timeout=UI_TIMEOUT)
             page.get_by_role("option", name="uav2").click(timeout=UI_TIMEOUT)
