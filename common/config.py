@@ -9,6 +9,7 @@ unknown keys, wrong types, wrong lengths and impossible values raise ConfigError
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import tomllib
@@ -46,6 +47,8 @@ from uwbquad.common.constraints import (
     PROCESS_VARIANCE,
     RATE,
     SIGMA,
+    SLOT_PERIOD,
+    START_ALTITUDE,
     SUBSTEPS,
     TILT_LIMIT,
     TIMEOUT,
@@ -164,6 +167,9 @@ class UwbConfig:
         _member("uwb.schedule", RangingSchedule, self.schedule)
         NON_NEGATIVE.check("uwb.slot_time", self.slot_time)
         _member("uwb.mode", UwbMode, self.mode)
+        if self.slotted:
+            SLOT_PERIOD.check("uwb.slot_period (uwb.slot_time, or 1 / (uwb.rate_hz x anchors) when 0)",
+                              self.slot_period)
         NOISE_STD.check("uwb.tdoa_clock_offset_std", self.tdoa_clock_offset_std)
         CLOCK_SKEW.check("uwb.tdoa_clock_skew", self.tdoa_clock_skew)
         for a in self.occluded:
@@ -179,6 +185,16 @@ class UwbConfig:
         or 1/rate_hz over the anchors when 0 (a cycle through every anchor then lasts one round, and the
         fix keeps the round's rate)."""
         return self.slot_time if self.slot_time > 0 else 1.0 / (self.rate_hz * len(self.anchors))
+
+    @property
+    def slotted(self) -> bool:
+        """Whether the anchors range (or transmit) one per slot_period: TDoA, or the "slot" schedule."""
+        return self.mode == UwbMode.TDOA or self.schedule == RangingSchedule.SLOT
+
+    @property
+    def fix_rate_hz(self) -> float:
+        """Hz of fixes: rate_hz, or one per cycle of the anchors, 1 / (anchors x slot_period), when slotted."""
+        return 1.0 / (len(self.anchors) * self.slot_period) if self.slotted else self.rate_hz
 
 
 @dataclass(frozen=True)
@@ -443,10 +459,15 @@ class StackConfig:
         COUNT.check("seed", self.seed)
         self._check_vehicles()
         # Fields each valid alone, impossible together.
-        est, uwb = self.estimator.rate_hz, self.uwb.rate_hz
-        if abs(est - uwb) > RATE_TOLERANCE * uwb:
+        est, uwb, fix = self.estimator.rate_hz, self.uwb.rate_hz, self.uwb.fix_rate_hz
+        if abs(est - uwb) > RATE_TOLERANCE * uwb and (not self.uwb.slotted or self.uwb.slot_time == 0):
             raise ConfigError(f"estimator.rate_hz ({est:g} Hz) must equal uwb.rate_hz ({uwb:g} Hz): "
                               "the estimator steps once per fix")
+        # Slotted (TDoA, "slot"): a fix per cycle of the anchors, whatever uwb.rate_hz says.
+        if abs(est - fix) > RATE_TOLERANCE * fix:
+            raise ConfigError(f"estimator.rate_hz ({est:g} Hz) must equal the fix rate 1 / (anchors x "
+                              f"uwb.slot_time) ({fix:g} Hz, {len(self.uwb.anchors)} anchors, uwb.slot_time "
+                              f"{self.uwb.slot_time:g} s): the estimator steps once per fix")
         x_min, x_max, y_min, y_max = self.room_box
         rx, ry = self.controller.reference[0], self.controller.reference[1]
         if not (x_min <= rx <= x_max and y_min <= ry <= y_max):
@@ -480,6 +501,16 @@ class StackConfig:
                 if not (x_min <= px <= x_max and y_min <= py <= y_max):
                     raise ConfigError(f"vehicle {v.id}.{what} ({px:g}, {py:g}) m is outside the room (x in "
                                       f"[{x_min:g}, {x_max:g}] m, y in [{y_min:g}, {y_max:g}] m)")
+            START_ALTITUDE.check(f"vehicle {v.id}.start z", v.start[2])
+        # As the grid (grid_fleet): two vehicles starting or holding closer than this would collide (a
+        # vehicle holds its setpoint's x, y at its start altitude).
+        for a, b in itertools.combinations(self.vehicles, 2):
+            hold_a, hold_b = (*a.setpoint[:2], a.start[2]), (*b.setpoint[:2], b.start[2])
+            for what, pa, pb in (("start", a.start, b.start), ("setpoint", hold_a, hold_b)):
+                gap = math.dist(pa, pb)
+                if gap < MIN_VEHICLE_SPACING:
+                    raise ConfigError(f"vehicles {a.id} and {b.id}: their {what}s are {gap:.2f} m apart, under "
+                                      f"the {MIN_VEHICLE_SPACING:g} m vehicles keep apart")
 
     @property
     def fleet_size(self) -> int:

@@ -122,6 +122,12 @@ MAX_VEHICLES = 100
 VEHICLES = Constraint("number of vehicles in one fleet", ge=1, le=MAX_VEHICLES, integer=True)
 # m: the closest two setpoints (or starts) of a generated grid may be (`uwbquad up --vehicles N`).
 MIN_VEHICLE_SPACING = 0.5
+# m: a vehicle's start altitude (`[[vehicles]]` start z): on the floor (z = 0) or above it, and under
+# an indoor UWB room's ceiling; the anchors' heights (a few m) bound where a fix is any good.
+START_ALTITUDE = Constraint("start altitude", unit="m", ge=0.0, le=20.0)
+# s between two UWB slots (the "slot" schedule, TDoA): a UWB packet takes ~0.1-1 ms on air, and at
+# shorter slots a timer fires so often that a flight of seconds never ends (1e-9 s hung `uwbquad sim`).
+SLOT_PERIOD = Constraint("UWB slot period", unit="s", ge=1e-4)
 
 # Physical quantities with their unit.
 RANGE = Constraint("two-way range", unit="m", ge=0.0)

@@ -19,13 +19,15 @@ SERVICE_NAMES: tuple[str, ...] = tuple(ServiceName)
 
 # Independent random streams, one per noise source, derived from (seed, stream index) so a service
 # gets the same stream whether it runs in-process, as a process, or on another machine.
-_STREAMS = {"plant": 0, "imu": 1, "uwb": 2}
+# "uwb_anchors" is the anchors' own (their TDoA clock errors): shared by the fleet, drawn for vehicle 0.
+_STREAMS = {"plant": 0, "imu": 1, "uwb": 2, "uwb_anchors": 3}
 
 
 def stream(seed: int, name: str, vehicle: int = 0) -> np.random.Generator:
-    """The random stream `name` ("plant", "imu", "uwb") of run `seed` for vehicle `vehicle` of a fleet
-    (its index in StackConfig.fleet()). Vehicle 0 draws the one-vehicle stream, so it flies exactly as
-    the same configuration flown alone; vehicle k > 0 gets the independent stream (seed, index, k)."""
+    """The random stream `name` ("plant", "imu", "uwb", "uwb_anchors") of run `seed` for vehicle
+    `vehicle` of a fleet (its index in StackConfig.fleet()). Vehicle 0 draws the one-vehicle stream, so
+    it flies exactly as the same configuration flown alone; vehicle k > 0 gets the independent stream
+    (seed, index, k). A stream of the anchors, which every vehicle sees, is asked for as vehicle 0."""
     entropy = [seed, _STREAMS[name]] if vehicle == 0 else [seed, _STREAMS[name], vehicle]
     return np.random.default_rng(np.random.SeedSequence(entropy))
 
@@ -54,7 +56,8 @@ def build_service(name: str, bus: Bus, cfg: StackConfig, *, vehicle: int = 0, fl
     if name == "uwb":
         from uwbquad.services.uwb.service import UwbService
 
-        return UwbService(bus, cfg.uwb, stream(cfg.seed, "uwb", vehicle), tag=vehicle, tags=fleet)
+        return UwbService(bus, cfg.uwb, stream(cfg.seed, "uwb", vehicle), tag=vehicle, tags=fleet,
+                          anchor_rng=stream(cfg.seed, "uwb_anchors"))
     if name == "estimator":
         from uwbquad.services.estimator.service import EstimatorService
 

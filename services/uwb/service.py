@@ -37,11 +37,12 @@ class UwbService:
     one-tag timing. In TDoA mode (uwb.mode "tdoa") the anchors transmit and every tag listens to the
     same transmissions: no tag slots, a TdoaSet per anchor slot and the fix per cycle."""
 
-    def __init__(self, bus: Bus, cfg: UwbConfig, rng: np.random.Generator, *, tag: int = 0, tags: int = 1):
+    def __init__(self, bus: Bus, cfg: UwbConfig, rng: np.random.Generator, *, tag: int = 0, tags: int = 1,
+                 anchor_rng: np.random.Generator | None = None):
         if not 0 <= tag < tags:
             raise ConfigError(f"UWB tag {tag} is not among the {tags} tags sharing the anchors")
         self.bus = bus
-        self.core = TdoaCore(cfg, rng) if cfg.mode == UwbMode.TDOA else UwbCore(cfg, rng)
+        self.core = TdoaCore(cfg, rng, anchor_rng) if cfg.mode == UwbMode.TDOA else UwbCore(cfg, rng)
         self.tag: np.ndarray | None = None
         self._tag_at = -math.inf  # bus time the last truth arrived, s
         bus.subscribe(Topic.TRUTH, TruthState, self._on_truth)

@@ -3,7 +3,11 @@ tag, listening only, measures differences of its distances to them. Pure: no I/O
 from the Generator it is given.
 
 Schedule (TDMA, as in the Loco Positioning System's TDoA2): anchor ids[s % n] transmits in slot s,
-one slot every uwb.slot_period s (by default 1 / (rate_hz n): every anchor once per UWB period).
+one slot every uwb.slot_period s (by default 1 / (rate_hz n): every anchor once per UWB period), s the
+mission time over slot_period, rounded (so a restarted service keeps the anchors' schedule). A
+reception whose slot does not follow the tag's last reception's (slots skipped, t - t_prev >= 2
+slot_period: stale truth while a plant restarts) starts afresh: its difference is invalid (it would
+span the gap) and the cycle's earlier differences are dropped.
 
 Pairs: consecutive, as in TDoA2: at the reception of slot s the tag publishes the difference between
 this anchor (j) and the one of the slot before (i): delta = d_j - d_i (m), d_a = ||p - a_a||. So each
@@ -21,12 +25,14 @@ noise, so the estimator's range_std serves both modes), and consecutive differen
 anchor and per reception (nlos_bias, nlos_spread, nlos_heavy_tail, nlos_dropout, the occlusion
 schedule and AnchorCommands: services/uwb/core.py); a missed reception invalidates both differences it
 enters. Clock errors: c_a, anchor a's synchronisation error, constant, N(0, tdoa_clock_offset_std^2)
-drawn once at start (a per-anchor range bias the estimator's bias states can take up, up to a common
-offset that no difference sees); skew = tdoa_clock_skew 1e-6 slot_period c, the tag's clock rate error
-(ppm) over the interval between two receptions, less the nominal interval it subtracts (c the speed of
-light): a constant on every difference.
+drawn once at start from the anchors' stream, the same for every tag of a fleet (a per-anchor range
+bias the estimator's bias states can take up, up to a common offset that no difference sees);
+skew = tdoa_clock_skew 1e-6 slot_period c, the tag's clock rate error (ppm) over the interval between
+two receptions, less the nominal interval it subtracts (c the speed of light): a constant on every
+difference.
 
-Paired Monte Carlo: n standard normals at start; then per slot, whatever happens, 2 standard normals,
+Paired Monte Carlo: n standard normals at start (from the tag's stream, used for the offsets only
+without an anchors' stream); then per slot, whatever happens, 2 standard normals,
 1 chi-square(3) variate and 2 uniforms (as the two-way "slot" schedule).
 """
 
@@ -70,13 +76,21 @@ class TdoaCore(UwbCore):
     """The anchors of `cfg` in TDoA mode (module docstring); `step_tdoa` once per slot. Anchor settings,
     the occlusion schedule and the fix's firmware behaviours are UwbCore's."""
 
-    def __init__(self, cfg: UwbConfig, rng: np.random.Generator) -> None:
+    def __init__(self, cfg: UwbConfig, rng: np.random.Generator,
+                 anchor_rng: np.random.Generator | None = None) -> None:
         super().__init__(cfg, rng)
         n = len(self.ids)
         self.tdoa_multilaterator = TdoaMultilaterator(self.positions, cfg.fix_mode, cfg.known_altitude)
-        self.clock_offsets = _readonly(cfg.tdoa_clock_offset_std * rng.standard_normal(n))
+        # The clock errors belong to the anchors: from anchor_rng, the stream every tag of a fleet
+        # shares (services/graph.py "uwb_anchors"). The tag's n normals are drawn all the same, so
+        # its noise stream does not depend on where the offsets come from.
+        own = rng.standard_normal(n)
+        offsets = own if anchor_rng is None else anchor_rng.standard_normal(n)
+        self.clock_offsets = _readonly(cfg.tdoa_clock_offset_std * offsets)
+        self._slot_period = cfg.slot_period
         self._skew = cfg.tdoa_clock_skew * 1e-6 * cfg.slot_period * SPEED_OF_LIGHT
-        self._prev: tuple[int, float, bool, bool] | None = None  # (index, toa m, valid, occluded)
+        # The last reception: (mission slot index, toa m, received, occluded).
+        self._prev: tuple[int, float, bool, bool] | None = None
         self._cycle_diff = np.zeros(n)
         self._cycle_valid = np.zeros(n, dtype=bool)
         self._pair_i = np.array([(k - 1) % n for k in range(n)])  # slot k's difference: anchor k-1 to k
@@ -93,8 +107,9 @@ class TdoaCore(UwbCore):
         normals = rng.standard_normal(2)  # fixed draws per slot
         chi2 = float(rng.chisquare(3.0))
         uniforms = rng.random(2)
-        k = self._slot % n
-        self._slot += 1
+        # The mission's slot index picks the anchor, so a restarted service keeps the schedule.
+        slot = round(t / self._slot_period)
+        k = slot % n
         occ = bool(self._occluded[k])
         true = float(np.linalg.norm(tag - self.positions[k]))
         z = abs(float(normals[1]))
@@ -104,8 +119,13 @@ class TdoaCore(UwbCore):
         p_los = cfg.range_dropout
         p_miss = 1.0 - (1.0 - p_los) * (1.0 - float(self._nlos_dropout[k])) if occ else p_los
         received = bool(uniforms[0] >= p_miss)
-        prev, self._prev = self._prev, (k, toa, received, occ)
-        i = (k - 1) % n if prev is None else prev[0]
+        prev, self._prev = self._prev, (slot, toa, received, occ)
+        i = (k - 1) % n
+        if prev is not None and prev[0] != slot - 1:
+            # Slots were skipped (stale truth): the last reception is not the previous slot's, and
+            # the cycle's differences before the gap are not this cycle's.
+            prev = None
+            self._cycle_valid[:] = False
         valid = prev is not None and received and prev[2]
         value = toa - prev[1] + self._skew if valid and prev is not None else 0.0
         nlos = occ or (prev is not None and prev[3])

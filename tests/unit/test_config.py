@@ -55,6 +55,20 @@ def test_a_link_no_bus_could_apply_is_refused_at_load(tmp_path: Path, service: s
     ("[controller]\nu_max = [1.0, 0.1, 2.0]\n", r"^controller\.u_max\[0\] must be in \(0, 0\.610865\] rad"),
     ("[controller]\nr_input = [0.0, 10.0, 1.0]\n", r"^controller\.r_input\[0\] must be in \[1e-09, 1e\+09\]"),
     ("[uwb]\nmedian_window = 1000000000\n", r"^uwb\.median_window must be in \[0, 99\]"),
+    ("[uwb]\nmode = \"tdoa\"\nslot_time = 1e-9\n", r"^uwb\.slot_period \(uwb\.slot_time.*must be >= 0\.0001 s"),
+    ("[uwb]\nschedule = \"slot\"\nslot_time = 1e-9\n", r"^uwb\.slot_period \(uwb\.slot_time.*must be >= 0\.0001 s"),
+    ("[uwb]\nmode = \"tdoa\"\nslot_time = 10.0\n",
+     r"^estimator\.rate_hz \(20 Hz\) must equal the fix rate 1 / \(anchors x uwb\.slot_time\) \(0\.0166667 Hz, "
+     r"6 anchors, uwb\.slot_time 10 s\)"),
+    ("[uwb]\nschedule = \"slot\"\nslot_time = 0.004\n", r"^estimator\.rate_hz \(20 Hz\) must equal the fix rate"),
+    ("[[vehicles]]\nid = \"low\"\nstart = [1.0, 1.0, -50.0]\nsetpoint = [1.5, 2.0, 0.0]\n",
+     r"^vehicle low\.start z must be in \[0, 20\] m, got -50 m"),
+    ("[[vehicles]]\nid = \"a\"\nstart = [1.0, 1.0, 1.0]\nsetpoint = [1.5, 2.0, 0.0]\n"
+     "[[vehicles]]\nid = \"b\"\nstart = [1.0, 1.0, 1.0]\nsetpoint = [1.5, 2.0, 0.0]\n",
+     r"^vehicles a and b: their starts are 0\.00 m apart, under the 0\.5 m vehicles keep apart"),
+    ("[[vehicles]]\nid = \"a\"\nstart = [1.0, 1.0, 1.0]\nsetpoint = [3.0, 3.0, 0.0]\n"
+     "[[vehicles]]\nid = \"b\"\nstart = [4.0, 4.0, 1.0]\nsetpoint = [3.2, 3.0, 1.0]\n",
+     r"^vehicles a and b: their setpoints are 0\.20 m apart, under the 0\.5 m vehicles keep apart"),
     ("[plant]\ncmd_timeout = 1e9\n", r"^plant\.cmd_timeout must be in \(0, 60\] s"),
     ("[bus]\nmax_age = 5.0\n[[links]]\nservice = \"estimator\"\ntopic = \"uwb/fix\"\ndelay = 4.0\njitter = 1.0\n",
      r"^link estimator<-uwb/fix\.delay \+ 3 x jitter \(7 s\) must be below bus\.max_age \(5 s\)"),
@@ -64,6 +78,12 @@ def test_a_configuration_nonsensical_across_fields_is_one_line_naming_them(
     with pytest.raises(ConfigError, match=match) as err:
         load_config(_write(tmp_path, toml))
     assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("uwb", ['mode = "tdoa"', 'schedule = "slot"'])
+def test_a_slot_time_whose_fix_rate_is_the_estimator_rate_loads(tmp_path: Path, uwb: str) -> None:
+    cfg = load_config(_write(tmp_path, f"[uwb]\n{uwb}\nslot_time = 0.01\n[estimator]\nrate_hz = 16.6667\n"))
+    assert cfg.uwb.fix_rate_hz == pytest.approx(1.0 / (6 * 0.01))
 
 
 def test_the_defaults_and_a_room_given_explicitly_load(tmp_path: Path) -> None:

@@ -18,7 +18,7 @@ from uwbquad.common.constraints import MAX_VEHICLES
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import RangeSet
-from uwbquad.common.vocabulary import RangingSchedule
+from uwbquad.common.vocabulary import RangingSchedule, UwbMode
 from uwbquad.flight.recorder import column
 from uwbquad.flight.sim import simulate, simulate_fleet
 from uwbquad.services.graph import SERVICE_NAMES, build_service, stream
@@ -138,6 +138,18 @@ def test_the_tags_share_each_ranging_period_in_fleet_order(schedule: RangingSche
         off = (np.array(stamps[f"uav{k}"]) / period - k / 4) % 1.0
         assert len(off) > 10
         np.testing.assert_allclose(np.minimum(off, 1.0 - off), 0.0, atol=1e-9)  # on the circle of phases
+
+
+def test_every_tdoa_tag_of_a_fleet_sees_the_same_anchor_clock_errors() -> None:
+    base = StackConfig()
+    cfg = grid_fleet(replace(base, uwb=replace(base.uwb, mode=UwbMode.TDOA, tdoa_clock_offset_std=0.1)), 3)
+    loop = SimLoop(0)
+    offsets = [build_service("uwb", loop.bus("uwb", Keys(v.root, v.vehicle)), v, vehicle=k, fleet=3).core.clock_offsets
+               for k, v in enumerate(cfg.fleet())]
+    alone = build_service("uwb", SimLoop(0).bus("uwb", Keys()), cfg.fleet()[1]).core.clock_offsets
+    assert np.std(offsets[0]) > 0
+    for c in (*offsets[1:], alone):
+        assert np.array_equal(c, offsets[0])
 
 
 def test_a_vehicle_index_outside_its_fleet_is_refused() -> None:

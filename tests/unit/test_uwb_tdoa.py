@@ -170,6 +170,43 @@ def test_tdoa_clock_errors_add_anchor_offsets_and_a_skew_on_every_difference() -
             assert o.differences[0] == pytest.approx(d[j] - d[i] + c[j] - c[i] + skew, abs=1e-12)
 
 
+def test_tdoa_clock_offsets_come_from_the_anchors_stream_and_leave_the_tags_noise_alone() -> None:
+    cfg = _tdoa_cfg(tdoa_clock_offset_std=0.1)
+    a = TdoaCore(cfg, np.random.default_rng(1), np.random.default_rng(9))
+    b = TdoaCore(cfg, np.random.default_rng(2), np.random.default_rng(9))
+    assert np.array_equal(a.clock_offsets, b.clock_offsets) and np.std(a.clock_offsets) > 0
+    # Offset std 0: the anchors' stream changes nothing, draw for draw.
+    quiet = _tdoa_cfg()
+    alone, shared = TdoaCore(quiet, np.random.default_rng(3)), TdoaCore(quiet, np.random.default_rng(3),
+                                                                         np.random.default_rng(9))
+    tag = np.array([2.0, 4.0, 1.0])
+    for s in range(30):
+        oa, ob = alone.step_tdoa(s * quiet.slot_period, tag), shared.step_tdoa(s * quiet.slot_period, tag)
+        assert oa.differences[0] == ob.differences[0] and oa.valid[0] == ob.valid[0]
+
+
+def test_tdoa_difference_after_skipped_slots_is_invalid_and_the_schedule_follows_mission_time() -> None:
+    cfg = _tdoa_cfg(range_noise_std=0.0)
+    core = TdoaCore(cfg, np.random.default_rng(1))
+    tag = np.array([2.0, 4.0, 1.0])
+    d = np.linalg.norm(tag - core.positions, axis=1)
+    n, sp = len(core.ids), cfg.slot_period
+    for s in range(5):
+        core.step_tdoa(s * sp, tag)
+    after_gap = core.step_tdoa(9 * sp, tag)  # slots 5 to 8 skipped (stale truth)
+    assert after_gap.anchor_j == (core.ids[9 % n],) and after_gap.anchor_i == (core.ids[8 % n],)
+    assert not after_gap.valid[0] and after_gap.differences[0] == 0.0
+    nxt = core.step_tdoa(10 * sp, tag)
+    j = 10 % n
+    assert nxt.valid[0] and nxt.differences[0] == pytest.approx(d[j] - d[j - 1], abs=1e-12)
+    # The cycle completed at slot 11 holds only the differences since the gap: slots 10 and 11.
+    last = core.step_tdoa(11 * sp, tag)
+    assert last.anchor_j == (core.ids[n - 1],) and last.n_used == 0 and last.reason == "too_few_anchors"
+    # A service restarted mid-mission takes up the schedule where the mission is.
+    restarted = TdoaCore(cfg, np.random.default_rng(1)).step_tdoa(7 * sp, tag)
+    assert restarted.anchor_j == (core.ids[7 % n],)
+
+
 def test_tdoa_noise_of_a_difference_has_the_two_way_std() -> None:
     cfg = _tdoa_cfg(range_noise_std=0.05)
     core = TdoaCore(cfg, np.random.default_rng(2))
@@ -189,7 +226,7 @@ def test_tdoa_draws_the_same_numbers_whatever_is_occluded() -> None:
     b = TdoaCore(_tdoa_cfg(occlusion_schedule=(OcclusionEvent(0.1, 2),), nlos_dropout=1.0),
                  np.random.default_rng(5))
     for s in range(60):
-        oa, ob = a.step_tdoa(s * 0.01, tag), b.step_tdoa(s * 0.01, tag)
+        oa, ob = a.step_tdoa(s * a.cfg.slot_period, tag), b.step_tdoa(s * b.cfg.slot_period, tag)
         if oa.anchor_i[0] != 2 and oa.anchor_j[0] != 2:
             assert oa.differences[0] == ob.differences[0]
 
@@ -200,7 +237,7 @@ def test_tdoa_anchor_command_is_applied_at_run_time() -> None:
     d = np.linalg.norm(tag - core.positions, axis=1)
     core.set_anchor(3, occluded=True, nlos_bias=1.0)
     for s in range(5):
-        o = core.step_tdoa(s * 0.01, tag)
+        o = core.step_tdoa(s * core.cfg.slot_period, tag)
     assert o.anchor_j == (4,) and o.differences[0] == pytest.approx(d[4] - d[3] - 1.0, abs=1e-12)
 
 
