@@ -261,6 +261,29 @@ def test_uwb_service_in_tdoa_mode_publishes_tdoa_sets_and_fixes() -> None:
     assert np.allclose(np.mean([f.position for f in good], axis=0)[:2], [2.0, 4.0], atol=0.02)
 
 
+def test_uwb_service_in_tdoa_mode_publishes_no_valid_difference_across_a_plant_restart() -> None:
+    cfg = StackConfig(uwb=_tdoa_cfg(range_dropout=0.0))
+    loop = SimLoop(0)
+    keys = Keys("t", "v")
+    UwbService(loop.bus("uwb", keys), cfg.uwb, np.random.default_rng(0))
+    sets: list[TdoaSet] = []
+    loop.bus("probe", keys).subscribe(Topic.TDOA, TdoaSet, sets.append)
+    plant = loop.bus("plant", keys)
+    # The plant is gone from 0.5 s to 1.5 s (truth stale after TRUTH_TIMEOUT: the service skips slots).
+    plant.every(0.01, lambda t: None if 0.5 <= t < 1.5 else plant.publish(Topic.TRUTH, TruthState(
+        stamp=t, position=[2.0, 4.0, 1.0], velocity=[0.0] * 3, attitude=[0.0] * 3, rates=[0.0] * 3)))
+    loop.run_until(2.0)
+    stamps = np.array([m.stamp for m in sets])
+    resumed = int(np.argmax(np.diff(stamps) > 1.5 * cfg.uwb.slot_period)) + 1
+    assert stamps[resumed] >= 1.5
+    assert not sets[resumed].valid[0]
+    assert all(m.valid[0] for m in sets[resumed + 1:])
+    # The anchor of each set is that of its mission slot, across the gap too.
+    ids = [a.id for a in cfg.uwb.anchors]
+    for m in sets:
+        assert m.anchor_j[0] == ids[round(m.stamp / cfg.uwb.slot_period) % len(ids)]
+
+
 def test_tdoa_set_message_refuses_mismatched_or_self_pairs() -> None:
     ok = TdoaSet(stamp=1.0, anchor_i=[0], anchor_j=[1], differences=[0.3], valid=[True], nlos=[False])
     assert validate(ok) == ok
