@@ -55,6 +55,7 @@ from uwbquad.common.messages import (
     Estimate,
     ImuSample,
     RangeSet,
+    TdoaSet,
     TruthState,
     UwbFix,
     decode,
@@ -266,16 +267,18 @@ def live_order(wire: list[Any], keys: Keys) -> list[tuple[Any, float, bool]]:
     the log times, made non-decreasing along the new order (a moved message is delivered at its
     neighbour's time: the estimator reads the stamps, not the clock)."""
     imu_key, cmd_key = keys.key(Topic.IMU), keys.key(Topic.CMD)
-    fix_key, ranges_key = keys.key(Topic.FIX), keys.key(Topic.RANGES)
+    fix_key, ranges_key, tdoa_key = keys.key(Topic.FIX), keys.key(Topic.RANGES), keys.key(Topic.TDOA)
+    # range_mcc's estimates and health follow a RangeSet or, in TDoA mode, a TdoaSet: one trigger kind
+    range_types = {ranges_key: RangeSet, tdoa_key: TdoaSet}
     est_key, health_key = keys.key(Topic.ESTIMATE), keys.key(Topic.ANCHOR_HEALTH)
     position: dict[tuple[str, float], int] = {}  # (trigger key, stamp) -> index in wire
     stamps: dict[int, float] = {}  # index -> stamp of the IMU samples and commands
     records: list[tuple[str, float, float, float | None]] = []  # (trigger key, its stamp, imu stamp, cmd stamp)
     for i, m in enumerate(wire):
-        if m.channel in (fix_key, ranges_key):
-            st = _stamp(m, UwbFix if m.channel == fix_key else RangeSet)
+        if m.channel == fix_key or m.channel in range_types:
+            st = _stamp(m, UwbFix if m.channel == fix_key else range_types[m.channel])
             if st is not None:
-                position.setdefault((m.channel, st), i)
+                position.setdefault((fix_key if m.channel == fix_key else ranges_key, st), i)
         elif m.channel in (imu_key, cmd_key):
             st = _stamp(m, ImuSample if m.channel == imu_key else Command)
             if st is not None:
@@ -300,12 +303,8 @@ def live_order(wire: list[Any], keys: Keys) -> list[tuple[Any, float, bool]]:
             at, bound = position.get((trigger, stamp)), imu_bound if imu else cmd_bound
             if at is not None and bound is not None:
                 bounds[at] = bound
-        at_list: list[int] = []
-        bound_list: list[float] = []
-        for at in sorted(bounds):  # the live estimator took its inputs in order: a bound never goes back
-            if not bound_list or bounds[at] >= bound_list[-1]:
-                at_list.append(at)
-                bound_list.append(bounds[at])
+        at_list = _never_back(sorted(bounds), bounds)
+        bound_list = [bounds[at] for at in at_list]
         for i, m in enumerate(wire):
             if m.channel != stream or i not in stamps:
                 continue
@@ -323,6 +322,30 @@ def live_order(wire: list[Any], keys: Keys) -> list[tuple[Any, float, bool]]:
         t = max(t, wire[i].log_time / 1e9)
         out.append((wire[i], t, i in keyed))
     return out
+
+
+def _never_back(order: list[int], bounds: dict[int, float]) -> list[int]:
+    """The longest subsequence of `order` along which bounds[at] never goes back (the live estimator took
+    its inputs in order): a forged or corrupt bound (an imu_stamp far ahead) is left out, where keeping
+    the first bound seen would let it push every later one out."""
+    tails: list[float] = []  # tails[n]: the smallest last bound of a kept run of length n + 1
+    tail_at: list[int] = []  # index in `order` of that last bound
+    before: list[int] = []  # index in `order` of the previous element of the run ending here (-1: none)
+    for n, at in enumerate(order):
+        j = bisect.bisect_right(tails, bounds[at])
+        before.append(tail_at[j - 1] if j > 0 else -1)
+        if j == len(tails):
+            tails.append(bounds[at])
+            tail_at.append(n)
+        else:
+            tails[j] = bounds[at]
+            tail_at[j] = n
+    kept: list[int] = []
+    n = tail_at[-1] if tail_at else -1
+    while n >= 0:
+        kept.append(order[n])
+        n = before[n]
+    return kept[::-1]
 
 
 def _first_fix_used(wire: list[Any], keys: Keys) -> int:
@@ -375,18 +398,19 @@ def _vs_recorded(replayed: list[Estimate], recorded: list[Estimate]) -> dict[str
 
 def _epochs(rl: RangeLog, period: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(epoch stamps (m,), ranges (m, anchors) m, valid (m, anchors)): per epoch (t - period, t] the
-    latest range of each anchor."""
+    latest range of each anchor, the non-empty epochs only (epoch k at t0 + k period, so a gap in the
+    stamps costs nothing)."""
     ids = list(rl.anchors)
     col = {a: i for i, a in enumerate(ids)}
     t0 = float(rl.t[0])
-    k = np.ceil((rl.t - t0) / period - 1e-9).astype(int)  # epoch index: t in (t0 + (k-1) h, t0 + k h]
-    n = int(k[-1]) + 1
-    ranges = np.zeros((n, len(ids)))
-    valid = np.zeros((n, len(ids)), dtype=bool)
-    for ki, a, r in zip(k.tolist(), rl.anchor.tolist(), rl.r.tolist(), strict=True):
-        ranges[ki, col[a]] = r
-        valid[ki, col[a]] = True
-    return t0 + np.arange(n) * period, ranges, valid
+    k = np.ceil((rl.t - t0) / period - 1e-9).astype(np.int64)  # epoch index: t in (t0 + (k-1) h, t0 + k h]
+    index, row = np.unique(k, return_inverse=True)
+    ranges = np.zeros((len(index), len(ids)))
+    valid = np.zeros((len(index), len(ids)), dtype=bool)
+    for ri, a, r in zip(row.tolist(), rl.anchor.tolist(), rl.r.tolist(), strict=True):
+        ranges[ri, col[a]] = r
+        valid[ri, col[a]] = True
+    return t0 + index * period, ranges, valid
 
 
 def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_scale: float | None = None,

@@ -34,13 +34,14 @@ from uwbquad.services.uwb.multilateration import TdoaMultilaterator
 
 def tdoa_epochs(rl: RangeLog, period: float, t0: float) -> tuple[np.ndarray, list[dict[tuple[int, int], float]]]:
     """(epoch stamps (m,) s, per epoch {(anchor_i, anchor_j): latest difference m}) of rl's TDoA rows,
-    epoch k holding the rows in (t0 + (k-1) period, t0 + k period]."""
-    k = np.ceil((rl.tdoa_t - t0) / period - 1e-9).astype(int)
-    n = int(k[-1]) + 1
-    epochs: list[dict[tuple[int, int], float]] = [{} for _ in range(n)]
-    for ki, i, j, d in zip(k.tolist(), rl.tdoa_i.tolist(), rl.tdoa_j.tolist(), rl.tdoa_d.tolist(), strict=True):
-        epochs[ki][(i, j)] = d
-    return t0 + np.arange(n) * period, epochs
+    epoch k (at t0 + k period) holding the rows in (t0 + (k-1) period, t0 + k period]: the non-empty
+    epochs only, so a gap in the stamps costs nothing."""
+    k = np.ceil((rl.tdoa_t - t0) / period - 1e-9).astype(np.int64)
+    index, row = np.unique(k, return_inverse=True)
+    epochs: list[dict[tuple[int, int], float]] = [{} for _ in range(len(index))]
+    for ri, i, j, d in zip(row.tolist(), rl.tdoa_i.tolist(), rl.tdoa_j.tolist(), rl.tdoa_d.tolist(), strict=True):
+        epochs[ri][(i, j)] = d
+    return t0 + index * period, epochs
 
 
 def replay_tdoa_log(rl: RangeLog, cfg: StackConfig | None, *, estimator: str | None = None,

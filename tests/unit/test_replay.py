@@ -13,13 +13,14 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import pytest
 
 from uwbquad.app.cli import main
 from uwbquad.common.config import StackConfig
 from uwbquad.common.keys import Keys
-from uwbquad.common.messages import SCHEMA_VERSION, Estimate, decode
-from uwbquad.common.vocabulary import EstimatorKind
+from uwbquad.common.messages import SCHEMA_VERSION, Estimate, decode, encode
+from uwbquad.common.vocabulary import EstimatorKind, UwbMode
 from uwbquad.flight.mcap_io import McapRecorder, read_recording
 from uwbquad.flight.rangelog import RecordingError, convert_lias, read_range_log
 from uwbquad.flight.replay import replay
@@ -112,15 +113,17 @@ def _rewritten(src: Path, dst: Path, late: str, by: int, trigger: str) -> Path:
     return dst
 
 
-@pytest.mark.parametrize(("kind", "late", "trigger"), [
-    ("mcc_kf", "uwbquad/uav0/imu", "uwbquad/uav0/uwb/fix"),
-    ("mcc_kf", "uwbquad/uav0/cmd", "uwbquad/uav0/uwb/fix"),
-    ("range_mcc", "uwbquad/uav0/imu", "uwbquad/uav0/uwb/ranges"),
+@pytest.mark.parametrize(("kind", "mode", "late", "trigger"), [
+    ("mcc_kf", "twr", "uwbquad/uav0/imu", "uwbquad/uav0/uwb/fix"),
+    ("mcc_kf", "twr", "uwbquad/uav0/cmd", "uwbquad/uav0/uwb/fix"),
+    ("range_mcc", "twr", "uwbquad/uav0/imu", "uwbquad/uav0/uwb/ranges"),
+    ("range_mcc", "tdoa", "uwbquad/uav0/imu", "uwbquad/uav0/uwb/tdoa"),
 ])
 def test_inputs_the_recorder_heard_late_are_replayed_in_the_order_the_estimator_took_them(
-        kind: str, late: str, trigger: str, tmp_path: Path) -> None:
+        kind: str, mode: str, late: str, trigger: str, tmp_path: Path) -> None:
     cfg = StackConfig()
-    cfg = replace(cfg, estimator=replace(cfg.estimator, kind=EstimatorKind(kind)))
+    cfg = replace(cfg, estimator=replace(cfg.estimator, kind=EstimatorKind(kind)),
+                  uwb=replace(cfg.uwb, mode=UwbMode(mode)))
     simulate(cfg, 6.0, record=tmp_path / "flight.mcap")
     shuffled = _rewritten(tmp_path / "flight.mcap", tmp_path / "late.mcap", late, 2, trigger)
     result = replay(shuffled)
@@ -128,6 +131,32 @@ def test_inputs_the_recorder_heard_late_are_replayed_in_the_order_the_estimator_
     assert result.summary["reordered_as_consumed"] > 50
     assert vs["matched"] == vs["recorded"] == vs["replayed"] > 100
     assert vs["max_abs_state_diff"] == 0.0
+
+
+def test_one_forged_estimate_input_stamp_does_not_reorder_the_rest_of_the_replay(tmp_path: Path) -> None:
+    # A recorded Estimate claiming an IMU sample from far in the future (imu_stamp 1e12 s) is one bound
+    # against all the others: it is left out (its own fix loses its bound), and the late IMU samples of
+    # every other fix are still put back where the estimator took them.
+    cfg = StackConfig()
+    simulate(replace(cfg, estimator=replace(cfg.estimator, kind=EstimatorKind.MCC_KF)), 6.0,
+             record=tmp_path / "flight.mcap")
+    late = _rewritten(tmp_path / "flight.mcap", tmp_path / "late.mcap", "uwbquad/uav0/imu", 2, "uwbquad/uav0/uwb/fix")
+    honest = replay(late).summary
+    rec = read_recording(late)
+    est_key = "uwbquad/uav0/estimate"
+    estimates = [i for i, m in enumerate(rec.messages) if m.channel == est_key]
+    middle = estimates[len(estimates) // 2]
+    forged = encode(msgspec.structs.replace(decode(rec.messages[middle].data, Estimate), imu_stamp=1e12))
+    path = tmp_path / "forged.mcap"
+    meta = {k: v for k, v in rec.metadata.items() if k not in ("schema_version", "root", "vehicle")}
+    with McapRecorder(path, Keys(), metadata=meta) as w:
+        for i, m in enumerate(rec.messages):
+            if m.encoding == "msgpack":
+                w.put(m.channel, forged if i == middle else m.data, m.log_time / 1e9)
+    s = replay(path).summary
+    assert honest["reordered_as_consumed"] - 2 <= s["reordered_as_consumed"] <= honest["reordered_as_consumed"]
+    assert honest["reordered_as_consumed"] > 50 and s["vs_recorded"]["matched"] > 100
+    assert s["vs_recorded"]["max_abs_diff_m"] < 1e-3
 
 
 def test_estimates_the_recording_stopped_before_are_counted_apart(flight: Path, tmp_path: Path) -> None:

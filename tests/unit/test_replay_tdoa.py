@@ -128,3 +128,21 @@ def test_a_recorded_tdoa_flight_replays_estimate_for_estimate(tmp_path: Path) ->
     assert read_recording(path).counts()["uwbquad/uav0/uwb/tdoa"] > 900  # 120 Hz
     vs = replay(path).summary["vs_recorded"]
     assert vs["matched"] == vs["recorded"] > 100 and vs["max_abs_diff_m"] <= 1e-12
+
+
+def test_a_gap_in_the_stamps_costs_no_epochs(tmp_path: Path) -> None:
+    # One row 10^4 s after the others: only the non-empty epochs are kept (a row at 1e9 s once asked
+    # for 2e10 of them), and the replay still runs the rows before it.
+    from uwbquad.flight.replay import _epochs
+    from uwbquad.flight.tdoa_replay import tdoa_epochs
+
+    folder = synthetic_tdoa_log(tmp_path / "log", seconds=2.0)
+    path = folder / "tdoa.csv"
+    path.write_text(path.read_text() + "10000.0,1,2,0.5\n")
+    (folder / "ranges.csv").write_text("stamp,anchor_id,range\n0.5,1,3.0\n0.52,2,3.0\n10000.0,3,3.0\n")
+    rl = read_range_log(folder)
+    stamps, epochs = tdoa_epochs(rl, 0.05, 0.0)
+    assert len(stamps) == len(epochs) == 41 and all(epochs) and stamps[-1] == pytest.approx(10000.0)
+    r_stamps, _, valid = _epochs(rl, 0.05)
+    assert len(r_stamps) == 3 and valid.any(axis=1).all() and r_stamps[-1] == pytest.approx(10000.0)
+    assert replay(folder).summary["estimates"] > 20
