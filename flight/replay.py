@@ -261,7 +261,9 @@ def live_order(wire: list[Any], keys: Keys) -> list[tuple[Any, float, bool]]:
     moved): the recorder's order, except that each IMU sample and command is put on the side of each
     fix or range set that the estimator took it on. An Estimate names the latest IMU sample
     (imu_stamp) and command (cmd_stamp) it was made with and its fix or range set (fix_stamp; a range
-    set for range_mcc); an AnchorHealthSet names the range set it follows (its stamp) and its imu_stamp.
+    set, or a TDoA set in TDoA mode, for range_mcc); an AnchorHealthSet names the range or TDoA set it
+    follows (its stamp) and its imu_stamp. The bounds are kept along their longest non-decreasing run
+    (_never_back), so a forged or corrupt stamp costs its own trigger's bound only.
     So an IMU sample of stamp s goes after every such trigger made with an older sample and before
     every one made with s or a newer one; one already there stays where it was recorded. Bus times are
     the log times, made non-decreasing along the new order (a moved message is delivered at its
@@ -413,6 +415,23 @@ def _epochs(rl: RangeLog, period: float) -> tuple[np.ndarray, np.ndarray, np.nda
     return t0 + index * period, ranges, valid
 
 
+def no_estimate_reason(kind: str, epochs: int, fixes: int, fix_kind: str, mode: str, need: int) -> str:
+    """Why a range log's replay gave no estimate, in one line (the summary's "no_estimate")."""
+    if fixes == 0:
+        return (f"no estimate: none of the {epochs} epochs gave a {fix_kind} fix (a {mode} {fix_kind} fix needs "
+                f"{need} anchors in one UWB period), so {kind} never started")
+    return (f"no estimate: {kind} never started from the {fixes} fixes (its start checks each fix against the "
+            "measurements: see the estimator's tuning, docs/RECORDINGS.md)")
+
+
+def _check_not_before_zero(rl: RangeLog) -> None:
+    # The replay's clock starts at 0 s (SimLoop): a log's stamps are only relative, but must be >= 0.
+    for name, t in (("ranges.csv", rl.t), ("tdoa.csv", rl.tdoa_t)):
+        if len(t) and t[0] < 0:
+            raise RecordingError(f"{rl.folder / name}: stamp {float(t[0]):g} s is before 0 s: a range log's "
+                                 "stamps must be >= 0 s (shift them; docs/RECORDINGS.md)")
+
+
 def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_scale: float | None = None,
                      cfg: StackConfig | None = None, observe: Observer | None = None,
                      stop: threading.Event | None = None) -> ReplayResult:
@@ -420,6 +439,7 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
     from uwbquad.services.uwb.multilateration import Multilaterator
 
     rl = read_range_log(folder)
+    _check_not_before_zero(rl)
     if len(rl.tdoa_t):  # TDoA rows (tdoa.csv): flight/tdoa_replay.py
         from uwbquad.flight.tdoa_replay import replay_tdoa_log
 
@@ -489,6 +509,8 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
         "source": "rangelog", "recording": str(rl.folder), "estimator": str(cfg.estimator.kind),
         "measurements": len(rl.t), "epochs": int(valid.any(axis=1).sum()), "failed_fixes": failed,
         "fix_mode": ml.mode, "estimates": len(table),
+        "no_estimate": None if len(table) else no_estimate_reason(
+            str(cfg.estimator.kind), int(valid.any(axis=1).sum()), len(fixes), "two-way", ml.mode, ml.min_anchors),
         "horizontal_error": _error_metrics(table[:, 11]) if rl.truth is not None else None,
         "fix_error": _fix_error(fixes, rl.truth) if rl.truth is not None else None,
         "skipped": dict(rl.skipped), "first_skipped": rl.first_skip or None,
@@ -518,7 +540,7 @@ def replay(path: str | Path, **kw: Any) -> ReplayResult:
         if magic == b"\x89MCAP0\r\n":
             return replay_mcap(p, **kw)
     raise RecordingError(f"{p}: unknown format (expected an MCAP recording or a range-log folder with "
-                         "anchors.csv and ranges.csv)")
+                         "anchors.csv and ranges.csv or tdoa.csv, optional truth.csv)")
 
 
 def write_replay_outputs(result: ReplayResult, out: Path) -> list[Path]:

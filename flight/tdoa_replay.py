@@ -29,7 +29,7 @@ from uwbquad.common.messages import AnchorLayout, RangeSet, TdoaSet, TruthState,
 from uwbquad.common.vocabulary import FixMode
 from uwbquad.flight.rangelog import RangeLog, RecordingError
 from uwbquad.services.graph import build_service
-from uwbquad.services.uwb.multilateration import TdoaMultilaterator
+from uwbquad.services.uwb.multilateration import MIN_ANCHORS, TdoaMultilaterator
 
 
 def tdoa_epochs(rl: RangeLog, period: float, t0: float) -> tuple[np.ndarray, list[dict[tuple[int, int], float]]]:
@@ -59,6 +59,7 @@ def replay_tdoa_log(rl: RangeLog, cfg: StackConfig | None, *, estimator: str | N
         _run,
         _table,
         _with_estimator,
+        no_estimate_reason,
         range_log_config,
     )
 
@@ -142,6 +143,9 @@ def replay_tdoa_log(rl: RangeLog, cfg: StackConfig | None, *, estimator: str | N
         "measurements": len(rl.t) + len(rl.tdoa_t), "tdoa_measurements": len(rl.tdoa_t),
         "epochs": sum(1 for e in epochs if e), "failed_fixes": failed, "fix_mode": ml.mode, "fix": "tdoa",
         "estimates": len(table),
+        "no_estimate": None if len(table) else no_estimate_reason(
+            str(cfg.estimator.kind), sum(1 for e in epochs if e), len(fixes), "TDoA", ml.mode,
+            MIN_ANCHORS[ml.mode] + 1),
         "horizontal_error": _error_metrics(table[:, 11]) if rl.truth is not None else None,
         "fix_error": _fix_error(fixes, rl.truth) if rl.truth is not None else None,
         "skipped": dict(rl.skipped), "first_skipped": rl.first_skip or None,

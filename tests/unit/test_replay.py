@@ -231,6 +231,7 @@ def test_a_range_log_replayed_with_the_stacks_calibrated_bias_prior_cannot_start
     # check finds the LIAS fixes inconsistent with ranges that all read 0.16-0.31 m long.
     s = replay(lias_log, cfg=StackConfig()).summary
     assert s["estimator"] == "range_mcc" and s["estimates"] == 0 and s["fix_error"]["n"] > 1000
+    assert s["no_estimate"].startswith(f"no estimate: range_mcc never started from the {s['fix_error']['n']} fixes")
 
 
 def test_the_lias_converter_writes_the_documented_format(lias_log: Path) -> None:
@@ -268,6 +269,8 @@ def _ranges(n: int = 40, extra: str = "") -> str:
     (("name,east,north\n1,0,0\n", _ranges()), "header must be 'id,x,y,z'"),
     ((ANCHORS, "stamp,anchor_id,range\n0.0,9,3.0\n0.1,9,3.0\n"), "no valid measurement; first skipped: "),
     ((ANCHORS, "time;anchor;range\n"), "unknown format"),
+    ((ANCHORS, "stamp,anchor_id,range\n-100.0,1,3.0\n-99.9,2,3.0\n"),
+     "ranges.csv: stamp -100 s is before 0 s: a range log's stamps must be >= 0 s"),
 ])
 def test_a_bad_range_log_is_one_line_naming_the_file(files: tuple[str | None, str | None], expected: str,
                                                      tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -283,7 +286,7 @@ def test_an_unknown_file_format_is_one_line(tmp_path: Path, capsys: pytest.Captu
     bad.write_bytes(b"#ROSBAG V2.0\n")
     code, _, err = _cli(["replay", str(bad), "--fast", "--out", str(tmp_path / "out")], capsys)
     assert code == 2 and err.strip() == f"uwbquad replay: error: {bad}: unknown format (expected an MCAP " \
-        "recording or a range-log folder with anchors.csv and ranges.csv)"
+        "recording or a range-log folder with anchors.csv and ranges.csv or tdoa.csv, optional truth.csv)"
 
 
 def test_an_mcap_file_of_another_program_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

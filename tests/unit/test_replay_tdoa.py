@@ -146,3 +146,26 @@ def test_a_gap_in_the_stamps_costs_no_epochs(tmp_path: Path) -> None:
     r_stamps, _, valid = _epochs(rl, 0.05)
     assert len(r_stamps) == 3 and valid.any(axis=1).all() and r_stamps[-1] == pytest.approx(10000.0)
     assert replay(folder).summary["estimates"] > 20
+
+
+def test_a_tdoa_log_that_never_starts_says_why(tmp_path: Path) -> None:
+    # One anchor pair gives no TDoA fix, so range_mcc never starts: the summary says so in one line.
+    folder = synthetic_tdoa_log(tmp_path / "log", seconds=2.0)
+    path = folder / "tdoa.csv"
+    lines = path.read_text().splitlines()
+    head = [ln for ln in lines if not ln[:1].isdigit()]
+    path.write_text("\n".join(head + [ln for ln in lines if ln.split(",")[1:3] == ["1", "2"]]) + "\n")
+    s = replay(folder).summary
+    assert s["estimates"] == 0 and s["failed_fixes"] == s["epochs"] > 0
+    assert s["no_estimate"] == (f"no estimate: none of the {s['epochs']} epochs gave a TDoA fix (a 3d TDoA fix "
+                                "needs 5 anchors in one UWB period), so range_mcc never started")
+
+
+def test_a_tdoa_row_before_0_s_is_one_error_naming_the_file(tmp_path: Path) -> None:
+    folder = synthetic_tdoa_log(tmp_path / "log", seconds=1.0)
+    path = folder / "tdoa.csv"
+    lines = path.read_text().splitlines()
+    lines.insert(next(i for i, ln in enumerate(lines) if ln[:1].isdigit()), "-100.0,1,2,0.5")
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(RecordingError, match=f"^{path}: stamp -100 s is before 0 s"):
+        replay(folder)
