@@ -55,6 +55,7 @@ from uwbquad.common.messages import (
     Estimate,
     ImuSample,
     RangeSet,
+    TdoaSet,
     TruthState,
     UwbFix,
     decode,
@@ -260,22 +261,26 @@ def live_order(wire: list[Any], keys: Keys) -> list[tuple[Any, float, bool]]:
     moved): the recorder's order, except that each IMU sample and command is put on the side of each
     fix or range set that the estimator took it on. An Estimate names the latest IMU sample
     (imu_stamp) and command (cmd_stamp) it was made with and its fix or range set (fix_stamp; a range
-    set for range_mcc); an AnchorHealthSet names the range set it follows (its stamp) and its imu_stamp.
+    set, or a TDoA set in TDoA mode, for range_mcc); an AnchorHealthSet names the range or TDoA set it
+    follows (its stamp) and its imu_stamp. The bounds are kept along their longest non-decreasing run
+    (_never_back), so a forged or corrupt stamp costs its own trigger's bound only.
     So an IMU sample of stamp s goes after every such trigger made with an older sample and before
     every one made with s or a newer one; one already there stays where it was recorded. Bus times are
     the log times, made non-decreasing along the new order (a moved message is delivered at its
     neighbour's time: the estimator reads the stamps, not the clock)."""
     imu_key, cmd_key = keys.key(Topic.IMU), keys.key(Topic.CMD)
-    fix_key, ranges_key = keys.key(Topic.FIX), keys.key(Topic.RANGES)
+    fix_key, ranges_key, tdoa_key = keys.key(Topic.FIX), keys.key(Topic.RANGES), keys.key(Topic.TDOA)
+    # range_mcc's estimates and health follow a RangeSet or, in TDoA mode, a TdoaSet: one trigger kind
+    range_types = {ranges_key: RangeSet, tdoa_key: TdoaSet}
     est_key, health_key = keys.key(Topic.ESTIMATE), keys.key(Topic.ANCHOR_HEALTH)
     position: dict[tuple[str, float], int] = {}  # (trigger key, stamp) -> index in wire
     stamps: dict[int, float] = {}  # index -> stamp of the IMU samples and commands
     records: list[tuple[str, float, float, float | None]] = []  # (trigger key, its stamp, imu stamp, cmd stamp)
     for i, m in enumerate(wire):
-        if m.channel in (fix_key, ranges_key):
-            st = _stamp(m, UwbFix if m.channel == fix_key else RangeSet)
+        if m.channel == fix_key or m.channel in range_types:
+            st = _stamp(m, UwbFix if m.channel == fix_key else range_types[m.channel])
             if st is not None:
-                position.setdefault((m.channel, st), i)
+                position.setdefault((fix_key if m.channel == fix_key else ranges_key, st), i)
         elif m.channel in (imu_key, cmd_key):
             st = _stamp(m, ImuSample if m.channel == imu_key else Command)
             if st is not None:
@@ -300,12 +305,8 @@ def live_order(wire: list[Any], keys: Keys) -> list[tuple[Any, float, bool]]:
             at, bound = position.get((trigger, stamp)), imu_bound if imu else cmd_bound
             if at is not None and bound is not None:
                 bounds[at] = bound
-        at_list: list[int] = []
-        bound_list: list[float] = []
-        for at in sorted(bounds):  # the live estimator took its inputs in order: a bound never goes back
-            if not bound_list or bounds[at] >= bound_list[-1]:
-                at_list.append(at)
-                bound_list.append(bounds[at])
+        at_list = _never_back(sorted(bounds), bounds)
+        bound_list = [bounds[at] for at in at_list]
         for i, m in enumerate(wire):
             if m.channel != stream or i not in stamps:
                 continue
@@ -323,6 +324,30 @@ def live_order(wire: list[Any], keys: Keys) -> list[tuple[Any, float, bool]]:
         t = max(t, wire[i].log_time / 1e9)
         out.append((wire[i], t, i in keyed))
     return out
+
+
+def _never_back(order: list[int], bounds: dict[int, float]) -> list[int]:
+    """The longest subsequence of `order` along which bounds[at] never goes back (the live estimator took
+    its inputs in order): a forged or corrupt bound (an imu_stamp far ahead) is left out, where keeping
+    the first bound seen would let it push every later one out."""
+    tails: list[float] = []  # tails[n]: the smallest last bound of a kept run of length n + 1
+    tail_at: list[int] = []  # index in `order` of that last bound
+    before: list[int] = []  # index in `order` of the previous element of the run ending here (-1: none)
+    for n, at in enumerate(order):
+        j = bisect.bisect_right(tails, bounds[at])
+        before.append(tail_at[j - 1] if j > 0 else -1)
+        if j == len(tails):
+            tails.append(bounds[at])
+            tail_at.append(n)
+        else:
+            tails[j] = bounds[at]
+            tail_at[j] = n
+    kept: list[int] = []
+    n = tail_at[-1] if tail_at else -1
+    while n >= 0:
+        kept.append(order[n])
+        n = before[n]
+    return kept[::-1]
 
 
 def _first_fix_used(wire: list[Any], keys: Keys) -> int:
@@ -375,18 +400,36 @@ def _vs_recorded(replayed: list[Estimate], recorded: list[Estimate]) -> dict[str
 
 def _epochs(rl: RangeLog, period: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(epoch stamps (m,), ranges (m, anchors) m, valid (m, anchors)): per epoch (t - period, t] the
-    latest range of each anchor."""
+    latest range of each anchor, the non-empty epochs only (epoch k at t0 + k period, so a gap in the
+    stamps costs nothing)."""
     ids = list(rl.anchors)
     col = {a: i for i, a in enumerate(ids)}
     t0 = float(rl.t[0])
-    k = np.ceil((rl.t - t0) / period - 1e-9).astype(int)  # epoch index: t in (t0 + (k-1) h, t0 + k h]
-    n = int(k[-1]) + 1
-    ranges = np.zeros((n, len(ids)))
-    valid = np.zeros((n, len(ids)), dtype=bool)
-    for ki, a, r in zip(k.tolist(), rl.anchor.tolist(), rl.r.tolist(), strict=True):
-        ranges[ki, col[a]] = r
-        valid[ki, col[a]] = True
-    return t0 + np.arange(n) * period, ranges, valid
+    k = np.ceil((rl.t - t0) / period - 1e-9).astype(np.int64)  # epoch index: t in (t0 + (k-1) h, t0 + k h]
+    index, row = np.unique(k, return_inverse=True)
+    ranges = np.zeros((len(index), len(ids)))
+    valid = np.zeros((len(index), len(ids)), dtype=bool)
+    for ri, a, r in zip(row.tolist(), rl.anchor.tolist(), rl.r.tolist(), strict=True):
+        ranges[ri, col[a]] = r
+        valid[ri, col[a]] = True
+    return t0 + index * period, ranges, valid
+
+
+def no_estimate_reason(kind: str, epochs: int, fixes: int, fix_kind: str, mode: str, need: int) -> str:
+    """Why a range log's replay gave no estimate, in one line (the summary's "no_estimate")."""
+    if fixes == 0:
+        return (f"no estimate: none of the {epochs} epochs gave a {fix_kind} fix (a {mode} {fix_kind} fix needs "
+                f"{need} anchors in one UWB period), so {kind} never started")
+    return (f"no estimate: {kind} never started from the {fixes} fixes (its start checks each fix against the "
+            "measurements: see the estimator's tuning, docs/RECORDINGS.md)")
+
+
+def _check_not_before_zero(rl: RangeLog) -> None:
+    # The replay's clock starts at 0 s (SimLoop): a log's stamps are only relative, but must be >= 0.
+    for name, t in (("ranges.csv", rl.t), ("tdoa.csv", rl.tdoa_t)):
+        if len(t) and t[0] < 0:
+            raise RecordingError(f"{rl.folder / name}: stamp {float(t[0]):g} s is before 0 s: a range log's "
+                                 "stamps must be >= 0 s (shift them; docs/RECORDINGS.md)")
 
 
 def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_scale: float | None = None,
@@ -396,6 +439,7 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
     from uwbquad.services.uwb.multilateration import Multilaterator
 
     rl = read_range_log(folder)
+    _check_not_before_zero(rl)
     if len(rl.tdoa_t):  # TDoA rows (tdoa.csv): flight/tdoa_replay.py
         from uwbquad.flight.tdoa_replay import replay_tdoa_log
 
@@ -465,6 +509,8 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
         "source": "rangelog", "recording": str(rl.folder), "estimator": str(cfg.estimator.kind),
         "measurements": len(rl.t), "epochs": int(valid.any(axis=1).sum()), "failed_fixes": failed,
         "fix_mode": ml.mode, "estimates": len(table),
+        "no_estimate": None if len(table) else no_estimate_reason(
+            str(cfg.estimator.kind), int(valid.any(axis=1).sum()), len(fixes), "two-way", ml.mode, ml.min_anchors),
         "horizontal_error": _error_metrics(table[:, 11]) if rl.truth is not None else None,
         "fix_error": _fix_error(fixes, rl.truth) if rl.truth is not None else None,
         "skipped": dict(rl.skipped), "first_skipped": rl.first_skip or None,
@@ -494,7 +540,7 @@ def replay(path: str | Path, **kw: Any) -> ReplayResult:
         if magic == b"\x89MCAP0\r\n":
             return replay_mcap(p, **kw)
     raise RecordingError(f"{p}: unknown format (expected an MCAP recording or a range-log folder with "
-                         "anchors.csv and ranges.csv)")
+                         "anchors.csv and ranges.csv or tdoa.csv, optional truth.csv)")
 
 
 def write_replay_outputs(result: ReplayResult, out: Path) -> list[Path]:

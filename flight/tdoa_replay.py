@@ -29,18 +29,19 @@ from uwbquad.common.messages import AnchorLayout, RangeSet, TdoaSet, TruthState,
 from uwbquad.common.vocabulary import FixMode
 from uwbquad.flight.rangelog import RangeLog, RecordingError
 from uwbquad.services.graph import build_service
-from uwbquad.services.uwb.multilateration import TdoaMultilaterator
+from uwbquad.services.uwb.multilateration import MIN_ANCHORS, TdoaMultilaterator
 
 
 def tdoa_epochs(rl: RangeLog, period: float, t0: float) -> tuple[np.ndarray, list[dict[tuple[int, int], float]]]:
     """(epoch stamps (m,) s, per epoch {(anchor_i, anchor_j): latest difference m}) of rl's TDoA rows,
-    epoch k holding the rows in (t0 + (k-1) period, t0 + k period]."""
-    k = np.ceil((rl.tdoa_t - t0) / period - 1e-9).astype(int)
-    n = int(k[-1]) + 1
-    epochs: list[dict[tuple[int, int], float]] = [{} for _ in range(n)]
-    for ki, i, j, d in zip(k.tolist(), rl.tdoa_i.tolist(), rl.tdoa_j.tolist(), rl.tdoa_d.tolist(), strict=True):
-        epochs[ki][(i, j)] = d
-    return t0 + np.arange(n) * period, epochs
+    epoch k (at t0 + k period) holding the rows in (t0 + (k-1) period, t0 + k period]: the non-empty
+    epochs only, so a gap in the stamps costs nothing."""
+    k = np.ceil((rl.tdoa_t - t0) / period - 1e-9).astype(np.int64)
+    index, row = np.unique(k, return_inverse=True)
+    epochs: list[dict[tuple[int, int], float]] = [{} for _ in range(len(index))]
+    for ri, i, j, d in zip(row.tolist(), rl.tdoa_i.tolist(), rl.tdoa_j.tolist(), rl.tdoa_d.tolist(), strict=True):
+        epochs[ri][(i, j)] = d
+    return t0 + index * period, epochs
 
 
 def replay_tdoa_log(rl: RangeLog, cfg: StackConfig | None, *, estimator: str | None = None,
@@ -58,6 +59,7 @@ def replay_tdoa_log(rl: RangeLog, cfg: StackConfig | None, *, estimator: str | N
         _run,
         _table,
         _with_estimator,
+        no_estimate_reason,
         range_log_config,
     )
 
@@ -141,6 +143,9 @@ def replay_tdoa_log(rl: RangeLog, cfg: StackConfig | None, *, estimator: str | N
         "measurements": len(rl.t) + len(rl.tdoa_t), "tdoa_measurements": len(rl.tdoa_t),
         "epochs": sum(1 for e in epochs if e), "failed_fixes": failed, "fix_mode": ml.mode, "fix": "tdoa",
         "estimates": len(table),
+        "no_estimate": None if len(table) else no_estimate_reason(
+            str(cfg.estimator.kind), sum(1 for e in epochs if e), len(fixes), "TDoA", ml.mode,
+            MIN_ANCHORS[ml.mode] + 1),
         "horizontal_error": _error_metrics(table[:, 11]) if rl.truth is not None else None,
         "fix_error": _fix_error(fixes, rl.truth) if rl.truth is not None else None,
         "skipped": dict(rl.skipped), "first_skipped": rl.first_skip or None,
