@@ -16,6 +16,7 @@ import asyncio
 import contextlib
 import hmac
 import logging
+import re
 import secrets
 import threading
 from http.cookies import CookieError, SimpleCookie
@@ -28,20 +29,26 @@ log = logging.getLogger(__name__)
 TOKEN_COOKIE = "uwbquad_token"
 TOKEN_ENV = "UWBQUAD_DASHBOARD_TOKEN"  # the environment variable that hands a dashboard process its token
 MIN_TOKEN = 16        # characters: a token shorter than this is refused
+# Only characters a URL query (served_url prints ?token= as is) and a cookie value carry unchanged:
+# parse_qsl reads + as a space and splits on &, SimpleCookie drops a value with ; or ".
+TOKEN_CHARS = "A-Za-z0-9._~-"
+_TOKEN_RE = re.compile(f"[{TOKEN_CHARS}]{{{MIN_TOKEN},}}")
 MAX_HEAD = 16384      # bytes of request head read before the decision
 HEAD_TIMEOUT = 10.0   # s a client has to send its request head
 CHUNK = 65536
 
 
 def new_token() -> str:
-    """A random token (URL-safe, 128 bits)."""
+    """A random token (128 bits in [A-Za-z0-9_-], which check_token accepts)."""
     return secrets.token_urlsafe(16)
 
 
 def check_token(token: str) -> str:
-    """The token, or ConfigError when it is too short or not printable ASCII without spaces."""
-    if len(token) < MIN_TOKEN or not token.isascii() or not token.isprintable() or " " in token:
-        raise ConfigError(f"--token must be at least {MIN_TOKEN} printable ASCII characters without spaces "
+    """The token, or ConfigError when it is shorter than MIN_TOKEN or has a character outside
+    TOKEN_CHARS (one that a URL or a cookie would change, so that the token could never log in)."""
+    if _TOKEN_RE.fullmatch(token) is None:
+        # the message leaves the token out: it is a secret
+        raise ConfigError(f"--token must be at least {MIN_TOKEN} characters, each one of [{TOKEN_CHARS}] "
                           f"(got {len(token)} characters)")
     return token
 

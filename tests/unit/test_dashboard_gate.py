@@ -18,7 +18,7 @@ from uwbquad.common.bus.sim_bus import SimLoop
 from uwbquad.common.config import StackConfig
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Keys
-from uwbquad.dashboard.gate import TOKEN_COOKIE, new_token
+from uwbquad.dashboard.gate import TOKEN_COOKIE, check_token, new_token
 from uwbquad.dashboard.node import GatedDashboard, build_dashboard
 
 TOKEN = "s3cret-token-for-the-test"
@@ -88,3 +88,25 @@ def test_a_short_token_on_the_command_line_is_one_line(capsys: pytest.CaptureFix
                  "--connect", "tcp/127.0.0.1:9"]) == 2
     err = capsys.readouterr().err
     assert len(err.splitlines()) == 1 and "--token must be at least 16" in err
+
+
+@pytest.mark.parametrize("bad", ["token;with-semicolon", 'token"with-quote-', "token+with-plus-", "token%20escaped-",
+                                 "token&with=amp-x", "token#fragment-x", "token with space", "token-non-ascii-é"])
+def test_a_token_a_url_or_cookie_would_change_is_refused_naming_the_rule(bad: str) -> None:
+    with pytest.raises(ConfigError, match=r"each one of \[A-Za-z0-9\._~-\]") as refused:
+        check_token(bad)
+    assert bad not in str(refused.value)  # a secret stays out of the message
+
+
+def test_every_allowed_character_logs_in_through_the_printed_address_and_the_cookie() -> None:
+    token = "AZaz09._~-" + new_token()
+    cfg = StackConfig()
+    bus = SimLoop(cfg.seed).bus("dashboard", Keys(cfg.root, cfg.vehicle), bus_cfg=cfg.bus)
+    dash = build_dashboard(bus, cfg, "0.0.0.0", 0, allow_remote=True, token=token)
+    assert isinstance(dash, GatedDashboard)
+    with dash:
+        first = get(dash.port, dash.url.partition(f":{dash.port}")[2])  # the path and query uwbquad prints
+        assert first.status == 303
+        page = get(dash.port, "/", {"Cookie": (first.getheader("Set-Cookie") or "").partition(";")[0]})
+        assert page.status == 200 and dash.gate.refused == 0
+    assert all(check_token(new_token()) for _ in range(200))
