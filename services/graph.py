@@ -63,5 +63,6 @@ def build_service(name: str, bus: Bus, cfg: StackConfig, *, vehicle: int = 0, fl
         from uwbquad.services.controller.service import ControllerService
 
         return ControllerService(bus, cfg.controller, cfg.plant.vehicle, room=cfg.room_box,
-                                 position_timeout=cfg.estimator.position_timeout)
+                                 position_timeout=cfg.estimator.position_timeout,
+                                 weight_timeout=cfg.estimator.weight_timeout)
     raise ConfigError(f"unknown service {name!r}; services are {SERVICE_NAMES}")

@@ -25,15 +25,17 @@ class ControllerService:
     |psi| > pi rad is refused and counted ("control/setpoint/outside_room", ".../bad_heading").
     Position failsafe, for an estimate flagged position_lost (no usable UWB information): level
     attitude and zero yaw rate (LqrController.hold), the integrator held. At the loss the integrator
-    goes back to its value of the estimator's position_timeout (plus one period) before: the
-    estimates of that window were backed by no usable measurement (a fix estimator filters the failed
-    fixes until its timeout). After the loss it stays held until the estimate is back within
+    goes back to its value of the longer of the estimator's position_timeout and weight_timeout (s),
+    plus one period, before: whichever declared the loss, the estimates of that window were backed by
+    no usable measurement (a fix estimator filters the failed fixes until its timeout, and weighted-out
+    measurements until weight_timeout). After the loss it stays held until the estimate is back within
     cfg.recovery_error of the reference, for at most cfg.recovery_time: the return from a loss is no
     steady disturbance, and integrating it overshoots (range_mcc, all anchors lost 5 s, seeds 0-4:
     0.17 to 0.30 m off the setpoint 3 s after the return with it, 0.03 to 0.10 m without; docs/FIDELITY.md)."""
 
     def __init__(self, bus: Bus, cfg: ControllerConfig, vehicle: VehicleParams | None = None,
-                 *, room: tuple[float, float, float, float] | None = None, position_timeout: float = 0.25):
+                 *, room: tuple[float, float, float, float] | None = None, position_timeout: float = 0.25,
+                 weight_timeout: float = 1.0):
         self.bus = bus
         self.room = StackConfig().room_box if room is None else room
         self.core = LqrController.from_config(cfg, vehicle)
@@ -42,9 +44,9 @@ class ControllerService:
         self._recovery_error = cfg.recovery_error
         self._recovery_time = cfg.recovery_time
         self._back_at: float | None = None  # stamp of the first estimate after a loss, s
-        # (stamp s, integral) of the last estimates, back past the estimator's position_timeout (s): the
-        # estimates of that window before a loss were backed by no usable measurement.
-        self._rollback = position_timeout + 1.0 / cfg.rate_hz
+        # (stamp s, integral) of the last estimates, back past the longer of the estimator's timeouts (s):
+        # the estimates of that window before a loss were backed by no usable measurement.
+        self._rollback = max(position_timeout, weight_timeout) + 1.0 / cfg.rate_hz
         self._integrals: deque[tuple[float, np.ndarray]] = deque()
         bus.subscribe(Topic.ESTIMATE, Estimate, self._on_estimate)
         bus.subscribe(Topic.SETPOINT, Setpoint, self._on_setpoint)
@@ -74,9 +76,9 @@ class ControllerService:
         self._report_state()
 
     def _roll_back(self, t: float) -> None:
-        """At a loss declared at t (s): the integrator back to its value of position_timeout (plus one
-        period) before, the last that usable information backed (a fix estimator filters failed
-        fixes until its timeout, e.g. the KF the zeros)."""
+        """At a loss declared at t (s): the integrator back to its value of max(position_timeout,
+        weight_timeout) plus one period before, the last that usable information backed (a fix
+        estimator filters failed fixes until its timeout, e.g. the KF the zeros)."""
         if self._integrals and self._integrals[0][0] <= t - self._rollback:
             self.core.restore_integral(self._integrals[0][1])
         self._integrals.clear()
