@@ -18,6 +18,7 @@ import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from importlib.metadata import PackageNotFoundError, version
+from itertools import pairwise
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
@@ -473,11 +474,11 @@ def _counts(text: str | None, default: tuple[int, ...], flag: str) -> tuple[int,
     if text is None:
         return default
     try:
-        counts = tuple(int(v) for v in text.split(",") if v.strip())
+        counts = tuple(int(v) for v in text.split(","))  # an empty entry ("1,,2", "1,") is no number
     except ValueError:
         raise ConfigError(f"{flag} must be comma-separated whole numbers, got {text!r}") from None
-    if not counts:
-        raise ConfigError(f"{flag} lists no vehicle count")
+    if any(b <= a for a, b in pairwise(counts)):
+        raise ConfigError(f"{flag} must list increasing vehicle counts, got {text!r}")
     return counts
 
 
@@ -535,8 +536,9 @@ def _add_dashboard_bind_args(p: argparse.ArgumentParser, *, only: str = "") -> N
     p.add_argument("--host", default="127.0.0.1", help=f"{only}interface the dashboard binds (0.0.0.0: all; "
                    "another than loopback needs --allow-remote)")
     p.add_argument("--allow-remote", action="store_true",
-                   help=f"{only}let the dashboard, which has no login, bind a host other machines reach "
-                        "(a trusted network only; otherwise use an SSH tunnel to 127.0.0.1)")
+                   help=f"{only}let the dashboard bind a host other machines reach; it then serves behind "
+                        "a token gate (see --token), over plain HTTP: the token crosses the network in clear, "
+                        "so a trusted network only, otherwise an SSH tunnel to 127.0.0.1")
     p.add_argument("--port", type=tcp_port, default=DEFAULT_DASHBOARD_PORT,
                    help=f"{only}the dashboard's HTTP port (a port another server holds is refused)")
     p.add_argument("--token", default=None, metavar="TOKEN",
@@ -572,6 +574,10 @@ def _resumes(items: list[tuple[str, bytes]] | None) -> bytes | dict[str, bytes] 
         return items[0][1]
     if any(not vehicle for vehicle, _ in items):
         raise ConfigError("--resume: a fleet's payloads each name their vehicle (VEHICLE:HEX)")
+    vehicles = [vehicle for vehicle, _ in items]
+    repeated = sorted({v for v in vehicles if vehicles.count(v) > 1})
+    if repeated:
+        raise ConfigError(f"--resume names {', '.join(repeated)} more than once; give one payload per vehicle")
     return dict(items)
 
 

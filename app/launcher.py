@@ -188,6 +188,10 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
     if node_name is NodeName.DASHBOARD:  # before waiting for a router, which may take long
         _check_dashboard_host(dashboard_bind[0], allow_remote)
         check_port_free(*dashboard_bind, what="dashboard", flag="--port")
+    fleet = cfg.fleet()
+    resumes = _resumes(resume, fleet)  # a vehicle not in the fleet: refused before waiting for a router
+    if resumes and node_name not in RESUMES_FROM:
+        raise ConfigError(f"--resume is for {', '.join(RESUMES_FROM)}, not the {node_name}")
     client = json.loads(conf.get_json("mode")) == "client"
     if client and retry:
         conf.insert_json5("connect/timeout_ms", "0")
@@ -198,8 +202,6 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
     if session is None:
         log.info("%s stopped before it connected", node_name)
         return 0
-    fleet = cfg.fleet()
-    resumes = _resumes(resume, fleet)
     with contextlib.ExitStack() as running:
         running.callback(session.close)
         bus = running.enter_context(ZenohBus.from_config(who, fleet[0], session=session, time_scale=time_scale,
@@ -222,15 +224,12 @@ def run_service(name: NodeName | str, cfg: StackConfig, conf: zenoh.Config, *, t
             for k, (view, vcfg) in enumerate(zip(buses[1:], fleet[1:], strict=True), 1):
                 nodes[vcfg.vehicle] = running.enter_context(build_node(node_name, view, vcfg, vehicle=k,
                                                                        fleet=len(fleet)))
-        if resumes:
-            topic = RESUMES_FROM.get(node_name)
-            if topic is None:
-                raise ConfigError(f"--resume is for {', '.join(RESUMES_FROM)}, not the {node_name}")
-            for vehicle, payload in resumes.items():
-                try:
-                    nodes[vehicle].resume(decode(payload, TOPIC_MESSAGES[topic]))
-                except MessageError as exc:
-                    raise ConfigError(f"--resume: not a {topic} message: {exc}") from None
+        for vehicle, payload in resumes.items():
+            topic = RESUMES_FROM[node_name]
+            try:
+                nodes[vehicle].resume(decode(payload, TOPIC_MESSAGES[topic]))
+            except MessageError as exc:
+                raise ConfigError(f"--resume: not a {topic} message: {exc}") from None
         url = ""
         if node_name is NodeName.DASHBOARD:
             url = served_url(dashboard_bind[0], int(node.port), token)

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import signal
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -44,6 +46,12 @@ def listed(tmp_path: Path) -> Path:
     (["sim", "--vehicles", "3", "--config", "LISTED"], "lists its own 1 vehicles; give one or the other"),
     (["bench", "fleet", "--steps", "1,x"], "--steps must be comma-separated whole numbers"),
     (["bench", "fleet", "--no-zenoh", "--sim-steps", "200"], "bench fleet steps must be in [1, 100], got 200"),
+    (["bench", "fleet", "--steps", "1,,2"], "--steps must be comma-separated whole numbers, got '1,,2'"),
+    (["bench", "fleet", "--steps", "1,2,"], "--steps must be comma-separated whole numbers"),
+    (["bench", "fleet", "--steps", "5,2"], "--steps must list increasing vehicle counts, got '5,2'"),
+    (["bench", "fleet", "--no-zenoh", "--sim-steps", "1,1"], "--sim-steps must list increasing vehicle counts"),
+    (["run", "plant", "--vehicles", "2", "--resume", "uav0:00", "--resume", "uav0:01", "--connect",
+      "tcp/127.0.0.1:9"], "--resume names uav0 more than once"),
 ])
 def test_a_fleet_that_cannot_fly_is_one_line_and_exit_code_2(argv: list[str], words: str, listed: Path,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
@@ -62,3 +70,17 @@ def test_sim_with_vehicles_writes_each_vehicles_flight(tmp_path: Path, capsys: p
         summary = json.loads((tmp_path / v / "summary.json").read_text())
         assert summary["config"]["vehicle"] == v
         assert v in out
+
+
+
+def test_a_resume_for_a_vehicle_not_configured_is_one_line_before_waiting_for_a_router() -> None:
+    # No router at tcp/127.0.0.1:9: a node that got past its checks would wait for one until killed,
+    # hence a process of its own with a deadline.
+    cmd = [sys.executable, "-m", "uwbquad.app.cli", "run", "plant", "--vehicles", "2", "--resume", "uav9:00",
+           "--connect", "tcp/127.0.0.1:9"]
+    try:
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the plant waited for a router instead of refusing --resume uav9")
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert "--resume names vehicles ['uav9'], not in the fleet (uav0, uav1)" in done.stderr

@@ -110,3 +110,15 @@ def test_every_allowed_character_logs_in_through_the_printed_address_and_the_coo
         page = get(dash.port, "/", {"Cookie": (first.getheader("Set-Cookie") or "").partition(";")[0]})
         assert page.status == 200 and dash.gate.refused == 0
     assert all(check_token(new_token()) for _ in range(200))
+
+
+@pytest.mark.parametrize("command", [["up"], ["dashboard"], ["run", "dashboard"]])
+def test_the_allow_remote_help_says_the_dashboard_serves_behind_its_token(
+        command: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main([*command, "--help"])
+    text = capsys.readouterr().out
+    # The option's entry: from its line to the next option's.
+    entry = text[text.index("\n  --allow-remote"):]
+    allow_remote = " ".join(entry[:entry.index("\n  -", 1)].split())
+    assert "token gate" in allow_remote and "no login" not in allow_remote, allow_remote
