@@ -31,7 +31,7 @@ class ControllerService:
     measurements until weight_timeout). After the loss it stays held until the estimate is back within
     cfg.recovery_error of the reference, for at most cfg.recovery_time: the return from a loss is no
     steady disturbance, and integrating it overshoots (range_mcc, all anchors lost 5 s, seeds 0-4:
-    0.17 to 0.30 m off the setpoint 3 s after the return with it, 0.03 to 0.10 m without; docs/FIDELITY.md)."""
+    0.17 to 0.30 m off the setpoint 3 s after the return with it, 0.03 to 0.09 m without; docs/FIDELITY.md)."""
 
     def __init__(self, bus: Bus, cfg: ControllerConfig, vehicle: VehicleParams | None = None,
                  *, room: tuple[float, float, float, float] | None = None, position_timeout: float = 0.25,
