@@ -379,6 +379,8 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
         line += (f"; horizontal error against the recorded truth: RMSE {err['rmse_m']:.3f} m, median "
                  f"{err['median_m']:.3f} m, p95 {err['p95_m']:.3f} m over {err['n']} estimates")
     print(line)
+    if s.get("no_estimate"):
+        print(f"uwbquad replay: {s['no_estimate']}")
     fix = s.get("fix_error")
     if fix and fix.get("n"):
         print(f"uwbquad replay: the per-epoch least-squares fix against the same truth: RMSE {fix['rmse_m']:.3f} m, "

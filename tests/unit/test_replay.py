@@ -234,6 +234,16 @@ def test_a_range_log_replayed_with_the_stacks_calibrated_bias_prior_cannot_start
     assert s["no_estimate"].startswith(f"no estimate: range_mcc never started from the {s['fix_error']['n']} fixes")
 
 
+def test_a_replay_that_gives_no_estimate_says_why_on_the_command_line(lias_log: Path, tmp_path: Path,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    stack = tmp_path / "stack.json"
+    stack.write_text("{}")  # the stack's own tuning: range_mcc cannot start on these uncalibrated ranges
+    code, out, _ = _cli(["replay", str(lias_log), "--fast", "--config", str(stack), "--out", str(tmp_path / "o")],
+                        capsys)
+    assert code == 0 and "uwbquad replay: 0 estimates with range_mcc" in out
+    assert "uwbquad replay: no estimate: range_mcc never started from the" in out
+
+
 def test_the_lias_converter_writes_the_documented_format(lias_log: Path) -> None:
     log = read_range_log(lias_log)
     assert sorted(log.anchors) == list(range(8))
