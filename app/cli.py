@@ -33,6 +33,7 @@ if TYPE_CHECKING:
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"   # what `up` hosts and what `run` reaches without --connect
 DEFAULT_DASHBOARD_PORT = 8080
+RECORDER_JOIN_TIMEOUT = 60.0  # s `up --record` waits for its recorder to join before starting the services
 EAGER_RETRY = 0.02  # s between two tries of `up --record`'s recorder to reach the router up is opening
 _RUST_LOCATION = re.compile(r"\s+at \S+[.]rs:\d+[.]?")
 
@@ -188,12 +189,12 @@ def _cmd_up(ns: argparse.Namespace) -> int:
     cfg = _fleet(_config(config), ns)
     if ns.record and cfg.vehicles:
         raise ConfigError("--record records one vehicle; a fleet is not recorded yet")
-    recorder = _record_child(ns, config, machine.endpoint) if ns.record else None
+    recorder, recorder_joined = _record_child(ns, config, machine.endpoint) if ns.record else (None, None)
     try:
         return up(cfg, Path(config).resolve() if config else None, machine, router_conf,
                   connect=ns.connect, mission_start=ns.mission_start, stop=stop,
                   allow_remote=ns.allow_remote, token=_dashboard_token(ns) if machine.dashboard else None,
-                  vehicles=ns.vehicles)
+                  vehicles=ns.vehicles, before_nodes=recorder_joined)
     finally:
         if recorder is not None:
             _stop_child(recorder)
@@ -315,8 +316,14 @@ def _cmd_record(ns: argparse.Namespace) -> int:
     session = _open_eagerly(conf, stop.event) if ns.eager else open_client(conf, stop.event, "recorder")
     if session is None:
         return 0
+    def joined() -> None:  # tell `up --record` the subscriber is declared: its services may start
+        if ns.ready_fd is not None:
+            os.write(ns.ready_fd, b"recorder\n")
+            os.close(ns.ready_fd)
+
     with session:
-        stats = record_session(session, cfg, out, stop.event, time_scale=ns.time_scale, epoch=ns.epoch or 0.0)
+        stats = record_session(session, cfg, out, stop.event, time_scale=ns.time_scale, epoch=ns.epoch or 0.0,
+                               on_ready=joined)
     print(f"uwbquad record: wrote {out}: {sum(stats.raw.values())} messages on {len(stats.raw)} keys"
           + (f", {stats.undecodable} undecodable" if stats.undecodable else "")
           + (f"; {stats.dropped_messages} messages ({stats.dropped_bytes} bytes) left out, the writer being behind"
@@ -338,8 +345,11 @@ def _open_eagerly(conf: Any, stop: Any) -> Any:
     return None
 
 
-def _record_child(ns: argparse.Namespace, config: str | None, endpoint: str) -> Any:
-    """`up --record FILE`: a `uwbquad record` process joined to `endpoint`, the router up hosts or reaches."""
+def _record_child(ns: argparse.Namespace, config: str | None, endpoint: str) -> tuple[Any, Callable[[], None]]:
+    """`up --record FILE`: a `uwbquad record` process joined to `endpoint`, the router up hosts or reaches,
+    and a function that waits until it has joined (up calls it once its router listens, before it starts
+    the services: a recorder that joined late would miss what the estimator started from)."""
+    import select
     import subprocess
 
     if ns.time_scale != 1.0:
@@ -347,7 +357,21 @@ def _record_child(ns: argparse.Namespace, config: str | None, endpoint: str) -> 
     out = writable_file(ns.record, "--record")
     cmd = [sys.executable, "-m", "uwbquad.app.cli", "--log-level", logging.getLevelName(logging.getLogger().level),
            "record", "--eager", "--out", str(out), "--connect", endpoint, *(["--config", config] if config else [])]
-    return subprocess.Popen(cmd)
+    read_end, write_end = os.pipe()
+    try:
+        child = subprocess.Popen([*cmd, "--ready-fd", str(write_end)], pass_fds=(write_end,))
+    finally:
+        os.close(write_end)
+
+    def wait_joined() -> None:
+        try:
+            if not select.select([read_end], [], [], RECORDER_JOIN_TIMEOUT)[0] or not os.read(read_end, 64):
+                logging.getLogger(__name__).error(
+                    "up --record: the recorder did not join within %.0f s; the recording may miss the start",
+                    RECORDER_JOIN_TIMEOUT)
+        finally:
+            os.close(read_end)
+    return child, wait_joined
 
 
 def _cmd_replay(ns: argparse.Namespace) -> int:
@@ -687,6 +711,7 @@ def build_parser() -> argparse.ArgumentParser:
                             "Foxglove opens with no set-up. Ctrl-C (or SIGTERM) closes the file cleanly.")
     p.add_argument("--out", default="recording.mcap", metavar="FILE.mcap", help="the MCAP file to write")
     p.add_argument("--eager", action="store_true", help=argparse.SUPPRESS)  # up --record: join at once
+    p.add_argument("--ready-fd", type=nonneg_int, default=None, help=argparse.SUPPRESS)  # up --record: joined
     _add_config_arg(p)
     _add_time_scale_arg(p)
     _add_epoch_arg(p)

@@ -331,7 +331,7 @@ def run_router(conf: zenoh.Config, stop: StopRequest | threading.Event | None = 
 def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, router_conf: zenoh.Config | None = None,
        *, connect: Sequence[str] = (), mission_start: float | None = None, stop: StopRequest | None = None,
        ready_timeout: float = 60.0, allow_remote: bool = False, token: str | None = None,
-       vehicles: int | None = None) -> int:
+       vehicles: int | None = None, before_nodes: Callable[[], None] | None = None) -> int:
     """Run what `machine` lists on this machine: a router in this process if it hosts one (router_conf,
     default: listening on machine.router_listen), and each node as its own OS process connected to
     `connect` (default: machine.endpoint). Prints the banner once every node runs; blocks until SIGINT,
@@ -341,7 +341,8 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
     s; default: MISSION_LEAD s of wall time from now). token: the dashboard's (passed to it in
     TOKEN_ENV, never on a command line others can read); the banner prints its address with it.
     `vehicles`: the `--vehicles N` each child is given (cfg is then already common.config.grid_fleet's);
-    each node process hosts every vehicle."""
+    each node process hosts every vehicle. before_nodes: called once the router listens, before the
+    nodes start."""
     stop = stop or StopRequest().install()
     whole_stack = set(machine.services) == set(ServiceName)
     if not whole_stack and machine.time_scale != 1.0:
@@ -370,6 +371,8 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
             stack.callback(last_seen.close)
         if machine.dashboard:
             check_port_free(machine.dashboard_host, machine.dashboard_port, what="dashboard", flag="--port")
+        if before_nodes is not None:  # e.g. up --record: its recorder joins before anything publishes
+            before_nodes()
         read_end, write_end = os.pipe()
         stack.callback(os.close, read_end)
         common = ["--time-scale", repr(machine.time_scale), "--epoch", repr(epoch),

@@ -347,10 +347,11 @@ def config_metadata(cfg: StackConfig, mission_start: float | None = None) -> dic
 
 
 def record_session(session: Any, cfg: StackConfig, path: str | Path, stop: threading.Event, *,
-                   time_scale: float = 1.0, epoch: float = 0.0) -> RecorderStats:
+                   time_scale: float = 1.0, epoch: float = 0.0,
+                   on_ready: Callable[[], None] | None = None) -> RecorderStats:
     """Record every payload on cfg's vehicle keys heard by zenoh `session` into `path` until `stop` is
     set; the file is closed cleanly then (and on any error). Log times are bus time, (wall - epoch) *
-    time_scale, the stack's clock (ZenohBus)."""
+    time_scale, the stack's clock (ZenohBus). on_ready: called once the subscriber is declared."""
     import time
 
     keys = Keys(cfg.root, cfg.vehicle)
@@ -363,6 +364,8 @@ def record_session(session: Any, cfg: StackConfig, path: str | Path, stop: threa
         subscriber = session.declare_subscriber(f"{keys.prefix}/**", on_sample)
         log.info("recording %s/** to %s; Ctrl-C stops", keys.prefix, path)
         try:
+            if on_ready is not None:
+                on_ready()
             stop.wait()
         finally:
             subscriber.undeclare()
