@@ -43,7 +43,6 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
 
-import msgpack
 import msgspec
 import zenoh
 
@@ -456,7 +455,7 @@ class _Bench:
                     "anchor_ids": list(range(n)), "positions": [float(i % 7) for i in range(3 * n)],
                     "occluded": [False] * n, "nlos_bias": [0.6] * n, "nlos_spread": [0.3] * n,
                     "nlos_dropout": [0.3] * n, "heavy_tail": [False] * n}
-            payload = msgpack.packb(body, use_bin_type=True)
+            payload = msgspec.msgpack.encode(body)  # built by hand: past the layout's limit
             t0 = time.monotonic()
             self.put(Topic.ANCHORS, payload)
             note = f"{n} anchors, {len(payload) / 1e6:.1f} MB"

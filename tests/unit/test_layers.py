@@ -93,3 +93,16 @@ def test_pip_install_adds_one_import_name(tmp_path: Path) -> None:
     assert {n for n in top if not n.endswith(".dist-info")} - {"bin"} == {PACKAGE}
     installed = {p.relative_to(target / PACKAGE) for p in (target / PACKAGE).rglob("*.py")}
     assert installed == {p.relative_to(REPO) for p in modules()}
+
+
+# Installed only with the test extra: a module that imports one at load breaks a plain `pip install -e .`.
+TEST_ONLY = {"pytest", "msgpack", "hypothesis", "filterpy", "playwright", "jsonschema"}
+
+
+@pytest.mark.parametrize("path", modules(), ids=lambda p: str(p.relative_to(REPO)))
+def test_no_module_imports_a_test_only_package_at_load(path: Path) -> None:
+    tree = ast.parse(path.read_text(), str(path))
+    at_load = [n for n in tree.body if isinstance(n, ast.Import | ast.ImportFrom)]
+    tops = {a.name.split(".")[0] for n in at_load if isinstance(n, ast.Import) for a in n.names}
+    tops |= {n.module.split(".")[0] for n in at_load if isinstance(n, ast.ImportFrom) and n.module}
+    assert not tops & TEST_ONLY, f"{path.relative_to(REPO)} imports {sorted(tops & TEST_ONLY)} at load"
