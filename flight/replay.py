@@ -39,7 +39,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -154,6 +154,24 @@ Observer = Callable[[SimBus, StackConfig], Any]
 # These are the settings of tests/unit/test_range_filter_real_data.py, chosen before its errors were
 # measured (its docstring gives the sensitivity); docs/RECORDINGS.md.
 RANGE_LOG_TUNING: dict[str, Any] = {"range_std": 0.06, "range_accel_noise": 1.0, "range_bias_prior_std": 0.3}
+
+
+M = TypeVar("M")  # a multilaterator type
+
+
+def log_multilaterator(rl: RangeLog, anchor_xyz: np.ndarray, kind: Callable[..., M], what: str) -> tuple[M, float]:
+    """The log's multilaterator (`kind`: Multilaterator or TdoaMultilaterator) and the altitude it
+    assumes: 3D where the anchors allow it, else 2.5D at the truth's median altitude (without truth, the
+    anchors' mean; nan in 3D). A layout giving neither is a RecordingError naming anchors.csv."""
+    try:
+        return kind(anchor_xyz, str(FixMode.THREE_D)), math.nan
+    except GeometryError:
+        altitude = float(np.median(rl.truth[1][:, 2])) if rl.truth is not None else float(anchor_xyz[:, 2].mean())
+        try:
+            return kind(anchor_xyz, str(FixMode.TWO_HALF_D), known_altitude=altitude), altitude
+        except GeometryError as exc:
+            raise RecordingError(f"{rl.folder / 'anchors.csv'}: no {what} possible from these anchors ({exc})"
+                                 ) from None
 
 
 def range_log_config(cfg: StackConfig | None, fix_mode: str, altitude: float) -> StackConfig:
@@ -448,15 +466,7 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
         return result
     ids = list(rl.anchors)
     anchor_xyz = np.array([rl.anchors[a] for a in ids])
-    altitude = math.nan
-    try:
-        ml = Multilaterator(anchor_xyz, str(FixMode.THREE_D))
-    except GeometryError:
-        altitude = float(np.median(rl.truth[1][:, 2])) if rl.truth is not None else float(anchor_xyz[:, 2].mean())
-        try:
-            ml = Multilaterator(anchor_xyz, str(FixMode.TWO_HALF_D), known_altitude=altitude)
-        except GeometryError as exc:
-            raise RecordingError(f"{rl.folder / 'anchors.csv'}: no fix possible from these anchors ({exc})") from None
+    ml, altitude = log_multilaterator(rl, anchor_xyz, Multilaterator, "fix")
     cfg = _with_estimator(range_log_config(cfg, ml.mode, altitude), estimator)
     keys = Keys(cfg.root, cfg.vehicle)
     period = 1.0 / cfg.uwb.rate_hz

@@ -15,7 +15,6 @@ Scoring and outputs are flight.replay's.
 
 from __future__ import annotations
 
-import math
 import threading
 from typing import Any
 
@@ -23,11 +22,9 @@ import numpy as np
 
 from uwbquad.common.bus.sim_bus import SimLoop
 from uwbquad.common.config import StackConfig
-from uwbquad.common.errors import GeometryError
 from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import AnchorLayout, RangeSet, TdoaSet, TruthState, UwbFix
-from uwbquad.common.vocabulary import FixMode
-from uwbquad.flight.rangelog import RangeLog, RecordingError
+from uwbquad.flight.rangelog import RangeLog
 from uwbquad.services.graph import build_service
 from uwbquad.services.uwb.multilateration import MIN_ANCHORS, TdoaMultilaterator
 
@@ -59,6 +56,7 @@ def replay_tdoa_log(rl: RangeLog, cfg: StackConfig | None, *, estimator: str | N
         _run,
         _table,
         _with_estimator,
+        log_multilaterator,
         no_estimate_reason,
         range_log_config,
     )
@@ -66,16 +64,7 @@ def replay_tdoa_log(rl: RangeLog, cfg: StackConfig | None, *, estimator: str | N
     ids = list(rl.anchors)
     col = {a: k for k, a in enumerate(ids)}
     anchor_xyz = np.array([rl.anchors[a] for a in ids])
-    altitude = math.nan
-    try:
-        ml = TdoaMultilaterator(anchor_xyz, str(FixMode.THREE_D))
-    except GeometryError:
-        altitude = float(np.median(rl.truth[1][:, 2])) if rl.truth is not None else float(anchor_xyz[:, 2].mean())
-        try:
-            ml = TdoaMultilaterator(anchor_xyz, str(FixMode.TWO_HALF_D), known_altitude=altitude)
-        except GeometryError as exc:
-            raise RecordingError(f"{rl.folder / 'anchors.csv'}: no TDoA fix possible from these anchors ({exc})"
-                                 ) from None
+    ml, altitude = log_multilaterator(rl, anchor_xyz, TdoaMultilaterator, "TDoA fix")
     cfg = _with_estimator(range_log_config(cfg, ml.mode, altitude), estimator)
     keys = Keys(cfg.root, cfg.vehicle)
     period = 1.0 / cfg.uwb.rate_hz

@@ -210,17 +210,24 @@ class RangeEstimatorCore:
                  if v and int(a) in self._positions]
         for a, r in known:
             self._latest[a] = (t, r)
-        if f is None or not self._running:
+        if f is None or not self._predict_to(f, t):
             return RangeStep(t, (), False)
+        updates = tuple(f.update_range(a, r, self._positions[a]) for a, r in known)
+        self._track_usable(t, updates)
+        return RangeStep(t, updates, True)
+
+    def _predict_to(self, f: RangeFilter, t: float) -> bool:
+        """Predict a running filter to a set's stamp t (s); a set stamped before the last one is fused
+        without predicting back and counted in late_sets. False while the filter has not started."""
+        if not self._running:
+            return False
         assert self._t is not None
         if t < self._t:
             self.late_sets += 1
         else:
             self._advance(f, self._t, t)
             self._t = t
-        updates = tuple(f.update_range(a, r, self._positions[a]) for a, r in known)
-        self._track_usable(t, updates)
-        return RangeStep(t, updates, True)
+        return True
 
     def on_tdoa(self, t: float, anchor_i: Sequence[int], anchor_j: Sequence[int], differences: Sequence[float],
                 valid: Sequence[bool]) -> RangeStep:
@@ -233,14 +240,8 @@ class RangeEstimatorCore:
                  if v and int(i) in self._positions and int(j) in self._positions and int(i) != int(j)]
         for i, j, dz in known:
             self._latest_tdoa[(i, j)] = (t, dz)
-        if f is None or not self._running:
+        if f is None or not self._predict_to(f, t):
             return RangeStep(t, (), False)
-        assert self._t is not None
-        if t < self._t:
-            self.late_sets += 1
-        else:
-            self._advance(f, self._t, t)
-            self._t = t
         updates = tuple(f.update_tdoa(i, j, dz, self._positions[i], self._positions[j]) for i, j, dz in known)
         self._track_usable(t, updates)
         return RangeStep(t, updates, True)
