@@ -50,6 +50,20 @@ def _failed(reason: str, n_used: int) -> Fix:
     return Fix(_NAN3, math.nan, n_used, False, reason)
 
 
+def _check_solver_settings(mode: str, known_altitude: float, max_iter: int, **positive: float) -> None:
+    """The multilaterators' settings: a known mode, a finite altitude, max_iter >= 1, and each of
+    `positive` a positive finite number (ConfigError naming the setting)."""
+    if mode not in MODES:
+        raise ConfigError(f"mode must be one of {MODES}, got {mode!r}")
+    if not math.isfinite(known_altitude):
+        raise ConfigError(f"known_altitude must be finite, got {known_altitude!r}")
+    if max_iter < 1:
+        raise ConfigError(f"max_iter must be >= 1, got {max_iter}")
+    for name, v in positive.items():
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"{name} must be a positive finite number, got {v!r}")
+
+
 def _check_anchors(anchor_positions: object) -> np.ndarray:
     try:
         a = np.array(anchor_positions, dtype=float)
@@ -179,16 +193,8 @@ class Multilaterator:
     def __init__(self, anchor_positions: np.ndarray, mode: str = "3d", known_altitude: float = 1.0, *,
                  max_iter: int = 12, tol: float = 1e-9, rtol: float = 1e-3, retry_residual: float = 0.5,
                  planarity_tol: float = 0.01) -> None:
-        if mode not in MODES:
-            raise ConfigError(f"mode must be one of {MODES}, got {mode!r}")
-        if not math.isfinite(known_altitude):
-            raise ConfigError(f"known_altitude must be finite, got {known_altitude!r}")
-        if max_iter < 1:
-            raise ConfigError(f"max_iter must be >= 1, got {max_iter}")
-        for name, v in (("tol", tol), ("rtol", rtol), ("retry_residual", retry_residual),
-                        ("planarity_tol", planarity_tol)):
-            if not (math.isfinite(v) and v > 0):
-                raise ConfigError(f"{name} must be a positive finite number, got {v!r}")
+        _check_solver_settings(mode, known_altitude, max_iter, tol=tol, rtol=rtol, retry_residual=retry_residual,
+                               planarity_tol=planarity_tol)
         a = _check_anchors(anchor_positions)
         check_geometry(a, mode, planarity_tol)
         a.flags.writeable = False
@@ -465,15 +471,8 @@ class TdoaMultilaterator:
     def __init__(self, anchor_positions: np.ndarray, mode: str = "3d", known_altitude: float = 1.0, *,
                  max_iter: int = 40, tol: float = 1e-9, retry_residual: float = 0.5,
                  planarity_tol: float = 0.01) -> None:
-        if mode not in MODES:
-            raise ConfigError(f"mode must be one of {MODES}, got {mode!r}")
-        if not math.isfinite(known_altitude):
-            raise ConfigError(f"known_altitude must be finite, got {known_altitude!r}")
-        if max_iter < 1:
-            raise ConfigError(f"max_iter must be >= 1, got {max_iter}")
-        for name, v in (("tol", tol), ("retry_residual", retry_residual), ("planarity_tol", planarity_tol)):
-            if not (math.isfinite(v) and v > 0):
-                raise ConfigError(f"{name} must be a positive finite number, got {v!r}")
+        _check_solver_settings(mode, known_altitude, max_iter, tol=tol, retry_residual=retry_residual,
+                               planarity_tol=planarity_tol)
         a = _check_anchors(anchor_positions)
         check_geometry(a, mode, planarity_tol)
         if len(a) < MIN_ANCHORS[mode] + 1:
