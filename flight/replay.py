@@ -54,16 +54,19 @@ from uwbquad.common.messages import (
     Command,
     Estimate,
     ImuSample,
+    Message,
     RangeSet,
+    ServiceHealth,
     TdoaSet,
     TruthState,
     UwbFix,
     decode,
 )
 from uwbquad.common.model import PSI, X_DOT, Y_DOT, X, Y
-from uwbquad.common.vocabulary import EstimatorKind, FixMode, RangeMotion
+from uwbquad.common.vocabulary import EstimatorKind, FixMode, RangeMotion, ServiceName
 from uwbquad.flight.mcap_io import WIRE_ENCODING, read_recording, topic_of
 from uwbquad.flight.rangelog import RangeLog, RecordingError, is_range_log, read_range_log
+from uwbquad.services.estimator.service import period_index
 from uwbquad.services.graph import build_service
 
 log = logging.getLogger(__name__)
@@ -157,6 +160,7 @@ RANGE_LOG_TUNING: dict[str, Any] = {"range_std": 0.06, "range_accel_noise": 1.0,
 
 
 M = TypeVar("M")  # a multilaterator type
+W = TypeVar("W", bound=Message)  # a wire message type
 
 
 def log_multilaterator(rl: RangeLog, anchor_xyz: np.ndarray, kind: Callable[..., M], what: str) -> tuple[M, float]:
@@ -201,9 +205,8 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
         raise RecordingError(f"{rec.path}: recorded with message schema {meta.get('schema_version', '?')}; this "
                              f"uwbquad reads schema {SCHEMA_VERSION} only (common/messages.py): record it again")
     keys = Keys(meta["root"], meta["vehicle"])
-    if cfg is None:
-        cfg = from_dict(StackConfig, json.loads(meta["config"])) if "config" in meta else StackConfig()
-    cfg = _with_estimator(cfg, estimator)
+    recorded_cfg = from_dict(StackConfig, json.loads(meta["config"])) if "config" in meta else StackConfig()
+    cfg = _with_estimator(recorded_cfg if cfg is None else cfg, estimator)
     replayed = {keys.key(t) for t in REPLAYED if not (t is Topic.ESTIMATOR_CMD and estimator is not None)}
     wire = [m for m in rec.messages if m.encoding == WIRE_ENCODING]
     if not wire:
@@ -222,16 +225,14 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
     truth_p: list[list[float]] = []
     recorded: list[Estimate] = []
     skipped: dict[str, int] = {}
-    first_fix = _first_fix_used(wire, keys)
-    fix_key = keys.key(Topic.FIX)
-    left_out = 0
+    live = live_start(wire, keys, recorded_cfg.estimator.rate_hz)
     end = start
     moved = 0
-    for m, t, was_moved in live_order(wire, keys):
+    for m, t, was_moved in live_order(live.wire, keys):
         end = max(end, t)
         topic, msg_type = topic_of(keys, m.channel)
-        if m.channel == fix_key and m.log_time < first_fix:
-            left_out += 1
+        if id(m) in live.left_out:
+            pass
         elif m.channel in replayed:
             loop.schedule(t, loop.inject, m.channel, m.data)
             moved += was_moved
@@ -261,7 +262,9 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
         "recorded_estimator": meta.get("estimator", ""), "estimates": len(table),
         "horizontal_error": _error_metrics(table[:, 11]) if truth is not None else None,
         "skipped": skipped, "cut": rec.cut, "dropped_by_recorder": rec.dropped_by_recorder,
-        "fixes_before_the_recorded_start": left_out,
+        "fixes_before_the_recorded_start": live.fixes_before_start,
+        "inputs_before_the_estimator_joined": live.before_join,
+        "start_fix_taken_before_its_range_set": live.fix_moved,
         "reordered_as_consumed": moved, "vs_recorded": _vs_recorded(collector.rows, recorded),
     }
     return ReplayResult("mcap", str(cfg.estimator.kind), table, summary, skipped)
@@ -368,33 +371,134 @@ def _never_back(order: list[int], bounds: dict[int, float]) -> list[int]:
     return kept[::-1]
 
 
-def _first_fix_used(wire: list[Any], keys: Keys) -> int:
-    """log_time (ns) of the first fix the recorded estimator can have started from: the one before the
-    fix of its first estimate (the start rule takes a fix and the one before it, EstimatorCore). A live
-    estimator joins the bus later than the recorder, so the fixes before that never reached it; 0 when
-    nothing was estimated."""
-    fix_key, est_key = keys.key(Topic.FIX), keys.key(Topic.ESTIMATE)
-    first_stamp: float | None = None
-    for m in wire:
-        if m.channel == est_key:
+# What the estimator service subscribes to (its bus the link commands): what it can have heard.
+ESTIMATOR_INPUTS = (Topic.IMU, Topic.CMD, Topic.FIX, Topic.RANGES, Topic.TDOA, Topic.ANCHORS, Topic.ESTIMATOR_CMD,
+                    Topic.LINK_CMD)
+
+
+@dataclass
+class LiveStart:
+    """Where the live estimator started, as its recorded outputs show it (`live_start`). wire: the recorded
+    wire messages, the start fix moved to where the estimator took it; left_out: id() of the inputs it never
+    heard (before it joined, and the fixes before its start fix); before_join, fixes_before_start: how many
+    of each; fix_moved: the start fix reached it before the range (or TDoA) set recorded before it."""
+
+    wire: list[Any]
+    left_out: set[int]
+    before_join: int
+    fixes_before_start: int
+    fix_moved: bool
+
+
+def live_start(wire: list[Any], keys: Keys, rate_hz: float) -> LiveStart:
+    """The inputs the live estimator started from (`wire` in the recorder's order, `rate_hz` its recorded
+    estimator.rate_hz):
+    - it joined at its first ServiceHealth if that one says it had received nothing (received 0: a live
+      estimator started after the recorder): its inputs recorded before it never reached it;
+    - the start fix: for range_mcc, its first AnchorHealthSet follows the first range (or TDoA) set it
+      fused, S1, and its first Estimate the first set of a later estimator period than the start fix
+      (EstimatorService), S_e; so the start fix is the last real fix recorded before S1 if its period
+      allows that (every set from S1 to before S_e in its period or an earlier one, S_e in a later one),
+      else a real fix recorded after S1 and stamped no later than it, which then reached the estimator
+      before S1 (on zenoh an estimator that has just joined can hear two publications of the uwb service
+      in the other order than the recorder did) and is moved before it. For the fix kinds the start
+      rule takes a fix and the one before it (EstimatorCore): the one before its first estimate's fix.
+      The fixes recorded before the start fix are left out."""
+    inputs = {keys.key(t) for t in ESTIMATOR_INPUTS}
+    joined = _joined(wire, keys)
+    left_out = {id(m) for m in wire[:joined] if m.channel in inputs}
+    wire = list(wire)
+    start, moved_from = _range_start(wire, keys, rate_hz)
+    if start is None:
+        start = _first_fix_used(wire, keys)
+    elif moved_from is not None:
+        wire.insert(start, wire.pop(moved_from))
+    fix_key = keys.key(Topic.FIX)
+    fixes = {id(m) for m in wire[:start] if m.channel == fix_key} - left_out
+    return LiveStart(wire, left_out | fixes, len(left_out), len(fixes), moved_from is not None)
+
+
+def _joined(wire: list[Any], keys: Keys) -> int:
+    """Index in `wire` of the estimator's first ServiceHealth when it had received nothing, else 0."""
+    health_key = keys.key(Topic.HEALTH, str(ServiceName.ESTIMATOR))
+    for i, m in enumerate(wire):
+        if m.channel == health_key:
             try:
-                first_stamp = decode(m.data, Estimate).fix_stamp
+                return i if decode(m.data, ServiceHealth).received == 0 else 0
             except MessageError:
                 continue
-            break
-    if first_stamp is None:
+    return 0
+
+
+def _first(wire: list[Any], key: str, msg_type: type[W]) -> tuple[int, W] | None:
+    """(index, message) of the first decodable message on `key` in `wire`."""
+    for i, m in enumerate(wire):
+        if m.channel == key:
+            try:
+                return i, decode(m.data, msg_type)
+            except MessageError:
+                continue
+    return None
+
+
+def _range_start(wire: list[Any], keys: Keys, rate_hz: float) -> tuple[int | None, int | None]:
+    """(index in `wire` of range_mcc's start fix, index it is to be moved from, else None) (live_start);
+    (None, None) when the recorded estimator did not start as range_mcc in the recording."""
+    health = _first(wire, keys.key(Topic.ANCHOR_HEALTH), AnchorHealthSet)
+    first = _first(wire, keys.key(Topic.ESTIMATE), Estimate)
+    if health is None or first is None or first[1].estimator != EstimatorKind.RANGE_MCC:
+        return None, None
+    fix_key = keys.key(Topic.FIX)
+    set_types = {keys.key(Topic.RANGES): RangeSet, keys.key(Topic.TDOA): TdoaSet}
+    sets: list[tuple[int, float]] = []  # (index, stamp) of the range and TDoA sets
+    fixes: list[tuple[int, float]] = []  # (index, stamp) of the real fixes
+    for i, m in enumerate(wire):
+        if m.channel in set_types and (st := _stamp(m, set_types[m.channel])) is not None:
+            sets.append((i, st))
+        elif m.channel == fix_key:
+            try:
+                fix = decode(m.data, UwbFix)
+            except MessageError:
+                continue
+            if fix.n_used > 0:
+                fixes.append((i, fix.stamp))
+    s1 = next((i for i, st in sets if st == health[1].stamp and i < health[0]), None)
+    se = next((i for i, st in sets if st == first[1].fix_stamp and s1 is not None and s1 <= i < first[0]), None)
+    if s1 is None or se is None:
+        return None, None
+    quiet = [period_index(st, rate_hz) for i, st in sets if s1 <= i < se]  # sets that gave no Estimate
+    lo, hi = max(quiet, default=-math.inf), period_index(first[1].fix_stamp, rate_hz)
+
+    def fits(stamp: float) -> bool:
+        return lo <= period_index(stamp, rate_hz) < hi
+
+    before = [(i, st) for i, st in fixes if i < s1]
+    if before and fits(before[-1][1]):
+        return before[-1][0], None
+    late = next((i for i, st in fixes if s1 < i < se and st <= health[1].stamp and fits(st)), None)
+    if late is not None:
+        return s1, late
+    return (before[-1][0] if before else None), None
+
+
+def _first_fix_used(wire: list[Any], keys: Keys) -> int:
+    """Index in `wire` of the first fix the recorded estimator can have started from: the one before the
+    fix of its first estimate (the start rule takes a fix and the one before it, EstimatorCore); 0 when
+    nothing was estimated."""
+    fix_key = keys.key(Topic.FIX)
+    first = _first(wire, keys.key(Topic.ESTIMATE), Estimate)
+    if first is None:
         return 0
     previous = 0
-    for m in wire:
+    for i, m in enumerate(wire):
         if m.channel != fix_key:
             continue
-        try:
-            stamp = decode(m.data, UwbFix).stamp
-        except MessageError:
+        stamp = _stamp(m, UwbFix)
+        if stamp is None:
             continue
-        if stamp >= first_stamp:
+        if stamp >= first[1].fix_stamp:
             return previous
-        previous = m.log_time
+        previous = i
     return previous
 
 

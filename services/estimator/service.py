@@ -37,6 +37,12 @@ log = logging.getLogger(__name__)
 _PERIOD_SLACK = 1e-6
 
 
+def period_index(t: float, rate_hz: float) -> int:
+    """The estimator period (1/rate_hz s) that stamp t (s) falls in: range_mcc publishes an Estimate
+    after the first range set of each period (EstimatorService), which a replay reads its start from."""
+    return math.floor(t * rate_hz + _PERIOD_SLACK)
+
+
 class EstimatorService:
     """One predict+update per UWB fix (the paper runs at the UWB rate); publishes the estimate with
     its covariance and diagnostics. Switchable at run time between KF, MCC-KF, gated KF and the range
@@ -187,7 +193,7 @@ class EstimatorService:
         self._publish_range_estimate(step)
 
     def _period(self, t: float) -> int:
-        return math.floor(t * self.core.cfg.rate_hz + _PERIOD_SLACK)
+        return period_index(t, self.core.cfg.rate_hz)
 
     def _publish_range_estimate(self, step: RangeStep) -> None:
         # Predicted to the latest IMU sample: what the controller needs now when the ranges come late.

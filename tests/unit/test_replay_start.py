@@ -1,0 +1,87 @@
+"""The replay of a recording whose live estimator joined after the recorder and heard the uwb service's
+publications of one instant in another order than the recorder did (as on zenoh, where a node that has
+just joined can): it starts from what the live estimator started from, and reproduces every estimate."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from uwbquad.common.bus.sim_bus import SimLoop
+from uwbquad.common.config import StackConfig, from_dict
+from uwbquad.common.keys import Keys, Topic
+from uwbquad.common.messages import AnchorHealthSet, Estimate, decode
+from uwbquad.common.vocabulary import ServiceName
+from uwbquad.flight.mcap_io import WIRE_ENCODING, McapRecorder, read_recording
+from uwbquad.flight.replay import replay
+from uwbquad.flight.sim import simulate
+from uwbquad.services.graph import build_service
+
+JOIN = 2.0  # s: the live estimator's bus is built then; it hears nothing until its first health (zenoh-like)
+
+
+def _late_estimator(src: Path, dst: Path, *, fix_first: int) -> Path:
+    """`src` (a sim recording) with its estimator's outputs replaced by those of an estimator that joined
+    at JOIN, heard its inputs only from its first health on, and heard the first `fix_first` fixes after its
+    first layout before the range set of their stamp; the recorder's order of the inputs is kept."""
+    rec = read_recording(src)
+    keys = Keys(rec.metadata["root"], rec.metadata["vehicle"])
+    cfg = from_dict(StackConfig, json.loads(rec.metadata["config"]))
+    outputs = {keys.key(Topic.ESTIMATE), keys.key(Topic.ANCHOR_HEALTH), keys.key(Topic.HEALTH, ServiceName.ESTIMATOR)}
+    inputs = [(m.channel, m.data, m.log_time / 1e9) for m in rec.messages
+              if m.encoding == WIRE_ENCODING and m.channel not in outputs]
+    heard = [i for i in inputs if i[2] > JOIN + cfg.bus.health_period]
+    fix_key, ranges_key, layout_key = keys.key(Topic.FIX), keys.key(Topic.RANGES), keys.key(Topic.ANCHORS)
+    layout = next(n for n, i in enumerate(heard) if i[0] == layout_key)
+    swapped = 0
+    for n in range(layout, len(heard)):
+        if heard[n][0] == fix_key and swapped < fix_first and heard[n - 1][0] == ranges_key:
+            heard[n - 1], heard[n] = heard[n], heard[n - 1]
+            swapped += 1
+    assert swapped == fix_first
+    loop = SimLoop(cfg.seed)
+    loop.run_until(JOIN)
+    build_service(ServiceName.ESTIMATOR, loop.bus(ServiceName.ESTIMATOR, keys, bus_cfg=cfg.bus), cfg)
+    published: list[tuple[str, bytes, float]] = []
+    loop.tap(lambda key, data, t: published.append((key, data, t)) if key in outputs else None)
+    t = JOIN
+    for key, data, t_rec in heard:
+        t = max(t, t_rec)
+        loop.schedule(t, loop.inject, key, data)
+    loop.run_until(inputs[-1][2])
+    # The recorder's order: by time, the inputs before what the estimator published at the same time.
+    merged = sorted([(t, 0, n, key, data) for n, (key, data, t) in enumerate(inputs)]
+                    + [(t, 1, n, key, data) for n, (key, data, t) in enumerate(published)])
+    meta = {k: v for k, v in rec.metadata.items() if k not in ("schema_version", "root", "vehicle")}
+    with McapRecorder(dst, keys, metadata=meta) as w:
+        for t_put, _, _, key, data in merged:
+            w.put(key, data, t_put)
+    return dst
+
+
+def _first_stamps(path: Path) -> tuple[float, float]:
+    """(first AnchorHealthSet stamp, first Estimate's fix_stamp) of `path`."""
+    rec = read_recording(path)
+    health = next(decode(m.data, AnchorHealthSet).stamp for m in rec.on("uwbquad/uav0/estimate/anchors"))
+    first = next(decode(m.data, Estimate).fix_stamp for m in rec.on("uwbquad/uav0/estimate")
+                 if m.encoding == WIRE_ENCODING)
+    return health, first
+
+
+@pytest.mark.parametrize("fix_first", [3, 0])
+def test_an_estimator_that_joined_late_is_replayed_from_what_it_heard_in_the_order_it_heard_it(
+        fix_first: int, tmp_path: Path) -> None:
+    # fix_first 3: the start fix reached the live estimator before its own range set, which it then fused
+    # (no estimate until the next period); 0: the recorder's order throughout.
+    simulate(StackConfig(), 8.0, record=tmp_path / "flight.mcap")
+    late = _late_estimator(tmp_path / "flight.mcap", tmp_path / "late.mcap", fix_first=fix_first)
+    health, first = _first_stamps(late)
+    assert (first > health) == (fix_first > 0)
+    s = replay(late).summary
+    vs = s["vs_recorded"]
+    assert s["start_fix_taken_before_its_range_set"] is (fix_first > 0)
+    assert s["inputs_before_the_estimator_joined"] > 300
+    assert vs["matched"] == vs["recorded"] == vs["replayed"] > 50
+    assert vs["max_abs_state_diff"] == 0.0
