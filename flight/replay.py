@@ -503,14 +503,15 @@ def _first_fix_used(wire: list[Any], keys: Keys) -> int:
 
 
 def _vs_recorded(replayed: list[Estimate], recorded: list[Estimate]) -> dict[str, Any]:
-    """How far the replayed estimates are from the recorded ones at the same stamps: max_abs_diff_m in x
-    and y (m), max_abs_state_diff over the whole 10-state and its covariance (their units). `replayed`
-    counts the replayed estimates up to the last recorded one; those after it (the recording stopped
-    before the live estimator answered its last inputs) are counted apart."""
-    by_stamp = {e.stamp: e for e in recorded}
-    last = max(by_stamp) if by_stamp else -math.inf
+    """How far the replayed estimates are from the recorded ones of the same stamp and fix (or range set)
+    stamp (range_mcc stamps two estimates alike when no IMU sample came between their range sets):
+    max_abs_diff_m in x and y (m), max_abs_state_diff over the whole 10-state and its covariance (their
+    units). `replayed` counts the replayed estimates up to the last recorded one; those after it (the
+    recording stopped before the live estimator answered its last inputs) are counted apart."""
+    by_stamp = {(e.stamp, e.fix_stamp): e for e in recorded}
+    last = max((e.stamp for e in recorded), default=-math.inf)
     after = sum(1 for e in replayed if e.stamp > last)
-    pairs = [(e, r) for e in replayed if (r := by_stamp.get(e.stamp)) is not None]
+    pairs = [(e, r) for e in replayed if (r := by_stamp.get((e.stamp, e.fix_stamp))) is not None]
     diffs = [max(abs(e.state[X] - r.state[X]), abs(e.state[Y] - r.state[Y])) for e, r in pairs]
     state = [max(max(abs(a - b) for a, b in zip(e.state, r.state, strict=True)),
                  max(abs(a - b) for a, b in zip(e.covariance, r.covariance, strict=True))) for e, r in pairs]

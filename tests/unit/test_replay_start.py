@@ -22,10 +22,11 @@ from uwbquad.services.graph import build_service
 JOIN = 2.0  # s: the live estimator's bus is built then; it hears nothing until its first health (zenoh-like)
 
 
-def _late_estimator(src: Path, dst: Path, *, fix_first: int) -> Path:
+def _late_estimator(src: Path, dst: Path, *, fix_first: int, late_set: float | None = None) -> Path:
     """`src` (a sim recording) with its estimator's outputs replaced by those of an estimator that joined
     at JOIN, heard its inputs only from its first health on, and heard the first `fix_first` fixes after its
-    first layout before the range set of their stamp; the recorder's order of the inputs is kept."""
+    first layout before the range set of their stamp, and the first two range sets (and fixes) recorded
+    after `late_set` s after the IMU sample that follows them; the recorder's order of the inputs is kept."""
     rec = read_recording(src)
     keys = Keys(rec.metadata["root"], rec.metadata["vehicle"])
     cfg = from_dict(StackConfig, json.loads(rec.metadata["config"]))
@@ -41,6 +42,12 @@ def _late_estimator(src: Path, dst: Path, *, fix_first: int) -> Path:
             heard[n - 1], heard[n] = heard[n], heard[n - 1]
             swapped += 1
     assert swapped == fix_first
+    if late_set is not None:  # two range sets (and fixes) held until an IMU sample stamped after both
+        sets = [n for n, i in enumerate(heard) if i[0] in (ranges_key, fix_key) and i[2] > late_set][:4]
+        assert [heard[n][0] for n in sets] == [ranges_key, fix_key] * 2
+        held = [heard[n] for n in sets]
+        imu = next(n for n in range(sets[-1], len(heard)) if heard[n][0] == keys.key(Topic.IMU))
+        heard = [i for n, i in enumerate(heard[:imu + 1]) if n not in sets] + held + heard[imu + 1:]
     loop = SimLoop(cfg.seed)
     loop.run_until(JOIN)
     build_service(ServiceName.ESTIMATOR, loop.bus(ServiceName.ESTIMATOR, keys, bus_cfg=cfg.bus), cfg)
@@ -70,15 +77,19 @@ def _first_stamps(path: Path) -> tuple[float, float]:
     return health, first
 
 
-@pytest.mark.parametrize("fix_first", [3, 0])
+@pytest.mark.parametrize(("fix_first", "late_set"), [(3, None), (0, None), (0, 5.0)])
 def test_an_estimator_that_joined_late_is_replayed_from_what_it_heard_in_the_order_it_heard_it(
-        fix_first: int, tmp_path: Path) -> None:
+        fix_first: int, late_set: float | None, tmp_path: Path) -> None:
     # fix_first 3: the start fix reached the live estimator before its own range set, which it then fused
-    # (no estimate until the next period); 0: the recorder's order throughout.
+    # (no estimate until the next period); 0: the recorder's order throughout; late_set: two range sets
+    # that reached it after the next IMU sample (their estimates, predicted to it, have one stamp).
     simulate(StackConfig(), 8.0, record=tmp_path / "flight.mcap")
-    late = _late_estimator(tmp_path / "flight.mcap", tmp_path / "late.mcap", fix_first=fix_first)
+    late = _late_estimator(tmp_path / "flight.mcap", tmp_path / "late.mcap", fix_first=fix_first, late_set=late_set)
     health, first = _first_stamps(late)
     assert (first > health) == (fix_first > 0)
+    stamps = [decode(m.data, Estimate).stamp for m in read_recording(late).on("uwbquad/uav0/estimate")
+              if m.encoding == WIRE_ENCODING]
+    assert (len(set(stamps)) < len(stamps)) == (late_set is not None)
     s = replay(late).summary
     vs = s["vs_recorded"]
     assert s["start_fix_taken_before_its_range_set"] is (fix_first > 0)
