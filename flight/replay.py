@@ -31,12 +31,14 @@ from __future__ import annotations
 
 import bisect
 import csv
+import heapq
+import itertools
 import json
 import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, TypeVar
@@ -76,6 +78,8 @@ log = logging.getLogger(__name__)
 REPLAYED = (Topic.IMU, Topic.CMD, Topic.FIX, Topic.RANGES, Topic.TDOA, Topic.ANCHORS, Topic.ESTIMATOR_CMD,
             Topic.LINK_CMD, Topic.TRUTH, Topic.SETPOINT)
 PACE_STEP = 0.05  # s of bus time between two looks at the wall clock when paced
+IDLE_SKIP = 5.0  # s: a gap with nothing to replay longer than this is skipped over (_run)
+IDLE_MARGIN = 1.0  # s of such a gap run as usual first (a dashboard sees the last messages age)
 
 ESTIMATE_COLUMNS = ("t", "est_x", "est_y", "est_psi", "est_x_dot", "est_y_dot", "mcc_weight", "nis", "accepted",
                     "true_x", "true_y", "error")
@@ -122,7 +126,23 @@ def _table(estimates: list[Estimate], truth: tuple[np.ndarray, np.ndarray] | Non
     return rows
 
 
-def _run(loop: SimLoop, end: float, time_scale: float | None, stop: threading.Event | None) -> None:
+def _run(loop: SimLoop, end: float, time_scale: float | None, stop: threading.Event | None,
+         busy: Iterable[float] = ()) -> None:
+    """Run `loop` to `end` (s, bus time): as fast as the CPU allows (time_scale None) or paced (bus s per
+    wall s). Over a gap of more than IDLE_SKIP s between two `busy` times (when the replay puts something
+    on the bus) it skips ahead: IDLE_MARGIN s past the first as usual, then to the second at once, without
+    ticking the timers through the gap (_skip_ticks) or waiting for the wall clock."""
+    times = sorted(busy)
+    for a, b in itertools.pairwise(times):
+        if b - a > IDLE_SKIP and a + IDLE_MARGIN > loop.now:
+            _pace(loop, min(a + IDLE_MARGIN, end), time_scale, stop)
+            if stop is not None and stop.is_set():
+                return
+            _skip_ticks(loop, min(b, end))
+    _pace(loop, end, time_scale, stop)
+
+
+def _pace(loop: SimLoop, end: float, time_scale: float | None, stop: threading.Event | None) -> None:
     if time_scale is None:
         loop.run_until(end)
         return
@@ -134,6 +154,29 @@ def _run(loop: SimLoop, end: float, time_scale: float | None, stop: threading.Ev
         wait = t0_wall + (t - t0_bus) / time_scale - time.monotonic()
         if wait > 0:
             (stop or threading.Event()).wait(wait)
+
+
+def _is_tick(fn: Callable[..., None]) -> bool:
+    return getattr(fn, "__func__", None) is SimBus._tick
+
+
+def _skip_ticks(loop: SimLoop, t: float) -> None:
+    """Advance `loop` to t (s) over a span where nothing is due but timer ticks (health, a dashboard's
+    scene): what else is due before t (a delivery a link delays) runs first, then each timer's next tick
+    becomes its first at or after t. SimLoop has no public way to do this (common/bus/sim_bus.py); this
+    leans on its event heap, entries (time, counter, fn, args), and on SimBus's tick events, fn
+    SimBus._tick with args (timer, k), tick k due at timer.first + k timer.period."""
+    heap = loop._heap
+    last = max((when for when, _, fn, _ in heap if when < t and not _is_tick(fn)), default=None)
+    if last is not None:
+        loop.run_until(last)
+    for i, (when, n, fn, args) in enumerate(heap):
+        if when < t and _is_tick(fn):
+            timer, _ = args
+            k = max(math.ceil((t - timer.first) / timer.period), 0)
+            heap[i] = (timer.first + k * timer.period, n, fn, (timer, k))
+    heapq.heapify(heap)
+    loop.run_until(t)
 
 
 def _with_estimator(cfg: StackConfig, estimator: str | None) -> StackConfig:
@@ -227,6 +270,7 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
     skipped: dict[str, int] = {}
     live = live_start(wire, keys, recorded_cfg.estimator.rate_hz)
     end = start
+    busy: list[float] = []  # bus times something is put on the bus
     moved = 0
     for m, t, was_moved in live_order(live.wire, keys):
         end = max(end, t)
@@ -235,6 +279,7 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
             pass
         elif m.channel in replayed:
             loop.schedule(t, loop.inject, m.channel, m.data)
+            busy.append(t)
             moved += was_moved
         if msg_type in (TruthState, Estimate):
             try:
@@ -251,7 +296,7 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
                 recorded.append(msg)  # type: ignore[arg-type]
     if not any(m.channel == keys.key(Topic.FIX) for m in rec.messages):
         raise RecordingError(f"{rec.path}: no UWB fixes recorded on {keys.key(Topic.FIX)}: nothing to replay")
-    _run(loop, end + 1e-9, time_scale, stop)
+    _run(loop, end + 1e-9, time_scale, stop, busy)
     for reason, n in bus.drop_counts().items():
         if not reason.startswith(("health/", "link_cmd/")):
             skipped[reason] = skipped.get(reason, 0) + n
@@ -608,6 +653,7 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
             source.publish(Topic.FIX, UwbFix(stamp=t, position=[0.0, 0.0, 0.0], n_used=0, residual_rms=0.0,
                                              filtered=False))
 
+    busy = [float(stamps[k]) for k in range(len(stamps)) if valid[k].any()]
     for k in range(len(stamps)):
         if valid[k].any():
             loop.schedule(float(stamps[k]), epoch, k)
@@ -618,7 +664,8 @@ def replay_range_log(folder: str | Path, *, estimator: str | None = None, time_s
         for ti, p in zip(rl.truth[0].tolist(), rl.truth[1].tolist(), strict=True):
             if ti >= loop.now:
                 loop.schedule(ti, truth, p)
-    _run(loop, float(stamps[-1]) + 1e-9, time_scale, stop)
+                busy.append(ti)
+    _run(loop, float(stamps[-1]) + 1e-9, time_scale, stop, busy)
     table = _table(collector.rows, rl.truth)
     summary: dict[str, Any] = {
         "source": "rangelog", "recording": str(rl.folder), "estimator": str(cfg.estimator.kind),

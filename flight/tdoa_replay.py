@@ -103,9 +103,11 @@ def replay_tdoa_log(rl: RangeLog, cfg: StackConfig | None, *, estimator: str | N
             source.publish(Topic.FIX, UwbFix(stamp=t, position=[0.0, 0.0, 0.0], n_used=0, residual_rms=0.0,
                                              filtered=False))
 
+    busy: list[float] = []  # bus times something is put on the bus (_run skips the gaps between)
     for ti, i, j, d in zip(rl.tdoa_t.tolist(), rl.tdoa_i.tolist(), rl.tdoa_j.tolist(), rl.tdoa_d.tolist(),
                            strict=True):
         loop.schedule(ti, row, i, j, d)
+        busy.append(ti)
     for k in range(len(stamps)):
         if epochs[k]:
             loop.schedule(float(stamps[k]) + 1e-9, epoch, k)  # after the epoch's own rows
@@ -114,6 +116,7 @@ def replay_tdoa_log(rl: RangeLog, cfg: StackConfig | None, *, estimator: str | N
         r_stamps, ranges, valid = _epochs(rl, period)
         for k in range(len(r_stamps)):
             if valid[k].any():
+                busy.append(float(r_stamps[k]))
                 loop.schedule(float(r_stamps[k]), lambda k=k: source.publish(Topic.RANGES, RangeSet(
                     stamp=float(r_stamps[k]), anchor_ids=ids, ranges=ranges[k].tolist(), valid=valid[k].tolist(),
                     nlos=[False] * n)))
@@ -125,7 +128,8 @@ def replay_tdoa_log(rl: RangeLog, cfg: StackConfig | None, *, estimator: str | N
         for ti, p in zip(rl.truth[0].tolist(), rl.truth[1].tolist(), strict=True):
             if ti >= loop.now:
                 loop.schedule(ti, truth, p)
-    _run(loop, end + 1e-6, time_scale, stop)
+                busy.append(ti)
+    _run(loop, end + 1e-6, time_scale, stop, busy)
     table = _table(collector.rows, rl.truth)
     summary: dict[str, Any] = {
         "source": "rangelog", "recording": str(rl.folder), "estimator": str(cfg.estimator.kind),
