@@ -8,7 +8,8 @@ Two kinds of recording:
   is the one the live estimator took them in (`live_order`): each recorded Estimate and AnchorHealthSet
   names the latest IMU sample and command it was made with, so an IMU sample or command that reached
   the recorder on the other side of a fix (or range set) than it reached the estimator is moved
-  across it;
+  across it; and what it never heard is left out: the inputs from before it joined and the fixes from
+  before its start fix, which may go back before the range set recorded before it (`live_start`);
 - a range log (flight.rangelog): the ranges are gathered into epochs of one UWB period (the latest
   range of each anchor in (t - h, t], epochs at t0 + k h, h = 1 / uwb.rate_hz) and each epoch is
   published as a RangeSet and multilaterated (services.uwb.multilateration: 3d, or 2.5d at the
@@ -23,6 +24,7 @@ Two kinds of recording:
 
 Either way the replay runs on a SimLoop: `time_scale` None runs as fast as the CPU allows (--fast),
 a number paces the loop to the wall clock (bus s per wall s), which a dashboard needs to follow it.
+A gap in the recording longer than IDLE_SKIP is skipped over, neither ticked through nor waited for.
 The score is the horizontal error |p_est - p_true| (m) at each estimate's stamp, the truth
 interpolated linearly in time.
 """
@@ -275,9 +277,7 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
     for m, t, was_moved in live_order(live.wire, keys):
         end = max(end, t)
         topic, msg_type = topic_of(keys, m.channel)
-        if id(m) in live.left_out:
-            pass
-        elif m.channel in replayed:
+        if m.channel in replayed and id(m) not in live.left_out:
             loop.schedule(t, loop.inject, m.channel, m.data)
             busy.append(t)
             moved += was_moved
