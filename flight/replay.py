@@ -259,29 +259,20 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
         raise RecordingError(f"{rec.path}: {why}: no messages recorded")
     start = min(m.log_time for m in wire) / 1e9
     mission_start = float(meta.get("mission_start", start))
-    loop = SimLoop(cfg.seed, mission_start=mission_start)
-    loop.run_until(start)  # a recording in Unix time: its timers start with it, not at bus time 0
-    bus = loop.bus("estimator", keys, links=cfg.links, bus_cfg=cfg.bus)
-    build_service("estimator", bus, cfg)
-    collector = _Collector(loop.bus("replay", keys, bus_cfg=cfg.bus))
-    if observe is not None:
-        observe(loop.bus("dashboard", keys, bus_cfg=cfg.bus), cfg)
     truth_t: list[float] = []
     truth_p: list[list[float]] = []
     recorded: list[Estimate] = []
+    recorded_health: list[AnchorHealthSet] = []
     skipped: dict[str, int] = {}
     live = live_start(wire, keys, recorded_cfg.estimator.rate_hz)
-    end = start
-    busy: list[float] = []  # bus times something is put on the bus
+    schedule: list[tuple[Any, float]] = []  # (message, bus time s) put back on the bus, in order
     moved = 0
     for m, t, was_moved in live_order(live.wire, keys):
-        end = max(end, t)
         topic, msg_type = topic_of(keys, m.channel)
         if m.channel in replayed and id(m) not in live.left_out:
-            loop.schedule(t, loop.inject, m.channel, m.data)
-            busy.append(t)
+            schedule.append((m, t))
             moved += was_moved
-        if msg_type in (TruthState, Estimate):
+        if msg_type in (TruthState, Estimate, AnchorHealthSet):
             try:
                 msg = decode(m.data, msg_type)
             except MessageError:
@@ -292,16 +283,27 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
                     continue
                 truth_t.append(msg.stamp)
                 truth_p.append(msg.position)
+            elif isinstance(msg, Estimate):
+                recorded.append(msg)
             else:
-                recorded.append(msg)  # type: ignore[arg-type]
+                recorded_health.append(msg)  # type: ignore[arg-type]
     if not any(m.channel == keys.key(Topic.FIX) for m in rec.messages):
         raise RecordingError(f"{rec.path}: no UWB fixes recorded on {keys.key(Topic.FIX)}: nothing to replay")
-    _run(loop, end + 1e-9, time_scale, stop, busy)
-    for reason, n in bus.drop_counts().items():
+    end = max([start] + [t for _, t in schedule])
+
+    found: _Pass | None = None
+    races = 0
+    if recorded_health and recorded[:1] and recorded[0].estimator == EstimatorKind.RANGE_MCC:
+        rcfg = _with_estimator(recorded_cfg, str(EstimatorKind.RANGE_MCC))  # the live estimator's
+        schedule, found, races = _fix_races(schedule, keys, recorded_health, lambda sched: _replay_pass(
+            sched, keys, rcfg, start, mission_start, end, None, None, None))
+    if found is None or found.cfg != cfg or time_scale is not None or observe is not None:
+        found = _replay_pass(schedule, keys, cfg, start, mission_start, end, time_scale, stop, observe)
+    for reason, n in found.drops.items():
         if not reason.startswith(("health/", "link_cmd/")):
             skipped[reason] = skipped.get(reason, 0) + n
     truth = (np.array(truth_t), np.array(truth_p)) if len(truth_t) >= 2 else None
-    table = _table(collector.rows, truth)
+    table = _table(found.estimates, truth)
     summary: dict[str, Any] = {
         "source": "mcap", "recording": str(rec.path), "estimator": str(cfg.estimator.kind),
         "recorded_estimator": meta.get("estimator", ""), "estimates": len(table),
@@ -310,9 +312,105 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
         "fixes_before_the_recorded_start": live.fixes_before_start,
         "inputs_before_the_estimator_joined": live.before_join,
         "start_fix_taken_before_its_range_set": live.fix_moved,
-        "reordered_as_consumed": moved, "vs_recorded": _vs_recorded(collector.rows, recorded),
+        "fixes_taken_before_their_range_set": races,
+        "reordered_as_consumed": moved, "vs_recorded": _vs_recorded(found.estimates, recorded),
     }
     return ReplayResult("mcap", str(cfg.estimator.kind), table, summary, skipped)
+
+
+MAX_RACE_PASSES = 8  # headless replays looking for fixes that reached the estimator before their range set
+
+
+@dataclass
+class _Pass:
+    """One run of the estimator on a recording's schedule: its configuration, estimates and range
+    estimator health in the order published, and the drops of its bus ("topic/reason" -> n)."""
+
+    cfg: StackConfig
+    estimates: list[Estimate]
+    health: list[AnchorHealthSet]
+    drops: dict[str, int]
+
+
+def _replay_pass(schedule: list[tuple[Any, float]], keys: Keys, cfg: StackConfig, start: float,
+                 mission_start: float, end: float, time_scale: float | None, stop: threading.Event | None,
+                 observe: Observer | None) -> _Pass:
+    loop = SimLoop(cfg.seed, mission_start=mission_start)
+    loop.run_until(start)  # a recording in Unix time: its timers start with it, not at bus time 0
+    bus = loop.bus("estimator", keys, links=cfg.links, bus_cfg=cfg.bus)
+    build_service("estimator", bus, cfg)
+    collector_bus = loop.bus("replay", keys, bus_cfg=cfg.bus)
+    collector = _Collector(collector_bus)
+    health: list[AnchorHealthSet] = []
+    collector_bus.subscribe(Topic.ANCHOR_HEALTH, AnchorHealthSet, health.append)
+    if observe is not None:
+        observe(loop.bus("dashboard", keys, bus_cfg=cfg.bus), cfg)
+    for m, t in schedule:
+        loop.schedule(t, loop.inject, m.channel, m.data)
+    _run(loop, end + 1e-9, time_scale, stop, [t for _, t in schedule])
+    return _Pass(cfg, collector.rows, health, bus.drop_counts())
+
+
+def _health_key(h: AnchorHealthSet) -> tuple[Any, ...]:
+    return (h.stamp, h.anchor_ids, h.weight, h.mean_weight, h.bias, h.bias_std, h.nlos, h.causes, h.updates)
+
+
+def _fix_races(schedule: list[tuple[Any, float]], keys: Keys, recorded: list[AnchorHealthSet],
+               run: Callable[[list[tuple[Any, float]]], _Pass]) -> tuple[list[tuple[Any, float]], _Pass, int]:
+    """Put back the fixes that reached the live range estimator before the range set of their instant,
+    published just before them (on zenoh the two race to an estimator that has just joined or is loaded;
+    only a start or a re-start at a fix is changed by it, seen where the replay's AnchorHealthSets first
+    differ from the recorded ones, at the set of stamp t or the next): the fix of stamp t, else the fix
+    before that set, is moved before its set if the replay then agrees further on (at most
+    MAX_RACE_PASSES runs). Returns (the schedule, its run, the fixes moved)."""
+    fix_key, set_keys = keys.key(Topic.FIX), (keys.key(Topic.RANGES), keys.key(Topic.TDOA))
+    uwb = (fix_key, *set_keys)
+
+    def first_mismatch(p: _Pass) -> int | None:
+        n = next((n for n, (g, r) in enumerate(zip(p.health, recorded, strict=False)) if _health_key(g)
+                  != _health_key(r)), None)
+        return n if n is not None or len(p.health) >= len(recorded) else len(p.health)
+
+    def own_set(j: int) -> int | None:
+        """Index of the set just before the fix at j in the schedule when it is of the fix's instant."""
+        i = next((i for i in range(j - 1, -1, -1) if schedule[i][0].channel in uwb), None)
+        if i is None or schedule[i][0].channel == fix_key:
+            return None
+        return i if _stamp(schedule[i][0], _set_type(keys, schedule[i][0])) == _stamp(schedule[j][0], UwbFix) else None
+
+    best = run(schedule)
+    worst = first_mismatch(best)
+    moved = 0
+    passes = 1
+    while worst is not None and passes < MAX_RACE_PASSES:
+        t = recorded[worst].stamp
+        at = next((i for i, (m, _) in enumerate(schedule) if m.channel in set_keys
+                   and _stamp(m, _set_type(keys, m)) == t), None)
+        if at is None:
+            break
+        after = next((j for j in range(at + 1, len(schedule)) if schedule[j][0].channel in uwb), None)
+        before = next((j for j in range(at - 1, -1, -1) if schedule[j][0].channel == fix_key), None)
+        tried = False
+        for j in (after, before):
+            if j is None or schedule[j][0].channel != fix_key or passes >= MAX_RACE_PASSES:
+                continue
+            i = own_set(j)
+            if i is None:
+                continue
+            trial = [*schedule[:i], (schedule[j][0], schedule[i][1]), *schedule[i:j], *schedule[j + 1:]]
+            p = run(trial)
+            passes += 1
+            n = first_mismatch(p)
+            if n is None or n > worst:
+                schedule, best, worst, moved, tried = trial, p, n, moved + 1, True
+                break
+        if not tried:
+            break
+    return schedule, best, moved
+
+
+def _set_type(keys: Keys, m: Any) -> type[Any]:
+    return RangeSet if m.channel == keys.key(Topic.RANGES) else TdoaSet
 
 
 def _stamp(m: Any, msg_type: type[Any]) -> float | None:

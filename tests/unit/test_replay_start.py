@@ -7,12 +7,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import msgspec
 import pytest
 
 from uwbquad.common.bus.sim_bus import SimLoop
 from uwbquad.common.config import StackConfig, from_dict
 from uwbquad.common.keys import Keys, Topic
-from uwbquad.common.messages import AnchorHealthSet, Estimate, decode
+from uwbquad.common.messages import AnchorHealthSet, Estimate, RangeSet, UwbFix, decode, encode
 from uwbquad.common.vocabulary import ServiceName
 from uwbquad.flight.mcap_io import WIRE_ENCODING, McapRecorder, read_recording
 from uwbquad.flight.replay import replay
@@ -22,19 +23,25 @@ from uwbquad.services.graph import build_service
 JOIN = 2.0  # s: the live estimator's bus is built then; it hears nothing until its first health (zenoh-like)
 
 
-def _late_estimator(src: Path, dst: Path, *, fix_first: int, late_set: float | None = None) -> Path:
+def _late_estimator(src: Path, dst: Path, *, fix_first: int, late_set: float | None = None,
+                    blackout: tuple[float, float] | None = None) -> Path:
     """`src` (a sim recording) with its estimator's outputs replaced by those of an estimator that joined
     at JOIN, heard its inputs only from its first health on, and heard the first `fix_first` fixes after its
     first layout before the range set of their stamp, and the first two range sets (and fixes) recorded
-    after `late_set` s after the IMU sample that follows them; the recorder's order of the inputs is kept."""
+    after `late_set` s after the IMU sample that follows them; within `blackout` (s) every range is invalid
+    and every fix failed (the estimator loses its position), and the first fix after it reached the
+    estimator before its range set. The recorder's order of the inputs is kept."""
     rec = read_recording(src)
     keys = Keys(rec.metadata["root"], rec.metadata["vehicle"])
     cfg = from_dict(StackConfig, json.loads(rec.metadata["config"]))
     outputs = {keys.key(Topic.ESTIMATE), keys.key(Topic.ANCHOR_HEALTH), keys.key(Topic.HEALTH, ServiceName.ESTIMATOR)}
     inputs = [(m.channel, m.data, m.log_time / 1e9) for m in rec.messages
               if m.encoding == WIRE_ENCODING and m.channel not in outputs]
-    heard = [i for i in inputs if i[2] > JOIN + cfg.bus.health_period]
     fix_key, ranges_key, layout_key = keys.key(Topic.FIX), keys.key(Topic.RANGES), keys.key(Topic.ANCHORS)
+    if blackout is not None:
+        inputs = [(key, _blacked_out(key, data, keys), t) if blackout[0] <= t <= blackout[1] else (key, data, t)
+                  for key, data, t in inputs]
+    heard = [i for i in inputs if i[2] > JOIN + cfg.bus.health_period]
     layout = next(n for n, i in enumerate(heard) if i[0] == layout_key)
     swapped = 0
     for n in range(layout, len(heard)):
@@ -48,6 +55,10 @@ def _late_estimator(src: Path, dst: Path, *, fix_first: int, late_set: float | N
         held = [heard[n] for n in sets]
         imu = next(n for n in range(sets[-1], len(heard)) if heard[n][0] == keys.key(Topic.IMU))
         heard = [i for n, i in enumerate(heard[:imu + 1]) if n not in sets] + held + heard[imu + 1:]
+    if blackout is not None:
+        n = next(n for n, i in enumerate(heard) if i[0] == fix_key and i[2] > blackout[1])
+        assert heard[n - 1][0] == ranges_key
+        heard[n - 1], heard[n] = heard[n], heard[n - 1]
     loop = SimLoop(cfg.seed)
     loop.run_until(JOIN)
     build_service(ServiceName.ESTIMATOR, loop.bus(ServiceName.ESTIMATOR, keys, bus_cfg=cfg.bus), cfg)
@@ -66,6 +77,15 @@ def _late_estimator(src: Path, dst: Path, *, fix_first: int, late_set: float | N
         for t_put, _, _, key, data in merged:
             w.put(key, data, t_put)
     return dst
+
+
+def _blacked_out(key: str, data: bytes, keys: Keys) -> bytes:
+    if key == keys.key(Topic.RANGES):
+        r = decode(data, RangeSet)
+        return encode(msgspec.structs.replace(r, valid=[False] * len(r.valid)))
+    if key == keys.key(Topic.FIX):
+        return encode(msgspec.structs.replace(decode(data, UwbFix), position=[0.0, 0.0, 0.0], n_used=0))
+    return data
 
 
 def _first_stamps(path: Path) -> tuple[float, float]:
@@ -94,5 +114,17 @@ def test_an_estimator_that_joined_late_is_replayed_from_what_it_heard_in_the_ord
     vs = s["vs_recorded"]
     assert s["start_fix_taken_before_its_range_set"] is (fix_first > 0)
     assert s["inputs_before_the_estimator_joined"] > 300
+    assert vs["matched"] == vs["recorded"] == vs["replayed"] > 50
+    assert vs["max_abs_state_diff"] == 0.0
+
+
+def test_a_fix_that_reached_a_lost_estimator_before_its_range_set_is_replayed_before_it(tmp_path: Path) -> None:
+    # Lost for 0.4 s (no valid range), the live estimator re-started at the first real fix, which it heard
+    # before that instant's range set: the replay finds it where its AnchorHealthSets first differ.
+    simulate(StackConfig(), 8.0, record=tmp_path / "flight.mcap")
+    late = _late_estimator(tmp_path / "flight.mcap", tmp_path / "late.mcap", fix_first=0, blackout=(5.0, 5.4))
+    s = replay(late).summary
+    vs = s["vs_recorded"]
+    assert s["fixes_taken_before_their_range_set"] == 1
     assert vs["matched"] == vs["recorded"] == vs["replayed"] > 50
     assert vs["max_abs_state_diff"] == 0.0
