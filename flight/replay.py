@@ -8,8 +8,10 @@ Two kinds of recording:
   is the one the live estimator took them in (`live_order`): each recorded Estimate and AnchorHealthSet
   names the latest IMU sample and command it was made with, so an IMU sample or command that reached
   the recorder on the other side of a fix (or range set) than it reached the estimator is moved
-  across it; and what it never heard is left out: the inputs from before it joined and the fixes from
-  before its start fix, which may go back before the range set recorded before it (`live_start`);
+  across it; what it never heard is left out: the inputs from before it joined and the fixes from
+  before its start fix, which may go back before the range set recorded before it (`live_start`); and a
+  fix range_mcc re-started at having heard it before its range set is found by comparing the replay's
+  AnchorHealthSets with the recorded ones (`_fix_races`);
 - a range log (flight.rangelog): the ranges are gathered into epochs of one UWB period (the latest
   range of each anchor in (t - h, t], epochs at t0 + k h, h = 1 / uwb.rate_hz) and each epoch is
   published as a RangeSet and multilaterated (services.uwb.multilateration: 3d, or 2.5d at the
