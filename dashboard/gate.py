@@ -36,6 +36,7 @@ _TOKEN_RE = re.compile(f"[{TOKEN_CHARS}]{{{MIN_TOKEN},}}")
 MAX_HEAD = 16384      # bytes of request head read before the decision
 HEAD_TIMEOUT = 10.0   # s a client has to send its request head
 CHUNK = 65536
+CLOSE_TIMEOUT = 5.0   # s close() waits for the connections to end, then for the gate's thread
 
 
 def new_token() -> str:
@@ -61,12 +62,18 @@ def _response(status: str, headers: dict[str, str], body: bytes = b"") -> bytes:
 
 class TokenGate:
     """Serves host:port (port 0: any free one, see `port`) and passes requests with `token` to the
-    server at upstream (host, port). Runs its own asyncio loop in a daemon thread; close() stops it."""
+    server at upstream (host, port). Runs its own asyncio loop in a daemon thread; close() stops it.
+
+    Threads: the server and every connection live in the gate's loop and are touched only there
+    (asyncio is not thread-safe: a Server closed from another thread races the loop's own
+    bookkeeping of a connection that is ending); close() hands its work to the loop and waits."""
 
     def __init__(self, host: str, port: int, upstream: tuple[str, int], token: str) -> None:
         self.token = check_token(token)
         self.upstream = upstream
         self.refused = 0
+        self._closed = False
+        self._connections: set[asyncio.Task[None]] = set()  # the handlers running (loop thread only)
         self._loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self._loop.run_forever, name="dashboard-gate", daemon=True)
         self._thread.start()
@@ -81,22 +88,53 @@ class TokenGate:
         log.info("dashboard token gate on %s:%d in front of %s:%d", host, self.port, *upstream)
 
     def close(self) -> None:
-        if not self._loop.is_running():
+        """Stop accepting, end every connection (the proxied ones to viser too, so that viser, stopped
+        after the gate, has no client of the gate left), stop the loop, and close it once its thread
+        has finished. Idempotent; each wait is bounded by CLOSE_TIMEOUT s."""
+        if self._closed:
             return
-        self._server.close()
-        with contextlib.suppress(Exception):
-            asyncio.run_coroutine_threadsafe(self._server.wait_closed(), self._loop).result(timeout=2.0)
+        self._closed = True
+        done = asyncio.run_coroutine_threadsafe(self._shutdown(), self._loop)
+        try:
+            done.result(timeout=CLOSE_TIMEOUT)
+        except Exception as exc:  # a stuck connection: stop the loop all the same
+            done.cancel()
+            log.warning("dashboard token gate: connections not ended within %.0f s (%r)", CLOSE_TIMEOUT, exc)
         self._stop_loop()
+
+    async def _shutdown(self) -> None:
+        self._server.close()  # accept no more
+        for task in self._connections:
+            task.cancel()
+        # Every other task (the pipes, a handler accepted just before the close: it sees _closed and
+        # ends), so that the loop stops with nothing pending.
+        me = asyncio.current_task()
+        while others := asyncio.all_tasks() - {me}:
+            await asyncio.gather(*others, return_exceptions=True)
+        await self._server.wait_closed()
+        await self._loop.shutdown_asyncgens()
+        await self._loop.shutdown_default_executor()  # the resolver's threads, for a host name
 
     def _stop_loop(self) -> None:
         self._loop.call_soon_threadsafe(self._loop.stop)
-        self._thread.join(timeout=5.0)
+        self._thread.join(timeout=CLOSE_TIMEOUT)
+        if self._thread.is_alive():
+            # Closing a loop that still runs raises; leave the daemon thread to the interpreter's exit.
+            log.warning("dashboard token gate: its thread did not stop within %.0f s", CLOSE_TIMEOUT)
+            return
+        self._loop.close()
 
     def _valid(self, offered: str | None) -> bool:
         return offered is not None and hmac.compare_digest(offered.encode(), self.token.encode())
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        task = asyncio.current_task()
+        assert task is not None  # start_server runs each handler in a task
+        self._connections.add(task)
+        task.add_done_callback(self._connections.discard)
         try:
+            if self._closed:
+                return  # accepted as close() began
             try:
                 head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), HEAD_TIMEOUT)
             except (asyncio.IncompleteReadError, asyncio.LimitOverrunError, TimeoutError):

@@ -54,8 +54,11 @@ class GatedDashboard:
         return getattr(self.dashboard, name)
 
     def close(self) -> None:
-        self.gate.close()
-        self.dashboard.close()
+        """The gate first: it ends its connections to viser, so viser stops with no client of the gate."""
+        try:
+            self.gate.close()
+        finally:
+            self.dashboard.close()
 
     def __enter__(self) -> GatedDashboard:
         return self

@@ -9,7 +9,7 @@ from dataclasses import replace
 
 import pytest
 import viser
-from websockets.exceptions import InvalidStatus
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 from websockets.typing import Subprotocol
 
@@ -71,6 +71,17 @@ def test_with_the_token_the_page_is_served_and_the_websocket_reaches_viser(gated
         assert ws.recv(timeout=30)
     assert gated.gate.refused == 0
     assert gated.url.endswith(f"/?token={TOKEN}")
+
+
+def test_closing_the_gate_ends_its_connections_and_closes_its_loop_after_its_thread(gated: GatedDashboard) -> None:
+    with connect(f"ws://127.0.0.1:{gated.port}/?token={TOKEN}", subprotocols=VISER, open_timeout=30) as ws:
+        assert ws.recv(timeout=30)
+        gated.gate.close()
+        with pytest.raises(ConnectionClosed):
+            while True:
+                ws.recv(timeout=30)  # what viser sent before, then the close
+    assert gated.gate._loop.is_closed() and not gated.gate._thread.is_alive()
+    gated.gate.close()  # again: nothing to do
 
 
 def test_an_address_other_machines_reach_needs_a_token_and_a_short_one_is_refused() -> None:
