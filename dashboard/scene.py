@@ -7,6 +7,10 @@ World frame ENU (x east, y north, z up; viser's +z up), metres. Quaternions are 
 
 The pure functions here (attitude conversion, room bounds, anchor classification, ray colours) hold
 all the dashboard's geometry; `SceneView` only turns their results into viser handle updates.
+
+Two-way ranging (RangeSet) gives each anchor's reception directly. A TDoA tag (TdoaSet) measures pairs
+d_j - d_i: the anchors of every pair get a ray, each anchor's state read from the pairs it enters
+(`receptions`), so the two-way rules colour both modes alike.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import numpy as np
 import viser
 
 from uwbquad.common.config import RoomConfig
-from uwbquad.common.messages import AnchorLayout, RangeSet
+from uwbquad.common.messages import AnchorLayout, RangeSet, TdoaSet
 
 ROOM_MARGIN = RoomConfig().margin  # m: setpoints and the floor grid extend this far beyond the anchors' box
 
@@ -96,17 +100,34 @@ def room_bounds(positions: np.ndarray, margin: float = ROOM_MARGIN) -> RoomBound
     return RoomBounds(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
 
 
-def classify_anchors(anchor_ids: Sequence[int], occluded: Sequence[bool],
-                     ranges: RangeSet | None) -> dict[int, AnchorState]:
-    """Each anchor's display state: dropped out when the latest round has no valid range from it,
-    occluded when the UWB service holds it occluded (layout) or the range was NLOS, else line of sight.
-    An anchor absent from `ranges` (or with no ranges yet) shows occluded or unknown from the layout."""
+def receptions(measured: RangeSet | TdoaSet) -> list[tuple[int, bool, bool]]:
+    """(anchor id, valid, nlos) of each anchor `measured` names, in its order. A RangeSet: one per
+    range. A TdoaSet: one per anchor entering a pair, valid when any of its pairs is (a valid
+    difference needs both receptions, so a missed anchor invalidates all of its pairs and only then)
+    and nlos when every one of its pairs is (a pair is nlos when either anchor is occluded, so a
+    line-of-sight pair clears both of its anchors)."""
+    if isinstance(measured, RangeSet):
+        return list(zip(measured.anchor_ids, measured.valid, measured.nlos, strict=True))
     valid: dict[int, bool] = {}
     nlos: dict[int, bool] = {}
-    if ranges is not None:
-        for i, aid in enumerate(ranges.anchor_ids):
-            valid[aid] = ranges.valid[i]
-            nlos[aid] = ranges.nlos[i]
+    for i, j, v, o in zip(measured.anchor_i, measured.anchor_j, measured.valid, measured.nlos, strict=True):
+        for aid in (i, j):
+            valid[aid] = valid.get(aid, False) or v
+            nlos[aid] = nlos.get(aid, True) and o
+    return [(aid, valid[aid], nlos[aid]) for aid in valid]
+
+
+def classify_anchors(anchor_ids: Sequence[int], occluded: Sequence[bool],
+                     measured: RangeSet | TdoaSet | None) -> dict[int, AnchorState]:
+    """Each anchor's display state: dropped out when the latest round has no valid reception from it,
+    occluded when the UWB service holds it occluded (layout) or the reception was NLOS, else line of
+    sight (receptions: two-way ranges or TDoA pairs). An anchor absent from `measured` (or with no
+    measurement yet) shows occluded or unknown from the layout."""
+    valid: dict[int, bool] = {}
+    nlos: dict[int, bool] = {}
+    for aid, v, o in receptions(measured) if measured is not None else ():
+        valid[aid] = v
+        nlos[aid] = o
     states: dict[int, AnchorState] = {}
     for aid, occ in zip(anchor_ids, occluded, strict=True):
         if aid not in valid:
@@ -120,19 +141,20 @@ def classify_anchors(anchor_ids: Sequence[int], occluded: Sequence[bool],
     return states
 
 
-def ray_segments(anchor_positions: dict[int, np.ndarray], ranges: RangeSet,
+def ray_segments(anchor_positions: dict[int, np.ndarray], measured: RangeSet | TdoaSet,
                  tag: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Segments (n, 2, 3) from each ranged anchor to the tag (m ENU) and their colours (n, 2, 3)
-    uint8: line of sight, NLOS, or no valid range."""
+    """Segments (n, 2, 3) from each anchor measured (ranged, or in a TDoA pair: one ray per anchor
+    however many pairs it enters) to the tag (m ENU) and their colours (n, 2, 3) uint8: line of
+    sight, NLOS, or no valid reception (`receptions`)."""
     points = []
     colours = []
-    for i, aid in enumerate(ranges.anchor_ids):
+    for aid, valid, nlos in receptions(measured):
         a = anchor_positions.get(aid)
         if a is None:
             continue
-        if not ranges.valid[i]:
+        if not valid:
             colour = RAY_INVALID
-        elif ranges.nlos[i]:
+        elif nlos:
             colour = RAY_NLOS
         else:
             colour = RAY_LOS

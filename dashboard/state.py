@@ -19,7 +19,7 @@ import queue
 import threading
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 import scipy.stats
@@ -36,6 +36,7 @@ from uwbquad.common.messages import (
     RangeSet,
     ServiceHealth,
     Setpoint,
+    TdoaSet,
     TruthState,
     UwbFix,
 )
@@ -68,6 +69,8 @@ MAX_REASONS = 4      # "topic/reason" counters listed per service
 SERVICE_ORDER = tuple(NodeName)
 # Plot row columns: [t mission s, ref x, truth x, est x, ref y, truth y, est y, |error| m, L_k, nis].
 PLOT_COLUMNS = ("t", "ref_x", "truth_x", "est_x", "ref_y", "truth_y", "est_y", "error", "L_k", "nis")
+
+K = TypeVar("K")  # the key of a merged measurement: an anchor id or an anchor pair
 
 Widget = str  # "estimator" or "anchor<id>": a widget whose shown value follows reported state
 
@@ -201,6 +204,23 @@ def rejected(dropped: dict[str, int]) -> int:
     return sum(n for k, n in dropped.items() if k.rsplit("/", 1)[-1] not in NOT_COUNTED_AS_REJECTED)
 
 
+def _merged(old_keys: list[K], old: tuple[list[Any], ...], new_keys: list[K],
+            new: tuple[list[Any], ...]) -> tuple[list[K], tuple[list[Any], ...]]:
+    """The columns of `old` (one row per key) with the rows `new` names updated, new keys appended."""
+    keys, cols = list(old_keys), tuple(list(c) for c in old)
+    where = {k: n for n, k in enumerate(keys)}
+    for n, k in enumerate(new_keys):
+        at = where.get(k)
+        if at is None:
+            keys.append(k)
+            for col, src in zip(cols, new, strict=True):
+                col.append(src[n])
+        else:
+            for col, src in zip(cols, new, strict=True):
+                col[at] = src[n]
+    return keys, cols
+
+
 @dataclass
 class _Queued:
     request: Request
@@ -231,6 +251,8 @@ class DashboardState:
         self.truth: TruthState | None = None
         self.estimate: Estimate | None = None
         self.ranges: RangeSet | None = None
+        self.tdoa: TdoaSet | None = None  # TDoA mode's pairs, each pair's latest (on_tdoa)
+        self._tdoa_newer = False  # the latest UWB measurement was a TdoaSet (see `measured`)
         self.layout: AnchorLayout | None = None
         self.anchor_health: AnchorHealthSet | None = None  # the range estimator's, latest
         self.reference: tuple[float, float, float] = (
@@ -273,6 +295,7 @@ class DashboardState:
         bus.subscribe(Topic.ESTIMATE, Estimate, self.on_estimate)
         bus.subscribe(Topic.FIX, UwbFix, self.on_fix)
         bus.subscribe(Topic.RANGES, RangeSet, self.on_ranges)
+        bus.subscribe(Topic.TDOA, TdoaSet, self.on_tdoa)
         bus.subscribe(Topic.ANCHORS, AnchorLayout, self.on_layout)
         bus.subscribe(Topic.ANCHOR_HEALTH, AnchorHealthSet, self.on_anchor_health)
         bus.subscribe(Topic.SETPOINT, Setpoint, self.on_setpoint)
@@ -316,23 +339,35 @@ class DashboardState:
         """The latest range of each anchor: a set that names only some anchors (the "slot" schedule:
         one anchor per set) updates theirs and keeps the others' last ones, so the anchors and rays do
         not flicker to "no ranges yet" between slots."""
+        self._tdoa_newer = False
         prev = self.ranges
         if prev is None or set(m.anchor_ids) >= set(prev.anchor_ids):
             self.ranges = m
             return
-        ids, ranges = list(prev.anchor_ids), list(prev.ranges)
-        valid, nlos = list(prev.valid), list(prev.nlos)
-        where = {a: k for k, a in enumerate(ids)}
-        for i, a in enumerate(m.anchor_ids):
-            k = where.get(a)
-            if k is None:
-                ids.append(a)
-                ranges.append(m.ranges[i])
-                valid.append(m.valid[i])
-                nlos.append(m.nlos[i])
-            else:
-                ranges[k], valid[k], nlos[k] = m.ranges[i], m.valid[i], m.nlos[i]
+        ids, (ranges, valid, nlos) = _merged(prev.anchor_ids, (prev.ranges, prev.valid, prev.nlos),
+                                             m.anchor_ids, (m.ranges, m.valid, m.nlos))
         self.ranges = RangeSet(stamp=m.stamp, anchor_ids=ids, ranges=ranges, valid=valid, nlos=nlos)
+
+    def on_tdoa(self, m: TdoaSet) -> None:
+        """The latest difference of each anchor pair (i, j): the TDoA tag hears one anchor per slot,
+        so a set names one pair; the others keep their last one (as on_ranges does for slots)."""
+        self._tdoa_newer = True
+        prev = self.tdoa
+        pairs = list(zip(m.anchor_i, m.anchor_j, strict=True))
+        known = list(zip(prev.anchor_i, prev.anchor_j, strict=True)) if prev is not None else []
+        if prev is None or set(pairs) >= set(known):
+            self.tdoa = m
+            return
+        pairs, (differences, valid, nlos) = _merged(known, (prev.differences, prev.valid, prev.nlos),
+                                                    pairs, (m.differences, m.valid, m.nlos))
+        self.tdoa = TdoaSet(stamp=m.stamp, anchor_i=[p[0] for p in pairs], anchor_j=[p[1] for p in pairs],
+                            differences=differences, valid=valid, nlos=nlos)
+
+    @property
+    def measured(self) -> RangeSet | TdoaSet | None:
+        """What the UWB service measured last: its ranges (two-way) or its TDoA pairs, whichever
+        kind arrived last (the anchors and rays follow it)."""
+        return self.tdoa if self._tdoa_newer else self.ranges
 
     def on_layout(self, m: AnchorLayout) -> None:
         """The UWB service's anchors are the truth: take their positions and occlusion."""
@@ -517,7 +552,7 @@ class DashboardState:
 
     def anchor_states(self) -> dict[int, AnchorState]:
         ids = list(self.anchor_positions)
-        return classify_anchors(ids, [self.anchor_occluded.get(a, False) for a in ids], self.ranges)
+        return classify_anchors(ids, [self.anchor_occluded.get(a, False) for a in ids], self.measured)
 
     def scene_frame(self) -> SceneFrame:
         """The scene now; each call adds the current poses to the trails (one point per frame)."""
@@ -539,8 +574,9 @@ class DashboardState:
             if not trails.estimate or not np.array_equal(trails.estimate[-1], ep):
                 trails.estimate.append(ep)
         rays = None
-        if self.ranges is not None and tp is not None:
-            rays = ray_segments(self.anchor_positions, self.ranges, tp)
+        measured = self.measured
+        if measured is not None and tp is not None:
+            rays = ray_segments(self.anchor_positions, measured, tp)
         fixes = np.array([f[0] for f in self.fixes], dtype=float).reshape(-1, 3)
         zero = np.array([f[1] for f in self.fixes], dtype=bool)
         return SceneFrame(tp, ta, ep, ea, fixes, zero, np.array(trails.truth).reshape(-1, 3),

@@ -8,7 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from uwbquad.common.messages import RangeSet
+from uwbquad.common.messages import RangeSet, TdoaSet
 from uwbquad.dashboard.scene import (
     ANCHOR_COLOURS,
     RAY_INVALID,
@@ -83,6 +83,35 @@ def test_rays_run_from_each_anchor_to_the_tag_coloured_by_range_kind() -> None:
 def test_rays_skip_anchors_whose_position_is_unknown() -> None:
     points, colours = ray_segments({1: np.ones(3)}, _ranges([True, True], [False, False]), np.zeros(3))
     assert points.shape == (1, 2, 3) and colours.shape == (1, 2, 3)
+
+
+def _tdoa(pairs: list[tuple[int, int]], valid: list[bool], nlos: list[bool]) -> TdoaSet:
+    return TdoaSet(stamp=0.0, anchor_i=[p[0] for p in pairs], anchor_j=[p[1] for p in pairs],
+                   differences=[0.5] * len(pairs), valid=valid, nlos=nlos)
+
+
+def test_a_tdoa_pair_draws_a_ray_to_each_of_its_anchors() -> None:
+    anchors = {4: np.array([0.0, 0.0, 2.0]), 5: np.array([5.0, 0.0, 2.0]), 6: np.array([5.0, 5.0, 2.0])}
+    tag = np.array([1.0, 2.0, 1.0])
+    points, colours = ray_segments(anchors, _tdoa([(4, 5)], [True], [False]), tag)
+    assert np.allclose(points[:, 0], [anchors[4], anchors[5]]) and np.allclose(points[:, 1], tag)
+    assert [tuple(c[0]) for c in colours] == [RAY_LOS, RAY_LOS]
+
+
+def test_tdoa_rays_and_anchors_follow_the_pairs_each_anchor_enters_with_the_two_way_rules() -> None:
+    # A cycle 0 -> 1 -> 2 -> 3 -> 0 of consecutive pairs: anchor 0 was missed (both its pairs invalid),
+    # anchor 2 is occluded (both its pairs NLOS); 1 and 3 each enter one clean pair.
+    tdoa = _tdoa([(0, 1), (1, 2), (2, 3), (3, 0)], valid=[False, True, True, False],
+                 nlos=[False, True, True, False])
+    anchors = {a: np.array([float(a), 0.0, 2.0]) for a in range(4)}
+    tag = np.array([1.0, 2.0, 1.0])
+    points, colours = ray_segments(anchors, tdoa, tag)
+    assert points.shape == (4, 2, 3)  # one ray per anchor, however many pairs it enters
+    assert np.allclose(points[:, 0], [anchors[a] for a in range(4)]) and np.allclose(points[:, 1], tag)
+    assert [tuple(c[0]) for c in colours] == [RAY_INVALID, RAY_LOS, RAY_NLOS, RAY_LOS]
+    states = classify_anchors([0, 1, 2, 3, 9], [False, True, False, False, False], tdoa)
+    assert states == {0: AnchorState.DROPPED, 1: AnchorState.OCCLUDED, 2: AnchorState.OCCLUDED,
+                      3: AnchorState.LOS, 9: AnchorState.UNKNOWN}  # 1: held occluded by the layout
 
 
 def test_polyline_segments_join_consecutive_points() -> None:

@@ -25,11 +25,12 @@ from uwbquad.common.messages import (
     RangeSet,
     ServiceHealth,
     Setpoint,
+    TdoaSet,
 )
 from uwbquad.common.model import N_MEAS
-from uwbquad.common.vocabulary import EstimatorKind, RangingSchedule, ServiceName
+from uwbquad.common.vocabulary import EstimatorKind, RangingSchedule, ServiceName, UwbMode
 from uwbquad.dashboard.panels import gate_note, services_table
-from uwbquad.dashboard.scene import AnchorState
+from uwbquad.dashboard.scene import RAY_LOS, RAY_NLOS, AnchorState
 from uwbquad.dashboard.state import (
     PLOT_COLUMNS,
     PLOT_WINDOW,
@@ -421,3 +422,31 @@ def test_one_range_per_slot_keeps_every_anchors_latest_range_on_the_page() -> No
     s.on_ranges(RangeSet(stamp=m.now, anchor_ids=[3], ranges=[0.0], valid=[False], nlos=[False]))
     assert s.anchor_states()[3] == AnchorState.DROPPED
     assert s.ranges is not None and len(s.ranges.anchor_ids) == len(cfg.uwb.anchors)
+
+
+def test_in_tdoa_mode_every_pairs_anchors_get_rays_and_the_occluded_anchor_is_marked() -> None:
+    cfg = quiet_config(mode=UwbMode.TDOA, occluded=(2,), nlos_dropout=0.0, range_dropout=0.0)
+    m = start_mission(cfg)
+    m.fly(1.0)
+    s = m.state
+    ids = [a.id for a in cfg.uwb.anchors]
+    assert s.ranges is None and s.tdoa is not None and s.measured is s.tdoa
+    # One slot's pair per set; the page keeps each consecutive pair's latest.
+    assert sorted(zip(s.tdoa.anchor_i, s.tdoa.anchor_j, strict=True)) == sorted(
+        (ids[k - 1], ids[k]) for k in range(len(ids)))
+    frame = s.scene_frame()
+    assert frame.rays is not None and frame.truth_position is not None
+    points, colours = frame.rays
+    assert points.shape == (len(ids), 2, 3) and np.allclose(points[:, 1], frame.truth_position)
+    colour_of = {a: tuple(c[0]) for p, c in zip(points[:, 0], colours, strict=True)
+                 for a in ids if np.allclose(s.anchor_positions[a], p)}
+    assert colour_of[2] == RAY_NLOS and {c for a, c in colour_of.items() if a != 2} == {RAY_LOS}
+    assert frame.anchor_states[2] == AnchorState.OCCLUDED
+    assert {st for a, st in frame.anchor_states.items() if a != 2} == {AnchorState.LOS}
+    # A new pair replaces only its own: anchor 3 missed, so both its pairs are invalid.
+    i3 = ids.index(3)
+    for i, j in ((ids[i3 - 1], 3), (3, ids[(i3 + 1) % len(ids)])):
+        s.on_tdoa(TdoaSet(stamp=m.now, anchor_i=[i], anchor_j=[j], differences=[0.0], valid=[False], nlos=[False]))
+    assert s.tdoa is not None and len(s.tdoa.anchor_i) == len(ids)
+    assert s.anchor_states()[3] == AnchorState.DROPPED
+    assert s.anchor_states()[ids[(i3 + 1) % len(ids)]] == AnchorState.LOS  # its other pair is valid
