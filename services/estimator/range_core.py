@@ -64,7 +64,9 @@ log = logging.getLogger(__name__)
 # "all" schedule has the fix's own stamp, a cycle of the "slot" schedule spans one period before it.
 FIX_WINDOW = 1.5
 INPUT_HISTORY = 400  # IMU samples kept (4 s at 100 Hz): ranges later than that are fused with the oldest
-_RATE_INDICES = (PHI + 1, THETA + 1, PSI + 1)  # phi_dot, theta_dot, psi_dot follow their angles
+_ANGLES = np.array([PHI, THETA, PSI])
+_RATES = _ANGLES + 1  # phi_dot, theta_dot, psi_dot follow their angles
+_ATTITUDE_DIAGONAL = np.concatenate([_ANGLES, _RATES]) * (N_STATE + 1)  # flat indices of their variances
 
 
 def _stamp(item: tuple[float, np.ndarray]) -> float:
@@ -74,7 +76,7 @@ def _stamp(item: tuple[float, np.ndarray]) -> float:
 def hover_acceleration(attitude: np.ndarray, g: float = GRAVITY) -> np.ndarray:
     """Horizontal acceleration (m/s^2, ENU x, y) of eq. 4 at held altitude for attitude [phi, theta,
     psi] (rad, ZYX): the thrust m g / (cos phi cos theta) tilted by the attitude."""
-    phi, theta, psi = (float(v) for v in attitude[:3])
+    phi, theta, psi = np.asarray(attitude, dtype=float)[:3].tolist()
     tp, tt, ct = math.tan(phi), math.tan(theta), math.cos(theta)
     c, s = math.cos(psi), math.sin(psi)
     return np.array([g * (c * tt + s * tp / ct), g * (s * tt - c * tp / ct)])
@@ -310,16 +312,13 @@ class RangeEstimatorCore:
         if ahead_to is not None and self._t is not None and ahead_to > self._t:
             f = copy.deepcopy(f)
             self._advance(f, self._t, ahead_to)
-        e = f.estimate()
         x = np.zeros(N_STATE)
         P = np.zeros((N_STATE, N_STATE))
-        for k, i in enumerate((PHI, THETA, PSI)):
-            x[i] = attitude[k]
-            x[_RATE_INDICES[k]] = rates[k]
-            P[i, i] = P[_RATE_INDICES[k], _RATE_INDICES[k]] = self.cfg.r_attitude
+        x[_ANGLES] = attitude[:3]
+        x[_RATES] = rates[:3]
+        P.reshape(-1)[_ATTITUDE_DIAGONAL] = self.cfg.r_attitude
         idx = self._state_index  # x, y, x_dot, y_dot; the filter's order is [p (d), v (d)]
-        x[idx] = np.concatenate([e.position[:2], e.velocity[:2]])
-        P[idx[:, None], idx] = e.covariance[self._filter_index[:, None], self._filter_index]
+        x[idx], P[idx[:, None], idx] = f.motion(self._filter_index)
         return x, P
 
     def health(self) -> tuple[AnchorHealth, ...]:

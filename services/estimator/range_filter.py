@@ -139,7 +139,6 @@ from __future__ import annotations
 
 import math
 import numbers
-import statistics
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -258,6 +257,14 @@ class RangeFilterParams:
         return math.inf if self.gate_prob == 0.0 else float(scipy.stats.chi2.isf(self.gate_prob, 1))
 
 
+def _median(ordered: list[float]) -> float:
+    """The median of a sorted, non-empty list, as statistics.median computes it (the mean of the two
+    middle values for an even count)."""
+    n = len(ordered)
+    i = n // 2
+    return ordered[i] if n % 2 == 1 else (ordered[i - 1] + ordered[i]) / 2
+
+
 def _frozen(a: np.ndarray) -> np.ndarray:
     out = np.array(a, dtype=float)
     out.flags.writeable = False
@@ -365,13 +372,15 @@ def _distance(p: np.ndarray, anchor: np.ndarray, dim: int, altitude: float) -> t
     return d, grad
 
 
-def _trusted_position(value: object, dim: int, name: str) -> np.ndarray:
-    """_as_position without its copy for a float64 array of the right shape (the filter only reads
-    it); anything else goes through _as_position (its checks and messages)."""
-    if (type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (dim,)
-            and all(map(math.isfinite, value.tolist()))):
-        return value
-    return _as_position(value, dim, name)
+def _trusted_list(value: object, dim: int, name: str, which: object = "") -> list[float]:
+    """_as_position as a list of floats, without its copy for a float64 array of the right shape; anything
+    else goes through _as_position (its checks and its message, naming `name` and `which`: built only
+    then, as this runs for every range)."""
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (dim,):
+        values: list[float] = value.tolist()
+        if all(map(math.isfinite, values)):
+            return values
+    return _as_position(value, dim, f"{name} {which}".strip()).tolist()
 
 
 # A measurement row model: (h(x), its Jacobian row H (len(x)), radius) at a state x, where radius (m)
@@ -554,6 +563,9 @@ class RangeFilter:
         self._n_bias_walk = len(ids) if params.estimate_biases else 0
         self._q_index = np.concatenate([i * (n + 1), i * n + i + d, (i + d) * n + i, (i + d) * (n + 1),
                                         np.arange(2 * d, 2 * d + self._n_bias_walk) * (n + 1)])
+        self._pos_diag = tuple(k * (n + 1) for k in range(d))  # flat indices of the position variances
+        self._cap2 = params.max_position_std**2
+        self._reacquire2 = params.reacquire_std**2
         self._x = np.zeros(self._n)
         self._P = np.zeros((self._n, self._n))
         if params.estimate_biases:
@@ -617,6 +629,11 @@ class RangeFilter:
         bvar = np.clip(np.diag(self._P)[2 * d:], 0.0, None)
         return RangeEstimate(_frozen(self._x[:d]), _frozen(self._x[d:2 * d]), _frozen(self._P[:2 * d, :2 * d]),
                              self.anchor_ids, _frozen(self._x[2 * d:]), _frozen(np.sqrt(bvar)), self.lost)
+
+    def motion(self, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The entries `index` (integers below 2 dim) of [p, v] and their covariance block, as copies: the
+        part of estimate() a consumer of the motion alone reads, without estimate()'s other copies."""
+        return self._x[index], self._P[index[:, None], index]
 
     def estimate_ahead(self, dt: float) -> RangeEstimate:
         """The estimate predicted dt >= 0 s ahead, the belief unchanged: for a consumer that needs the
@@ -691,11 +708,15 @@ class RangeFilter:
         d, x, P = self._d, self._x, self._P
         if not P.flags.c_contiguous:  # the strided views below need the flat P to be a view
             P = self._P = np.ascontiguousarray(P)
-        x[:d] += dt * x[d:2 * d]
-        if accel is not None:
-            a = _trusted_position(accel, d, "acceleration")
-            x[:d] += 0.5 * dt * dt * a
-            x[d:2 * d] += dt * a
+        # The motion in plain floats: the float operations of x[:d] += dt v; x[:d] += (dt^2 / 2) a;
+        # v += dt a, in that order, without six array operations on two numbers each.
+        s = x[:2 * d].tolist()
+        if accel is None:
+            x[:d] = [s[i] + dt * s[d + i] for i in range(d)]
+        else:
+            a = _trusted_list(accel, d, "acceleration")
+            h = 0.5 * dt * dt
+            x[:2 * d] = [s[i] + dt * s[d + i] + h * a[i] for i in range(d)] + [s[d + i] + dt * a[i] for i in range(d)]
         # P <- F P F^T with F = [[I, dt I], [0, I]] on the motion block, by rows then columns.
         P[:d, :] += dt * P[d:2 * d, :]
         P[:, :d] += dt * P[:, d:2 * d]
@@ -704,19 +725,22 @@ class RangeFilter:
         q_pv = q2 * dt**2 / 2.0
         P.reshape(-1)[self._q_index] += ([q2 * dt**3 / 3.0] * d + [q_pv] * (2 * d) + [q2 * dt] * d
                                          + [self._bias_walk2 * dt] * self._n_bias_walk)
-        self._cap_motion(1.0)
+        pos_var = self._position_var()
+        if pos_var > self._cap2:  # below the cap _cap_motion(1.0) leaves P as it is
+            self._cap_motion(1.0)
+            pos_var = self._position_var()
         self._elapsed += dt
-        self._mark_unsettled()
+        if pos_var > self._reacquire2 or self.lost:  # _mark_unsettled
+            self._unsettled = self._elapsed
 
     def _position_var(self) -> float:
         """The largest position variance, m^2."""
-        P = self._P
-        return float(max([P[i, i] for i in range(self._d)]))
+        return max(map(self._P.item, self._pos_diag))
 
     def _mark_unsettled(self) -> None:
         """Remember when the filter was last lost or wide (position std > reacquire_std): biases may
         not be re-opened until settle_time later, or they would take up a position error."""
-        if self.lost or self._position_var() > self.params.reacquire_std**2:
+        if self.lost or self._position_var() > self._reacquire2:
             self._unsettled = self._elapsed
 
     # ---- measurement update -------------------------------------------------------------------
@@ -727,7 +751,7 @@ class RangeFilter:
                 or not (0.0 <= range_m < math.inf)):
             raise ConfigError(f"range of anchor {anchor_id} must be a finite number >= 0 m, got {range_m!r}")
         range_m = float(range_m)
-        anchor = _trusted_position(anchor_position, 3, f"position of anchor {anchor_id}").tolist()
+        anchor = _trusted_list(anchor_position, 3, "position of anchor", anchor_id)
         d, altitude, jb = self._d, self.params.altitude, 2 * self._d + k
         R = self._noise(anchor_id)
         e0, s0, weight, gated, iterations = self._robust_update(
@@ -754,8 +778,8 @@ class RangeFilter:
             raise ConfigError(f"TDoA difference of anchors {anchor_j} - {anchor_i} must be a finite number of m, "
                               f"got {difference!r}")
         difference = float(difference)
-        ai = _trusted_position(position_i, 3, f"position of anchor {anchor_i}").tolist()
-        aj = _trusted_position(position_j, 3, f"position of anchor {anchor_j}").tolist()
+        ai = _trusted_list(position_i, 3, "position of anchor", anchor_i)
+        aj = _trusted_list(position_j, 3, "position of anchor", anchor_j)
         d, altitude = self._d, self.params.altitude
         bi, bj = 2 * d + ki, 2 * d + kj
         # Each reception's noise is the anchor's (range_std^2 unless adapted) halved; the two add.
@@ -827,10 +851,10 @@ class RangeFilter:
         tr.noise = self._R
         if not p.adaptive_noise or 2 * len(tr.innovations) < p.nlos_window:
             return tr.noise
-        # statistics.median on 10 to 20 floats costs a few us, np.median several times that
-        centre = statistics.median(tr.innovations)
-        spread2 = (1.4826 * statistics.median([abs(x - centre) for x in tr.innovations])) ** 2
-        hph = statistics.median(tr.predicted)
+        # statistics.median's arithmetic (_median) on 10 to 20 floats; np.median costs several times that
+        centre = _median(sorted(tr.innovations))
+        spread2 = (1.4826 * _median(sorted([abs(x - centre) for x in tr.innovations]))) ** 2
+        hph = _median(sorted(tr.predicted))
         if spread2 > 4.0 * (hph + self._R):
             tr.noise = max(self._R, spread2 - hph)
         return tr.noise
@@ -860,18 +884,22 @@ class RangeFilter:
         re-opened for the first of them that qualifies); lost_dof: degrees of freedom a measurement of
         this kind leaves unobserved beyond a range's (TDoA: 1, the time of transmission)."""
         p = self.params
+        after = p.bias_inflate_after
         seen = rejecting = 0
         short = False
-        biases = self._x[2 * self._d:].tolist()
-        for t, b in zip(self._tracks.values(), biases, strict=True):  # both in anchor_ids order
+        tracks = self._tracks.values()
+        for t in tracks:
             seen += t.n_updates > 0
             rejecting += t.rejecting
+            short = short or t.streak >= after
+        if short:  # an anchor with a long streak: is it reading short (biases in anchor_ids order)?
+            biases = self._x[2 * self._d:].tolist()
             # An anchor that keeps reading far short of its geometric distance (e + b: the innovation
             # with this anchor's bias estimate added back) is no bias (an excess path only adds, a
             # calibration residue is small): the state is wrong. Short of h alone but not of the
             # distance, the bias estimate itself is too high (it took up an outlier): re-open it.
-            short = short or (t.streak >= p.bias_inflate_after
-                              and t.streak_sum + b * t.streak < -p.max_short_bias * t.streak)
+            short = any(t.streak >= after and t.streak_sum + b * t.streak < -p.max_short_bias * t.streak
+                        for t, b in zip(tracks, biases, strict=True))
         isolated = min(p.max_nlos_anchors, max(seen - self._d - 1 - lost_dof, 0))
         if rejecting <= isolated and not short:
             self._motion_count = 0
@@ -880,7 +908,8 @@ class RangeFilter:
                 return Inflation.NONE
             # A TDoA difference implicates two anchors: only the more suspect (longer rejection streak,
             # then larger noise) may have its bias re-opened; its neighbour's window holds half its excess.
-            suspect = max(anchor_ids, key=lambda a: (self._tracks[a].streak, self._tracks[a].noise))
+            suspect = anchor_ids[0] if len(anchor_ids) == 1 else max(
+                anchor_ids, key=lambda a: (self._tracks[a].streak, self._tracks[a].noise))
             for anchor_id in (suspect,):
                 tr = self._tracks[anchor_id]
                 j = 2 * self._d + self._index[anchor_id]
