@@ -232,6 +232,10 @@ class SimLoop:
         counter = self._counter
         due: list[tuple[SimBus, Subscription]] = []  # zero delay: delivered now, in route order
         for bus, sub in self._route(key):
+            if sub.link.ideal:  # BusCore._arrive's ideal case, one call less per delivery
+                bus.received += 1
+                due.append((bus, sub))
+                continue
             delay = bus._arrive(sub)
             if delay is None:
                 continue
@@ -303,9 +307,11 @@ class SimBus(BusCore):
     def _tick(self, timer: _Timer, k: int) -> None:
         if not timer.active:
             return
-        self._run_timer(timer.callback, self.loop._now)
-        # k-th tick at first + k period: no accumulated rounding.
-        self.loop.schedule(timer.first + (k + 1) * timer.period, self._tick, timer, k + 1)
+        loop = self.loop
+        self._run_timer(timer.callback, loop._now)
+        # k-th tick at first + k period: no accumulated rounding (later than now: schedule()'s check holds).
+        heapq.heappush(loop._heap, (timer.first + (k + 1) * timer.period, next(loop._counter), self._tick,
+                                    (timer, k + 1)))
 
     def _send(self, key: str, payload: bytes) -> None:
         self.loop._send(key, payload)
