@@ -132,6 +132,13 @@ def _cpu_ticks(pid: int) -> int:
     return int(fields[11]) + int(fields[12])
 
 
+def service_env() -> dict[str, str]:
+    """The environment of the service processes: this one's, with one BLAS thread each unless set (the
+    filters' products are 10 x 10 at most, and an idle BLAS thread spinning after each one took a
+    share of the two cores from the other four processes; the flights are the same either way)."""
+    return {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
+
+
 def measure_zenoh(n: int, window: float = WINDOW, cfg: StackConfig | None = None) -> ZenohStep:
     """Fly n vehicles in real time over zenoh (module docstring, (a)) and measure the window."""
     import zenoh
@@ -150,10 +157,11 @@ def measure_zenoh(n: int, window: float = WINDOW, cfg: StackConfig | None = None
     epoch = 0.0  # bus time = Unix time
     mission_start = time.time() + LEAD_BASE + LEAD_PER_VEHICLE * n
     cli = [sys.executable, "-m", "uwbquad.app.cli", "--log-level", "ERROR"]
-    router = subprocess.Popen([*cli, "router", "--listen", endpoint])
+    env = service_env()
+    router = subprocess.Popen([*cli, "router", "--listen", endpoint], env=env)
     procs = {name: subprocess.Popen([*cli, "run", name, "--connect", endpoint, "--config", cfg_path,
                                      "--vehicles", str(n), "--epoch", repr(epoch),
-                                     "--mission-start", repr(mission_start)]) for name in SERVICE_NAMES}
+                                     "--mission-start", repr(mission_start)], env=env) for name in SERVICE_NAMES}
     ranges: list[tuple[str, bytes]] = []
     cmds: list[tuple[float, bytes]] = []
     health: list[tuple[str, bytes]] = []

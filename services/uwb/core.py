@@ -84,6 +84,7 @@ class UwbCore:
         self.ids = tuple(a.id for a in cfg.anchors)
         self._index = {aid: i for i, aid in enumerate(self.ids)}
         self.positions = _readonly(np.array([a.position for a in cfg.anchors], dtype=float))
+        self._position_list: list[list[float]] = self.positions.tolist()
         n = len(self.ids)
         self.multilaterator = Multilaterator(self.positions, cfg.fix_mode, cfg.known_altitude)
         self._occluded = np.zeros(n, dtype=bool)
@@ -156,18 +157,28 @@ class UwbCore:
         chi2 = rng.chisquare(3.0, n)
         uniforms = rng.random(n + 1)
         occ = self._occluded.copy()
-
-        true = np.sqrt(((tag - self.positions) ** 2).sum(axis=1))
-        # NLOS excess path >= 0: |N(0, spread)|, or |t_3| * spread with t_3 = Z / sqrt(chi2_3 / 3).
-        z = np.abs(normals[n:])
-        excess = self._spread * np.where(self._heavy, z / np.sqrt(chi2 / 3.0), z)
-        measured = true + cfg.range_noise_std * normals[:n] + np.where(occ, self._bias + excess, 0.0)
-        # One uniform per anchor decides its dropout: LOS misses with p, NLOS with 1 - (1 - p)(1 - q),
-        # so occluding an anchor only adds misses to the ones it already had.
-        p_los = cfg.range_dropout
-        p_miss = np.where(occ, 1.0 - (1.0 - p_los) * (1.0 - self._nlos_dropout), p_los)
-        valid = uniforms[:n] >= p_miss
-        ranges = np.where(valid, np.maximum(measured, 0.0), 0.0)
+        # Per anchor in plain floats (the float operations of the array form, in its order: for n = 6 the
+        # arrays cost more in calls than in arithmetic).
+        x, y, zt = tag.tolist()
+        gauss, chi, unif = normals.tolist(), chi2.tolist(), uniforms.tolist()
+        std, p_los = cfg.range_noise_std, cfg.range_dropout
+        ranges_l, valid_l = [], []
+        for i, (a, o, spread, heavy, bias, q) in enumerate(zip(
+                self._position_list, occ.tolist(), self._spread.tolist(), self._heavy.tolist(), self._bias.tolist(),
+                self._nlos_dropout.tolist(), strict=True)):
+            dx, dy, dz = x - a[0], y - a[1], zt - a[2]
+            measured = math.sqrt(dx * dx + dy * dy + dz * dz) + std * gauss[i]
+            if o:  # NLOS excess path >= 0: |N(0, spread)|, or |t_3| * spread with t_3 = Z / sqrt(chi2_3 / 3)
+                z = abs(gauss[n + i])
+                measured += bias + spread * (z / math.sqrt(chi[i] / 3.0) if heavy else z)
+            else:
+                measured += 0.0
+            # One uniform per anchor decides its dropout: LOS misses with p, NLOS with 1 - (1 - p)(1 - q),
+            # so occluding an anchor only adds misses to the ones it already had.
+            ok = unif[i] >= (1.0 - (1.0 - p_los) * (1.0 - q) if o else p_los)
+            valid_l.append(ok)
+            ranges_l.append(max(measured, 0.0) if ok else 0.0)
+        ranges, valid = np.array(ranges_l), np.array(valid_l)
 
         published, n_used, residual, filtered, raw, reason = self._fix(ranges, valid, float(uniforms[n]))
         return UwbOutput(t, self.ids, _readonly(ranges), _readonly(valid), _readonly(occ), published, n_used,
