@@ -659,8 +659,10 @@ class RangeFilter:
             by_bias = bias - 2.0 * std > p.nlos_bias_threshold
             by_weight = 2 * len(tr.weights) >= p.nlos_window and mean_w < p.nlos_weight_threshold
             by_noise = tr.noise > self._R
-            causes = tuple(c for c, on in ((NlosCause.BIAS, by_bias), (NlosCause.WEIGHT, by_weight),
-                                           (NlosCause.NOISE, by_noise)) if on)
+            causes: tuple[NlosCause, ...] = ()
+            if by_bias or by_weight or by_noise:
+                causes = tuple(c for c, on in ((NlosCause.BIAS, by_bias), (NlosCause.WEIGHT, by_weight),
+                                               (NlosCause.NOISE, by_noise)) if on)
             out.append(AnchorHealth(a, tr.last_weight, mean_w, bias, std, bool(causes), causes, tr.n_updates,
                                     tr.streak, math.sqrt(tr.noise) if tr.n_updates else math.nan))
         return tuple(out)

@@ -277,7 +277,7 @@ class PlantCore:
             log.warning("no command for %.1f s: levelling off", age)
             self._failsafe = True
         u = _LEVEL if self._failsafe else self._held
-        self.step(t_next, u)
+        self._step(t_next, u)  # both checked already (command(), _LEVEL)
         return u.copy()
 
     @property
@@ -298,10 +298,13 @@ class PlantCore:
         """Advance the truth to t_next (s) in whole substeps, holding u = [u_phi rad, u_theta rad,
         u_psidot rad/s] (clamped to the autopilot's limits). t_next is rounded down to a whole
         substep; it must not precede the plant time."""
+        self._step(t_next, _checked_input("plant.step", u))
+
+    def _step(self, t_next: float, u: np.ndarray) -> None:
+        """step() with u checked (shape (3,), finite)."""
         t_next = float(t_next)
         if not math.isfinite(t_next):
             raise ValueError(f"plant.step: t_next must be finite, got {t_next!r}")
-        u = _checked_input("plant.step", u)
         if (abs(u[0]) > AUTOPILOT_MAX_TILT or abs(u[1]) > AUTOPILOT_MAX_TILT
                 or abs(u[2]) > AUTOPILOT_MAX_YAW_RATE):
             u = np.minimum(np.maximum(u, -_AUTOPILOT_LIMITS), _AUTOPILOT_LIMITS)
