@@ -38,7 +38,6 @@ No I/O, no clock. Time comes in with each call (s, bus time). Positions m ENU.
 from __future__ import annotations
 
 import bisect
-import copy
 import logging
 import math
 from collections import deque
@@ -310,15 +309,21 @@ class RangeEstimatorCore:
         if f is None or not self._running:
             raise ConfigError("the range estimator has not started (no validated fix yet)")
         if ahead_to is not None and self._t is not None and ahead_to > self._t:
-            f = copy.deepcopy(f)
-            self._advance(f, self._t, ahead_to)
+            saved = f.snapshot()  # what predicting changes; a deep copy of the filter cost ten times more
+            try:
+                self._advance(f, self._t, ahead_to)
+                motion = f.motion(self._filter_index)
+            finally:
+                f.restore(saved)
+        else:
+            motion = f.motion(self._filter_index)
         x = np.zeros(N_STATE)
         P = np.zeros((N_STATE, N_STATE))
         x[_ANGLES] = attitude[:3]
         x[_RATES] = rates[:3]
         P.reshape(-1)[_ATTITUDE_DIAGONAL] = self.cfg.r_attitude
         idx = self._state_index  # x, y, x_dot, y_dot; the filter's order is [p (d), v (d)]
-        x[idx], P[idx[:, None], idx] = f.motion(self._filter_index)
+        x[idx], P[idx[:, None], idx] = motion
         return x, P
 
     def health(self) -> tuple[AnchorHealth, ...]:

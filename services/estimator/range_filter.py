@@ -635,6 +635,15 @@ class RangeFilter:
         part of estimate() a consumer of the motion alone reads, without estimate()'s other copies."""
         return self._x[index], self._P[index[:, None], index]
 
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """What predict() changes (state, covariance, elapsed and unsettled time), for `restore`: a
+        consumer may predict ahead of the ranges and come back."""
+        return self._x.copy(), self._P.copy(), self._elapsed, self._unsettled
+
+    def restore(self, saved: tuple[np.ndarray, np.ndarray, float, float]) -> None:
+        """Return, once, to a `snapshot` taken since the last update (the predictions since are undone)."""
+        self._x, self._P, self._elapsed, self._unsettled = saved
+
     def estimate_ahead(self, dt: float) -> RangeEstimate:
         """The estimate predicted dt >= 0 s ahead, the belief unchanged: for a consumer that needs the
         state at its own time when the ranges arrive late (the filter runs at the ranges' stamps)."""

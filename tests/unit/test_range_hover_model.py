@@ -4,6 +4,7 @@ and a late range fused at its own stamp exactly as when it comes on time."""
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -87,3 +88,34 @@ def test_a_late_range_is_fused_at_its_own_stamp() -> None:
     state, _ = late.estimate(atts[-1], np.zeros(3), ahead_to=0.29)
     np.testing.assert_array_equal(late.filter.state, before)
     assert not np.allclose(state[[6, 8]], before[:2])
+
+
+def test_an_estimate_ahead_equals_a_predicted_copy_and_leaves_the_filter_as_it_was() -> None:
+    tag = np.array([3.0, 3.0, 1.0])
+    peeked, plain = _core(), _core()
+    rng = np.random.default_rng(2)
+    atts = [np.array([0.01 * rng.standard_normal(), 0.01 * rng.standard_normal(), 0.1]) for _ in range(40)]
+    for core in (peeked, plain):
+        _start(core, tag, 0.0)
+        for k, att in enumerate(atts[:30]):
+            core.on_imu(0.01 * k, att)
+    r = (np.linalg.norm(ANCHORS - tag, axis=1) + 0.03 * rng.standard_normal(len(IDS))).tolist()
+    for core in (peeked, plain):
+        core.on_ranges(0.095, IDS, r, [True] * len(IDS))
+    assert peeked.filter is not None and plain.filter is not None
+    # The estimate ahead is the belief of a copy predicted there under the held inputs.
+    copy_core = copy.deepcopy(peeked)
+    assert copy_core.filter is not None
+    copy_core._advance(copy_core.filter, 0.095, 0.29)
+    state, cov = peeked.estimate(atts[29], np.zeros(3), ahead_to=0.29)
+    motion = copy_core.filter.estimate()
+    np.testing.assert_array_equal(state[[6, 8, 7, 9]], np.concatenate([motion.position, motion.velocity]))
+    np.testing.assert_array_equal(cov[np.ix_([6, 8], [6, 8])], motion.covariance[:2, :2])
+    # ... and the filter that peeked goes on exactly as one that did not (state, covariance, timing).
+    for core in (peeked, plain):
+        for k, att in enumerate(atts[30:], start=30):
+            core.on_imu(0.01 * k, att)
+        core.on_ranges(0.345, IDS, r, [True] * len(IDS))
+    np.testing.assert_array_equal(peeked.filter.state, plain.filter.state)
+    np.testing.assert_array_equal(peeked.filter.covariance, plain.filter.covariance)
+    assert peeked.filter._elapsed == plain.filter._elapsed and peeked.filter._unsettled == plain.filter._unsettled
