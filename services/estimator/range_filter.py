@@ -158,6 +158,7 @@ from uwbquad.common.constraints import (
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.vocabulary import FixVerdict, Inflation, NlosCause
 
+_FLOAT64 = np.dtype(np.float64)  # the native float64 dtype (other float64 dtypes take the checked path)
 _WEIGHT_FLOOR = 1e-12  # R / w stays finite; below reject_weight anyway
 # A TDoA anchor counts as rejecting after 2 rejections in a row: its two differences of a cycle (as j,
 # then as i); a neighbour of an NLOS anchor has one rejected difference and one accepted per cycle.
@@ -376,7 +377,7 @@ def _trusted_list(value: object, dim: int, name: str, which: object = "") -> lis
     """_as_position as a list of floats, without its copy for a float64 array of the right shape; anything
     else goes through _as_position (its checks and its message, naming `name` and `which`: built only
     then, as this runs for every range)."""
-    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (dim,):
+    if type(value) is np.ndarray and value.dtype is _FLOAT64 and value.shape == (dim,):  # `is`: == costs more
         values: list[float] = value.tolist()
         if all(map(math.isfinite, values)):
             return values

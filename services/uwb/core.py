@@ -172,7 +172,7 @@ class UwbCore:
                 z = abs(gauss[n + i])
                 measured += bias + spread * (z / math.sqrt(chi[i] / 3.0) if heavy else z)
             else:
-                measured += 0.0
+                measured += 0.0  # as the array form adds its 0.0 (which turns a -0.0 into 0.0)
             # One uniform per anchor decides its dropout: LOS misses with p, NLOS with 1 - (1 - p)(1 - q),
             # so occluding an anchor only adds misses to the ones it already had.
             ok = unif[i] >= (1.0 - (1.0 - p_los) * (1.0 - q) if o else p_los)
