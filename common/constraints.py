@@ -21,6 +21,11 @@ from uwbquad.common.errors import ConfigError
 
 FLOAT_MAX = 1.7976931348623157e308  # the largest finite double: bounds at +-FLOAT_MAX refuse NaN and inf
 
+# An MCC weight (eq. 13) below this means the measurement was, in effect, ignored: the estimator's
+# position failsafe counts such an estimate as backed by no usable measurement, and so does the
+# controller's integrator rollback at a loss.
+LOCKED_WEIGHT = 1e-3
+
 # The key under which a message field's msgspec.Meta carries its Constraint (read by the decoder's
 # refusal to word its error).
 META_KEY = "constraint"

@@ -10,6 +10,7 @@ import numpy as np
 
 from uwbquad.common.bus.base import Bus
 from uwbquad.common.config import ControllerConfig, StackConfig
+from uwbquad.common.constraints import LOCKED_WEIGHT
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Topic
 from uwbquad.common.messages import Command, Estimate, Setpoint
@@ -25,13 +26,17 @@ class ControllerService:
     |psi| > pi rad is refused and counted ("control/setpoint/outside_room", ".../bad_heading").
     Position failsafe, for an estimate flagged position_lost (no usable UWB information): level
     attitude and zero yaw rate (LqrController.hold), the integrator held. At the loss the integrator
-    goes back to its value of the longer of the estimator's position_timeout and weight_timeout (s),
-    plus one period, before: whichever declared the loss, the estimates of that window were backed by
-    no usable measurement (a fix estimator filters the failed fixes until its timeout, and weighted-out
-    measurements until weight_timeout). After the loss it stays held until the estimate is back within
+    goes back to its value at the last estimate a usable measurement backed (accepted, with an MCC
+    weight of at least LOCKED_WEIGHT), at least the estimator's position_timeout plus one period
+    before (the KF accepts the failed fixes' zeros until that timeout) and at most the longer of
+    position_timeout and weight_timeout (s) plus one period: the estimates after it were backed by
+    no usable measurement (failed fixes, no anchors, measurements weighted out), and going back
+    farther only brings back older error, e.g. an approach's (a loss 8 s into the flight, 40 seeds:
+    0.097 m mean 3 s after the return going back the full window, 0.089 m going back 0.3 s). After the
+    loss it stays held until the estimate is back within
     cfg.recovery_error of the reference, for at most cfg.recovery_time: the return from a loss is no
     steady disturbance, and integrating it overshoots (range_mcc, all anchors lost 5 s, seeds 0-4:
-    0.17 to 0.30 m off the setpoint 3 s after the return with it, 0.03 to 0.09 m without; docs/FIDELITY.md)."""
+    0.17 to 0.30 m off the setpoint 3 s after the return with it, 0.03 to 0.10 m without; docs/FIDELITY.md)."""
 
     def __init__(self, bus: Bus, cfg: ControllerConfig, vehicle: VehicleParams | None = None,
                  *, room: tuple[float, float, float, float] | None = None, position_timeout: float = 0.25,
@@ -44,10 +49,12 @@ class ControllerService:
         self._recovery_error = cfg.recovery_error
         self._recovery_time = cfg.recovery_time
         self._back_at: float | None = None  # stamp of the first estimate after a loss, s
-        # (stamp s, integral) of the last estimates, back past the longer of the estimator's timeouts (s):
-        # the estimates of that window before a loss were backed by no usable measurement.
+        # (stamp s, integral after it, a usable measurement backed it) of the last estimates, back past
+        # the longer of the estimator's timeouts (s): at a loss, the estimates after the last backed one
+        # were backed by none; those within position_timeout before it may have been (a KF's zeros).
+        self._rollback_min = position_timeout + 1.0 / cfg.rate_hz
         self._rollback = max(position_timeout, weight_timeout) + 1.0 / cfg.rate_hz
-        self._integrals: deque[tuple[float, np.ndarray]] = deque()
+        self._integrals: deque[tuple[float, np.ndarray, bool]] = deque()
         bus.subscribe(Topic.ESTIMATE, Estimate, self._on_estimate)
         bus.subscribe(Topic.SETPOINT, Setpoint, self._on_setpoint)
         self._report_state()
@@ -76,11 +83,16 @@ class ControllerService:
         self._report_state()
 
     def _roll_back(self, t: float) -> None:
-        """At a loss declared at t (s): the integrator back to its value of max(position_timeout,
-        weight_timeout) plus one period before, the last that usable information backed (a fix
-        estimator filters failed fixes until its timeout, e.g. the KF the zeros)."""
-        if self._integrals and self._integrals[0][0] <= t - self._rollback:
-            self.core.restore_integral(self._integrals[0][1])
+        """At a loss declared at t (s): the integrator back to its value after the last backed estimate
+        at least position_timeout plus one period before t, else after the oldest kept, at most
+        max(position_timeout, weight_timeout) plus one period before (class docstring)."""
+        kept = [(stamp, integral, backed) for stamp, integral, backed in self._integrals
+                if stamp <= t - self._rollback_min]
+        backed = [integral for _, integral, was_backed in kept if was_backed]
+        if backed:
+            self.core.restore_integral(backed[-1])
+        elif kept and kept[0][0] <= t - self._rollback:
+            self.core.restore_integral(kept[0][1])
         self._integrals.clear()
 
     def _on_estimate(self, est: Estimate) -> None:
@@ -101,7 +113,7 @@ class ControllerService:
                                 and est.stamp - self._back_at < self._recovery_time)
         out = self.core.hold() if est.position_lost else self.core.step(est.stamp, state,
                                                                          integrate=not self._recovering)
-        self._integrals.append((est.stamp, out.integral))
+        self._integrals.append((est.stamp, out.integral, est.accepted and est.mcc_weight >= LOCKED_WEIGHT))
         while len(self._integrals) > 1 and self._integrals[1][0] <= est.stamp - self._rollback:
             self._integrals.popleft()
         self.bus.publish(Topic.CMD, Command(stamp=self.bus.now(), u=out.u.tolist(), saturated=bool(out.saturated),

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from uwbquad.common.config import EstimatorConfig
+from uwbquad.common.constraints import LOCKED_WEIGHT
 from uwbquad.common.errors import ConfigError
 from uwbquad.common.model import N_INPUT, N_MEAS, N_STATE, VehicleParams, X, Y, discrete_model, measurement_matrix
 from uwbquad.common.vocabulary import EstimatorKind, choices
@@ -29,7 +30,6 @@ from uwbquad.services.estimator.filters import (
 log = logging.getLogger(__name__)
 
 MAX_COAST_STEPS = 100  # extra predictions for missed fixes before the time base is re-initialised
-LOCKED_WEIGHT = 1e-3   # an MCC weight below this means the measurement was, in effect, ignored
 # A fix validates a (re-)initialisation when it and the fix before it are real (not failed) and their
 # horizontal positions agree within this (m): a single fix may be a failed one published as zeros, or
 # a moving median still filling up with one (it then averages a zero in).
