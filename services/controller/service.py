@@ -32,7 +32,7 @@ class ControllerService:
     position_timeout and weight_timeout (s) plus one period: the estimates after it were backed by
     no usable measurement (failed fixes, no anchors, measurements weighted out), and going back
     farther only brings back older error, e.g. an approach's (a loss 8 s into the flight, 40 seeds:
-    0.097 m mean 3 s after the return going back the full window, 0.089 m going back 0.3 s). After the
+    0.097 m mean 3 s after the return going back the whole window, 0.088 m with this rule). After the
     loss it stays held until the estimate is back within
     cfg.recovery_error of the reference, for at most cfg.recovery_time: the return from a loss is no
     steady disturbance, and integrating it overshoots (range_mcc, all anchors lost 5 s, seeds 0-4:
