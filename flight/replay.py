@@ -8,10 +8,9 @@ Two kinds of recording:
   is the one the live estimator took them in (`live_order`): each recorded Estimate and AnchorHealthSet
   names the latest IMU sample and command it was made with, so an IMU sample or command that reached
   the recorder on the other side of a fix (or range set) than it reached the estimator is moved
-  across it; what it never heard is left out: the inputs from before it joined and the fixes from
-  before its start fix, which may go back before the range set recorded before it (`live_start`); and a
-  fix range_mcc re-started at having heard it before its range set is found by comparing the replay's
-  AnchorHealthSets with the recorded ones (`_fix_races`);
+  across it; the fixes from before its start fix, which may go back before the range set recorded
+  before it, are left out (`live_start`); and a fix range_mcc re-started at having heard it before its
+  range set is found by comparing the replay's AnchorHealthSets with the recorded ones (`_fix_races`);
 - a range log (flight.rangelog): the ranges are gathered into epochs of one UWB period (the latest
   range of each anchor in (t - h, t], epochs at t0 + k h, h = 1 / uwb.rate_hz) and each epoch is
   published as a RangeSet and multilaterated (services.uwb.multilateration: 3d, or 2.5d at the
@@ -62,14 +61,13 @@ from uwbquad.common.messages import (
     ImuSample,
     Message,
     RangeSet,
-    ServiceHealth,
     TdoaSet,
     TruthState,
     UwbFix,
     decode,
 )
 from uwbquad.common.model import PSI, X_DOT, Y_DOT, X, Y
-from uwbquad.common.vocabulary import EstimatorKind, FixMode, RangeMotion, ServiceName
+from uwbquad.common.vocabulary import EstimatorKind, FixMode, RangeMotion
 from uwbquad.flight.mcap_io import WIRE_ENCODING, read_recording, topic_of
 from uwbquad.flight.rangelog import RangeLog, RecordingError, is_range_log, read_range_log
 from uwbquad.services.estimator.service import period_index
@@ -312,7 +310,6 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
         "horizontal_error": _error_metrics(table[:, 11]) if truth is not None else None,
         "skipped": skipped, "cut": rec.cut, "dropped_by_recorder": rec.dropped_by_recorder,
         "fixes_before_the_recorded_start": live.fixes_before_start,
-        "inputs_before_the_estimator_joined": live.before_join,
         "start_fix_taken_before_its_range_set": live.fix_moved,
         "fixes_taken_before_their_range_set": races,
         "reordered_as_consumed": moved, "vs_recorded": _vs_recorded(found.estimates, recorded),
@@ -516,42 +513,32 @@ def _never_back(order: list[int], bounds: dict[int, float]) -> list[int]:
     return kept[::-1]
 
 
-# What the estimator service subscribes to (its bus the link commands): what it can have heard.
-ESTIMATOR_INPUTS = (Topic.IMU, Topic.CMD, Topic.FIX, Topic.RANGES, Topic.TDOA, Topic.ANCHORS, Topic.ESTIMATOR_CMD,
-                    Topic.LINK_CMD)
-
-
 @dataclass
 class LiveStart:
     """Where the live estimator started, as its recorded outputs show it (`live_start`). wire: the recorded
-    wire messages, the start fix moved to where the estimator took it; left_out: id() of the inputs it never
-    heard (before it joined, and the fixes before its start fix); before_join, fixes_before_start: how many
-    of each; fix_moved: the start fix reached it before the range (or TDoA) set recorded before it."""
+    wire messages, the start fix moved to where the estimator took it; left_out: id() of the fixes before
+    its start fix (it joined later, or they failed its start check); fixes_before_start: how many;
+    fix_moved: the start fix reached it before the range (or TDoA) set recorded before it."""
 
     wire: list[Any]
     left_out: set[int]
-    before_join: int
     fixes_before_start: int
     fix_moved: bool
 
 
 def live_start(wire: list[Any], keys: Keys, rate_hz: float) -> LiveStart:
     """The inputs the live estimator started from (`wire` in the recorder's order, `rate_hz` its recorded
-    estimator.rate_hz):
-    - it joined at its first ServiceHealth if that one says it had received nothing (received 0: a live
-      estimator started after the recorder): its inputs recorded before it never reached it;
-    - the start fix: for range_mcc, its first AnchorHealthSet follows the first range (or TDoA) set it
+    estimator.rate_hz). The start fix: for range_mcc, its first AnchorHealthSet follows the first range (or TDoA) set it
       fused, S1, and its first Estimate the first set of a later estimator period than the start fix
       (EstimatorService), S_e; so the start fix is the last real fix recorded before S1 if its period
       allows that (every set from S1 to before S_e in its period or an earlier one, S_e in a later one),
-      else a real fix recorded after S1 and stamped no later than it, which then reached the estimator
-      before S1 (on zenoh an estimator that has just joined can hear two publications of the uwb service
-      in the other order than the recorder did) and is moved before it. For the fix kinds the start
-      rule takes a fix and the one before it (EstimatorCore): the one before its first estimate's fix.
-      The fixes recorded before the start fix are left out."""
-    inputs = {keys.key(t) for t in ESTIMATOR_INPUTS}
-    joined = _joined(wire, keys)
-    left_out = {id(m) for m in wire[:joined] if m.channel in inputs}
+    else a real fix recorded after S1 and stamped no later than it, which then reached the estimator
+    before S1 (on zenoh an estimator that has just joined can hear two publications of the uwb service in
+    the other order than the recorder did) and is moved before it. For the fix kinds the start rule takes
+    a fix and the one before it (EstimatorCore): the one before its first estimate's fix. The fixes
+    recorded before the start fix are left out (the live estimator joined later, or they failed its start
+    check; the other inputs before it are given, as they may have reached it: an estimator's first health
+    can say it had received nothing while its queue already held them)."""
     wire = list(wire)
     start, moved_from = _range_start(wire, keys, rate_hz)
     if start is None:
@@ -559,20 +546,8 @@ def live_start(wire: list[Any], keys: Keys, rate_hz: float) -> LiveStart:
     elif moved_from is not None:
         wire.insert(start, wire.pop(moved_from))
     fix_key = keys.key(Topic.FIX)
-    fixes = {id(m) for m in wire[:start] if m.channel == fix_key} - left_out
-    return LiveStart(wire, left_out | fixes, len(left_out), len(fixes), moved_from is not None)
-
-
-def _joined(wire: list[Any], keys: Keys) -> int:
-    """Index in `wire` of the estimator's first ServiceHealth when it had received nothing, else 0."""
-    health_key = keys.key(Topic.HEALTH, str(ServiceName.ESTIMATOR))
-    for i, m in enumerate(wire):
-        if m.channel == health_key:
-            try:
-                return i if decode(m.data, ServiceHealth).received == 0 else 0
-            except MessageError:
-                continue
-    return 0
+    fixes = {id(m) for m in wire[:start] if m.channel == fix_key}
+    return LiveStart(wire, fixes, len(fixes), moved_from is not None)
 
 
 def _first(wire: list[Any], key: str, msg_type: type[W]) -> tuple[int, W] | None:

@@ -113,7 +113,6 @@ def test_an_estimator_that_joined_late_is_replayed_from_what_it_heard_in_the_ord
     s = replay(late).summary
     vs = s["vs_recorded"]
     assert s["start_fix_taken_before_its_range_set"] is (fix_first > 0)
-    assert s["inputs_before_the_estimator_joined"] > 300
     assert vs["matched"] == vs["recorded"] == vs["replayed"] > 50
     assert vs["max_abs_state_diff"] == 0.0
 
