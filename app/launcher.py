@@ -50,7 +50,8 @@ from uwbquad.services.graph import link_seed
 
 log = logging.getLogger(__name__)
 
-STOP_GRACE = 3.0      # s a child gets to exit after SIGTERM before it is killed
+STOP_GRACE = 10.0     # s a child gets to exit after SIGTERM before it is killed (3 s was too short
+#                       on a loaded machine: a recorder closing its file, a zenoh session closing)
 MISSION_LEAD = 3.0    # s of wall time from `up` to its mission start: the children start and build meanwhile
 FIRST_RETRY = 0.2     # s before a client's second try to reach its router; doubles up to MAX_RETRY
 MAX_RETRY = 5.0       # s
