@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import bisect
 import csv
-import heapq
 import itertools
 import json
 import logging
@@ -133,14 +132,14 @@ def _run(loop: SimLoop, end: float, time_scale: float | None, stop: threading.Ev
     """Run `loop` to `end` (s, bus time): as fast as the CPU allows (time_scale None) or paced (bus s per
     wall s). Over a gap of more than IDLE_SKIP s between two `busy` times (when the replay puts something
     on the bus) it skips ahead: IDLE_MARGIN s past the first as usual, then to the second at once, without
-    ticking the timers through the gap (_skip_ticks) or waiting for the wall clock."""
+    ticking the timers through the gap (SimLoop.skip_to) or waiting for the wall clock."""
     times = sorted(busy)
     for a, b in itertools.pairwise(times):
         if b - a > IDLE_SKIP and a + IDLE_MARGIN > loop.now:
             _pace(loop, min(a + IDLE_MARGIN, end), time_scale, stop)
             if stop is not None and stop.is_set():
                 return
-            _skip_ticks(loop, min(b, end))
+            loop.skip_to(min(b, end))
     _pace(loop, end, time_scale, stop)
 
 
@@ -156,29 +155,6 @@ def _pace(loop: SimLoop, end: float, time_scale: float | None, stop: threading.E
         wait = t0_wall + (t - t0_bus) / time_scale - time.monotonic()
         if wait > 0:
             (stop or threading.Event()).wait(wait)
-
-
-def _is_tick(fn: Callable[..., None]) -> bool:
-    return getattr(fn, "__func__", None) is SimBus._tick
-
-
-def _skip_ticks(loop: SimLoop, t: float) -> None:
-    """Advance `loop` to t (s) over a span where nothing is due but timer ticks (health, a dashboard's
-    scene): what else is due before t (a delivery a link delays) runs first, then each timer's next tick
-    becomes its first at or after t. SimLoop has no public way to do this (common/bus/sim_bus.py); this
-    leans on its event heap, entries (time, counter, fn, args), and on SimBus's tick events, fn
-    SimBus._tick with args (timer, k), tick k due at timer.first + k timer.period."""
-    heap = loop._heap
-    last = max((when for when, _, fn, _ in heap if when < t and not _is_tick(fn)), default=None)
-    if last is not None:
-        loop.run_until(last)
-    for i, (when, n, fn, args) in enumerate(heap):
-        if when < t and _is_tick(fn):
-            timer, _ = args
-            k = max(math.ceil((t - timer.first) / timer.period), 0)
-            heap[i] = (timer.first + k * timer.period, n, fn, (timer, k))
-    heapq.heapify(heap)
-    loop.run_until(t)
 
 
 def _with_estimator(cfg: StackConfig, estimator: str | None) -> StackConfig:

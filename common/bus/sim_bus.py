@@ -147,6 +147,24 @@ class SimLoop:
             raise ConfigError(f"run_for dt must be >= 0 s, got {dt}")
         self.run_until(self._now + dt)
 
+    def skip_to(self, t: float) -> None:
+        """Advance to t (s) over a span where nothing is due but timer ticks (health, a dashboard's
+        scene), without running those ticks: what else is due before t (a delivery a link delays) runs
+        first, then each timer's next tick becomes its first at or after t (a replay's long pause)."""
+        if not t >= self._now:
+            raise ConfigError(f"skip_to t = {t} s is before now = {self._now} s")
+        heap = self._heap
+        last = max((when for when, _, fn, _ in heap if when < t and not _is_tick(fn)), default=None)
+        if last is not None:
+            self.run_until(last)
+        for i, (when, n, fn, args) in enumerate(heap):
+            if when < t and _is_tick(fn):
+                timer, _ = args
+                k = max(math.ceil((t - timer.first) / timer.period), 0)
+                heap[i] = (timer.first + k * timer.period, n, fn, (timer, k))
+        heapq.heapify(heap)
+        self.run_until(t)
+
     def pending(self) -> int:
         """Events in the heap (timers included)."""
         return len(self._heap)
@@ -250,6 +268,11 @@ class SimLoop:
             heapq.heappush(heap, (now, next(counter), bus._deliver, (sub, key, payload)))
         elif due:
             heapq.heappush(heap, (now, next(counter), _deliver_all, (due, key, payload)))
+
+
+def _is_tick(fn: Callable[..., None]) -> bool:
+    """A timer's tick event (SimBus._tick, args (timer, k): tick k due at timer.first + k timer.period)."""
+    return getattr(fn, "__func__", None) is SimBus._tick
 
 
 def _deliver_all(due: list[tuple[SimBus, Subscription]], key: str, payload: bytes) -> None:

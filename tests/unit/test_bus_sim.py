@@ -147,6 +147,26 @@ def test_timer_with_start_runs_first_at_start() -> None:
     assert loop.now == 1.2
 
 
+def test_skip_to_runs_no_tick_in_the_gap_but_what_a_link_delayed_and_resumes_on_the_grid() -> None:
+    loop = SimLoop(0)
+    uwb = loop.bus("uwb", KEYS)
+    est = loop.bus("estimator", KEYS, links=[LinkConfig("estimator", "uwb/fix", delay=0.5)])
+    got = Recorder(est)
+    est.subscribe(Topic.FIX, UwbFix, got)
+    ticks: list[float] = []
+    uwb.every(0.1, ticks.append)
+    loop.run_until(1.0)
+    uwb.publish(Topic.FIX, fix(1.0))  # due at the estimator at 1.5, inside the gap
+    loop.skip_to(1000.0)
+    assert [t for t, _ in got.got] == [1.5]
+    assert max(ticks) < 1.55  # the ticks up to the delayed delivery ran, none after it
+    assert loop.now == 1000.0
+    loop.run_until(1000.25)
+    assert ticks[-3:] == pytest.approx([1000.0, 1000.1, 1000.2], abs=1e-9)  # tick k at first + k period
+    with pytest.raises(ConfigError, match="before now"):
+        loop.skip_to(10.0)
+
+
 def test_events_at_equal_times_run_in_scheduling_order() -> None:
     loop = SimLoop(0)
     bus = loop.bus("uwb", KEYS)
