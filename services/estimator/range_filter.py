@@ -648,12 +648,12 @@ class RangeFilter:
     def estimate_ahead(self, dt: float) -> RangeEstimate:
         """The estimate predicted dt >= 0 s ahead, the belief unchanged: for a consumer that needs the
         state at its own time when the ranges arrive late (the filter runs at the ranges' stamps)."""
-        x, P, motion = self._x.copy(), self._P.copy(), self._motion_count
+        saved = self.snapshot()
         try:
             self.predict(dt)
             return self.estimate()
         finally:
-            self._x, self._P, self._motion_count = x, P, motion
+            self.restore(saved)
 
     def health(self) -> tuple[AnchorHealth, ...]:
         """Per-anchor health in anchor_ids order (NLOS rule in the module docstring)."""

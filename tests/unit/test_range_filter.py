@@ -331,6 +331,20 @@ def test_estimate_ahead_predicts_without_touching_the_belief() -> None:
     np.testing.assert_array_equal(f.estimate().covariance, ahead.covariance)
 
 
+def test_an_estimate_ahead_leaves_the_filters_own_time_as_it_was() -> None:
+    """A long peek (its prediction wide past reacquire_std) moves neither the filter's elapsed time nor
+    when it was last unsettled: the settle_time rule for re-opening biases goes on as without it."""
+    peeked, plain = new_filter(2), new_filter(2)
+    for f in (peeked, plain):
+        fly(f, np.random.default_rng(6), *slots(0.0, 2.0))
+    peeked.estimate_ahead(30.0)
+    assert (peeked._elapsed, peeked._unsettled) == (plain._elapsed, plain._unsettled)
+    for f in (peeked, plain):
+        fly(f, np.random.default_rng(7), *slots(2.0, 3.0), t_prev=2.0)
+    np.testing.assert_array_equal(peeked.state, plain.state)
+    np.testing.assert_array_equal(peeked.covariance, plain.covariance)
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 def test_an_anchor_reading_half_a_metre_short_is_absorbed_by_its_bias_too(dim: int) -> None:
     """-0.5 m on anchor 2 from t = 5 s (a calibration error, not an excess path, but within
