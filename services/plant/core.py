@@ -263,7 +263,8 @@ class PlantCore:
         t = float(t)
         if not math.isfinite(t):
             raise ValueError(f"plant.command: t must be finite, got {t!r}")
-        self._held = _checked_input("plant.command", u)
+        # A copy: advance() applies it unchecked, so the caller's array must not change it later.
+        self._held = _checked_input("plant.command", np.array(u, dtype=float))
         self._cmd_time = t
         if self._failsafe:
             log.info("commands resumed at t = %.2f s", t)

@@ -408,3 +408,16 @@ def test_a_bad_command_raises_value_error_and_keeps_the_held_one(t: float, u: li
     with pytest.raises(ValueError, match=word):
         plant.command(t, np.array(u))
     np.testing.assert_array_equal(plant.held_command, [0.01, 0.0, 0.0])
+
+
+def test_the_held_command_is_the_plants_own_copy_checked_once() -> None:
+    """advance() applies the held command without checking it again: the array command() was given,
+    changed by its caller afterwards (to a non-finite value here), must not reach the truth."""
+    plant, twin = PlantCore(QUIET, np.random.default_rng(0)), PlantCore(QUIET, np.random.default_rng(0))
+    u = np.array([0.01, 0.0, 0.0])
+    plant.command(0.0, u)
+    twin.command(0.0, u.copy())
+    u[0] = math.nan
+    np.testing.assert_array_equal(plant.advance(0.1), [0.01, 0.0, 0.0])
+    twin.advance(0.1)
+    np.testing.assert_array_equal(plant.model_state(), twin.model_state())
