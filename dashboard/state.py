@@ -295,7 +295,13 @@ class DashboardState:
         bus.subscribe(Topic.ESTIMATE, Estimate, self.on_estimate)
         bus.subscribe(Topic.FIX, UwbFix, self.on_fix)
         bus.subscribe(Topic.RANGES, RangeSet, self.on_ranges)
-        bus.subscribe(Topic.TDOA, TdoaSet, self.on_tdoa)
+
+        def on_tdoa(m: TdoaSet) -> None:
+            if unknown := self.on_tdoa(m):
+                bus.refuse(Topic.TDOA, "unknown_anchor", f"{unknown} of {len(m.anchor_i)} pairs name an anchor "
+                           f"the layout does not have (boot {m.boot})", n=unknown)
+
+        bus.subscribe(Topic.TDOA, TdoaSet, on_tdoa)
         bus.subscribe(Topic.ANCHORS, AnchorLayout, self.on_layout)
         bus.subscribe(Topic.ANCHOR_HEALTH, AnchorHealthSet, self.on_anchor_health)
         bus.subscribe(Topic.SETPOINT, Setpoint, self.on_setpoint)
@@ -348,20 +354,33 @@ class DashboardState:
                                              m.anchor_ids, (m.ranges, m.valid, m.nlos))
         self.ranges = RangeSet(stamp=m.stamp, anchor_ids=ids, ranges=ranges, valid=valid, nlos=nlos)
 
-    def on_tdoa(self, m: TdoaSet) -> None:
+    def on_tdoa(self, m: TdoaSet) -> int:
         """The latest difference of each anchor pair (i, j): the TDoA tag hears one anchor per slot,
-        so a set names one pair; the others keep their last one (as on_ranges does for slots)."""
+        so a set names one pair; the others keep their last one (as on_ranges does for slots). A pair
+        naming an anchor the layout does not have is left out (a forged set would otherwise grow the
+        kept pairs without bound); returns how many were, for the caller to count."""
+        layout = self.anchor_positions
+        pairs = list(zip(m.anchor_i, m.anchor_j, strict=True))
+        keep = [k for k, (i, j) in enumerate(pairs) if i in layout and j in layout]
+        unknown = len(pairs) - len(keep)
+        if not keep:
+            return unknown
+        if unknown:
+            pairs = [pairs[k] for k in keep]
+            m = TdoaSet(stamp=m.stamp, anchor_i=[p[0] for p in pairs], anchor_j=[p[1] for p in pairs],
+                        differences=[m.differences[k] for k in keep], valid=[m.valid[k] for k in keep],
+                        nlos=[m.nlos[k] for k in keep])
         self._tdoa_newer = True
         prev = self.tdoa
-        pairs = list(zip(m.anchor_i, m.anchor_j, strict=True))
         known = list(zip(prev.anchor_i, prev.anchor_j, strict=True)) if prev is not None else []
         if prev is None or set(pairs) >= set(known):
             self.tdoa = m
-            return
+            return unknown
         pairs, (differences, valid, nlos) = _merged(known, (prev.differences, prev.valid, prev.nlos),
                                                     pairs, (m.differences, m.valid, m.nlos))
         self.tdoa = TdoaSet(stamp=m.stamp, anchor_i=[p[0] for p in pairs], anchor_j=[p[1] for p in pairs],
                             differences=differences, valid=valid, nlos=nlos)
+        return unknown
 
     @property
     def measured(self) -> RangeSet | TdoaSet | None:
@@ -370,12 +389,17 @@ class DashboardState:
         return self.tdoa if self._tdoa_newer else self.ranges
 
     def on_layout(self, m: AnchorLayout) -> None:
-        """The UWB service's anchors are the truth: take their positions and occlusion."""
+        """The UWB service's anchors are the truth: take their positions and occlusion. Other anchors,
+        or the same in another order, and the TDoA pairs kept are the old layout's (the pairs follow
+        its order): they are dropped, the new layout's fill in within a cycle."""
         self.layout = m
         p = np.asarray(m.positions, dtype=float).reshape(-1, 3)
         positions = {aid: p[i] for i, aid in enumerate(m.anchor_ids)}
         self.anchor_occluded = dict(zip(m.anchor_ids, m.occluded, strict=True))
-        if positions.keys() != self.anchor_positions.keys() or any(
+        reordered = list(positions) != list(self.anchor_positions)
+        if reordered:
+            self.tdoa = None
+        if reordered or any(
                 not np.array_equal(positions[k], self.anchor_positions[k]) for k in positions):
             self.anchor_positions = positions
             self.bounds = self._room(p)

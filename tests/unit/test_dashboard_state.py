@@ -19,6 +19,7 @@ from uwbquad.common.errors import ConfigError
 from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import (
     AnchorCommand,
+    AnchorLayout,
     Estimate,
     EstimatorCommand,
     LinkCommand,
@@ -450,3 +451,53 @@ def test_in_tdoa_mode_every_pairs_anchors_get_rays_and_the_occluded_anchor_is_ma
     assert s.tdoa is not None and len(s.tdoa.anchor_i) == len(ids)
     assert s.anchor_states()[3] == AnchorState.DROPPED
     assert s.anchor_states()[ids[(i3 + 1) % len(ids)]] == AnchorState.LOS  # its other pair is valid
+
+
+def _layout(ids: list[int]) -> AnchorLayout:
+    n = len(ids)
+    return AnchorLayout(stamp=0.0, anchor_ids=ids, positions=[float(v) for a in ids for v in (a, 0.0, 2.0)],
+                        occluded=[False] * n, nlos_bias=[0.0] * n, nlos_spread=[0.0] * n, nlos_dropout=[0.0] * n,
+                        heavy_tail=[False] * n)
+
+
+def _ring(state: DashboardState, ids: list[int], nlos: set[int]) -> None:
+    """One TDoA cycle over `ids` as the UWB service pairs them (slot k: anchor k-1 to k), one set a
+    slot; a pair is NLOS when either of its anchors is in `nlos`."""
+    for k, j in enumerate(ids):
+        i = ids[k - 1]
+        state.on_tdoa(TdoaSet(stamp=0.0, anchor_i=[i], anchor_j=[j], differences=[0.1], valid=[True],
+                              nlos=[i in nlos or j in nlos]))
+
+
+@pytest.mark.parametrize("new_ids", [[1, 2, 3, 4, 5], [1, 2, 3, 4, 5, 6, 7]], ids=["anchor gone", "anchor added"])
+def test_after_a_layout_change_the_old_layouts_tdoa_pairs_no_longer_colour_the_anchors(new_ids: list[int]) -> None:
+    """The pairs follow the layout's order (a ring): a changed layout leaves pairs of the old ring, e.g.
+    (6, 1), which the UWB service no longer measures; their last reception must not hide that anchor
+    1 is now occluded in both of its pairs."""
+    s = DashboardState(quiet_config(mode=UwbMode.TDOA), mission_start=START)
+    s.on_layout(_layout([1, 2, 3, 4, 5, 6]))
+    _ring(s, [1, 2, 3, 4, 5, 6], nlos=set())
+    assert s.anchor_states()[1] == AnchorState.LOS
+    s.on_layout(_layout(new_ids))
+    _ring(s, new_ids, nlos={1})
+    assert s.tdoa is not None and len(s.tdoa.anchor_i) == len(new_ids)
+    assert s.anchor_states()[1] == AnchorState.OCCLUDED
+    s.on_layout(_layout(new_ids))  # the same layout again (the UWB service repeats it): pairs kept
+    assert s.tdoa is not None and len(s.tdoa.anchor_i) == len(new_ids)
+
+
+def test_a_tdoa_pair_naming_an_anchor_not_in_the_layout_is_dropped_and_counted() -> None:
+    cfg = quiet_config(mode=UwbMode.TDOA, range_dropout=0.0)
+    m = start_mission(cfg)
+    m.fly(1.0)
+    s = m.state
+    ids = [a.id for a in cfg.uwb.anchors]
+    stranger = max(ids) + 100
+    m.buses[ServiceName.UWB].publish(Topic.TDOA, TdoaSet(
+        stamp=m.now, anchor_i=[stranger, ids[0]], anchor_j=[ids[0], stranger + 1], differences=[0.1, 0.2],
+        valid=[True, True], nlos=[False, False]))
+    m.fly(0.1)
+    assert m.bus.drop_counts().get(f"{Topic.TDOA.value}/unknown_anchor") == 2
+    assert s.tdoa is not None and not {stranger, stranger + 1} & {*s.tdoa.anchor_i, *s.tdoa.anchor_j}
+    frame = s.scene_frame()
+    assert frame.rays is not None and frame.rays[0].shape == (len(ids), 2, 3)
