@@ -297,9 +297,13 @@ class DashboardState:
         bus.subscribe(Topic.RANGES, RangeSet, self.on_ranges)
 
         def on_tdoa(m: TdoaSet) -> None:
-            if unknown := self.on_tdoa(m):
+            unknown, repeated = self.on_tdoa(m)
+            if unknown:
                 bus.refuse(Topic.TDOA, "unknown_anchor", f"{unknown} of {len(m.anchor_i)} pairs name an anchor "
                            f"the layout does not have (boot {m.boot})", n=unknown)
+            if repeated:
+                bus.refuse(Topic.TDOA, "repeated_pair", f"{repeated} of {len(m.anchor_i)} pairs repeat one before "
+                           f"them in the set (boot {m.boot})", n=repeated)
 
         bus.subscribe(Topic.TDOA, TdoaSet, on_tdoa)
         bus.subscribe(Topic.ANCHORS, AnchorLayout, self.on_layout)
@@ -354,18 +358,27 @@ class DashboardState:
                                              m.anchor_ids, (m.ranges, m.valid, m.nlos))
         self.ranges = RangeSet(stamp=m.stamp, anchor_ids=ids, ranges=ranges, valid=valid, nlos=nlos)
 
-    def on_tdoa(self, m: TdoaSet) -> int:
+    def on_tdoa(self, m: TdoaSet) -> tuple[int, int]:
         """The latest difference of each anchor pair (i, j): the TDoA tag hears one anchor per slot,
-        so a set names one pair; the others keep their last one (as on_ranges does for slots). A pair
-        naming an anchor the layout does not have is left out (a forged set would otherwise grow the
-        kept pairs without bound); returns how many were, for the caller to count."""
+        so a set names one pair; the others keep their last one (as on_ranges does for slots). Left
+        out: a pair naming an anchor the layout does not have (a forged set would otherwise grow the
+        kept pairs without bound) and a pair repeated within the set (its copy would be kept as a
+        row no later set updates); returns how many of each, for the caller to count."""
         layout = self.anchor_positions
         pairs = list(zip(m.anchor_i, m.anchor_j, strict=True))
-        keep = [k for k, (i, j) in enumerate(pairs) if i in layout and j in layout]
-        unknown = len(pairs) - len(keep)
+        keep: list[int] = []
+        seen: set[tuple[int, int]] = set()
+        unknown = 0
+        for k, (i, j) in enumerate(pairs):
+            if i not in layout or j not in layout:
+                unknown += 1
+            elif (i, j) not in seen:
+                seen.add((i, j))
+                keep.append(k)
+        left_out = (unknown, len(pairs) - unknown - len(keep))
         if not keep:
-            return unknown
-        if unknown:
+            return left_out
+        if len(keep) < len(pairs):
             pairs = [pairs[k] for k in keep]
             m = TdoaSet(stamp=m.stamp, anchor_i=[p[0] for p in pairs], anchor_j=[p[1] for p in pairs],
                         differences=[m.differences[k] for k in keep], valid=[m.valid[k] for k in keep],
@@ -375,12 +388,12 @@ class DashboardState:
         known = list(zip(prev.anchor_i, prev.anchor_j, strict=True)) if prev is not None else []
         if prev is None or set(pairs) >= set(known):
             self.tdoa = m
-            return unknown
+            return left_out
         pairs, (differences, valid, nlos) = _merged(known, (prev.differences, prev.valid, prev.nlos),
                                                     pairs, (m.differences, m.valid, m.nlos))
         self.tdoa = TdoaSet(stamp=m.stamp, anchor_i=[p[0] for p in pairs], anchor_j=[p[1] for p in pairs],
                             differences=differences, valid=valid, nlos=nlos)
-        return unknown
+        return left_out
 
     @property
     def measured(self) -> RangeSet | TdoaSet | None:

@@ -501,3 +501,24 @@ def test_a_tdoa_pair_naming_an_anchor_not_in_the_layout_is_dropped_and_counted()
     assert s.tdoa is not None and not {stranger, stranger + 1} & {*s.tdoa.anchor_i, *s.tdoa.anchor_j}
     frame = s.scene_frame()
     assert frame.rays is not None and frame.rays[0].shape == (len(ids), 2, 3)
+
+
+def test_a_tdoa_pair_repeated_within_a_set_is_kept_once_and_counted() -> None:
+    """A forged set naming a pair twice: its copy would be a row that no later set updates (each
+    updates one row per pair), its stale reception holding both anchors valid after they drop out."""
+    cfg = quiet_config(mode=UwbMode.TDOA)
+    m = start_mission(cfg)
+    s = m.state
+    ids = [a.id for a in cfg.uwb.anchors]
+    a, b = ids[0], ids[1]
+    m.buses[ServiceName.UWB].publish(Topic.TDOA, TdoaSet(
+        stamp=m.now, anchor_i=[a, a], anchor_j=[b, b], differences=[0.1, 0.1], valid=[True, True],
+        nlos=[False, False]))
+    m.fly(0.01)
+    assert m.bus.drop_counts().get(f"{Topic.TDOA.value}/repeated_pair") == 1
+    assert s.tdoa is not None and list(zip(s.tdoa.anchor_i, s.tdoa.anchor_j, strict=True)).count((a, b)) == 1
+    s.on_tdoa(TdoaSet(stamp=m.now, anchor_i=[b], anchor_j=[ids[2]], differences=[0.1], valid=[True], nlos=[False]))
+    s.on_tdoa(TdoaSet(stamp=m.now, anchor_i=[a], anchor_j=[b], differences=[0.0], valid=[False], nlos=[False]))
+    s.on_tdoa(TdoaSet(stamp=m.now, anchor_i=[ids[-1]], anchor_j=[a], differences=[0.0], valid=[False],
+                      nlos=[False]))
+    assert s.anchor_states()[a] == AnchorState.DROPPED
