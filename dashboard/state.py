@@ -18,9 +18,11 @@ import math
 import queue
 import threading
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, TypeVar
 
+import msgspec
 import numpy as np
 import scipy.stats
 
@@ -221,6 +223,34 @@ def _merged(old_keys: list[K], old: tuple[list[Any], ...], new_keys: list[K],
     return keys, cols
 
 
+_RANGE_ROWS = ("anchor_ids", "ranges", "valid", "nlos")  # RangeSet's per-range lists
+_TDOA_ROWS = ("anchor_i", "anchor_j", "differences", "valid", "nlos")  # TdoaSet's per-pair lists
+M = TypeVar("M", RangeSet, TdoaSet)
+
+
+def _screened(m: M, anchors: Sequence[tuple[int, ...]], rows: tuple[str, ...], layout: dict[int, np.ndarray]
+              ) -> tuple[M | None, int, int]:
+    """m with only its rows (anchors[k]: the anchors row k names; `rows`: m's per-row lists) whose
+    anchors are all in `layout`, each row's first occurrence only (None when none is left), and how
+    many rows were left out as (unknown anchor, repeated). Kept rows are merged with later sets, so
+    an unknown anchor's would grow them without bound and a repeated row's copy no set updates."""
+    keep: list[int] = []
+    seen: set[tuple[int, ...]] = set()
+    unknown = 0
+    for k, key in enumerate(anchors):
+        if not all(a in layout for a in key):
+            unknown += 1
+        elif key not in seen:
+            seen.add(key)
+            keep.append(k)
+    repeated = len(anchors) - unknown - len(keep)
+    if not keep:
+        return None, unknown, repeated
+    if len(keep) < len(anchors):
+        m = msgspec.structs.replace(m, **{f: [getattr(m, f)[k] for k in keep] for f in rows})
+    return m, unknown, repeated
+
+
 @dataclass
 class _Queued:
     request: Request
@@ -294,17 +324,20 @@ class DashboardState:
         bus.subscribe(Topic.TRUTH, TruthState, self.on_truth)
         bus.subscribe(Topic.ESTIMATE, Estimate, self.on_estimate)
         bus.subscribe(Topic.FIX, UwbFix, self.on_fix)
-        bus.subscribe(Topic.RANGES, RangeSet, self.on_ranges)
+
+        def count(topic: Topic, n: int, boot: int, left_out: tuple[int, int]) -> None:
+            for reason, what, k in (("unknown_anchor", "name an anchor the layout does not have", left_out[0]),
+                                    ("repeated", "repeat one before them in the set", left_out[1])):
+                if k:
+                    bus.refuse(topic, reason, f"{k} of {n} entries {what} (boot {boot})", n=k)
+
+        def on_ranges(m: RangeSet) -> None:
+            count(Topic.RANGES, len(m.anchor_ids), m.boot, self.on_ranges(m))
 
         def on_tdoa(m: TdoaSet) -> None:
-            unknown, repeated = self.on_tdoa(m)
-            if unknown:
-                bus.refuse(Topic.TDOA, "unknown_anchor", f"{unknown} of {len(m.anchor_i)} pairs name an anchor "
-                           f"the layout does not have (boot {m.boot})", n=unknown)
-            if repeated:
-                bus.refuse(Topic.TDOA, "repeated_pair", f"{repeated} of {len(m.anchor_i)} pairs repeat one before "
-                           f"them in the set (boot {m.boot})", n=repeated)
+            count(Topic.TDOA, len(m.anchor_i), m.boot, self.on_tdoa(m))
 
+        bus.subscribe(Topic.RANGES, RangeSet, on_ranges)
         bus.subscribe(Topic.TDOA, TdoaSet, on_tdoa)
         bus.subscribe(Topic.ANCHORS, AnchorLayout, self.on_layout)
         bus.subscribe(Topic.ANCHOR_HEALTH, AnchorHealthSet, self.on_anchor_health)
@@ -345,44 +378,39 @@ class DashboardState:
     def on_fix(self, m: UwbFix) -> None:
         self.fixes.append((m.position, m.n_used == 0))
 
-    def on_ranges(self, m: RangeSet) -> None:
+    def on_ranges(self, m: RangeSet) -> tuple[int, int]:
         """The latest range of each anchor: a set that names only some anchors (the "slot" schedule:
         one anchor per set) updates theirs and keeps the others' last ones, so the anchors and rays do
-        not flicker to "no ranges yet" between slots."""
+        not flicker to "no ranges yet" between slots. Ranges of an anchor not in the layout, or of one
+        named twice, are left out (`_screened`); returns how many, for the caller to count."""
+        kept, unknown, repeated = _screened(m, [(a,) for a in m.anchor_ids], _RANGE_ROWS, self.anchor_positions)
+        left_out = (unknown, repeated)
+        if kept is None:
+            return left_out
+        m = kept
         self._tdoa_newer = False
         prev = self.ranges
         if prev is None or set(m.anchor_ids) >= set(prev.anchor_ids):
             self.ranges = m
-            return
+            return left_out
         ids, (ranges, valid, nlos) = _merged(prev.anchor_ids, (prev.ranges, prev.valid, prev.nlos),
                                              m.anchor_ids, (m.ranges, m.valid, m.nlos))
         self.ranges = RangeSet(stamp=m.stamp, anchor_ids=ids, ranges=ranges, valid=valid, nlos=nlos)
+        return left_out
 
     def on_tdoa(self, m: TdoaSet) -> tuple[int, int]:
         """The latest difference of each anchor pair (i, j): the TDoA tag hears one anchor per slot,
-        so a set names one pair; the others keep their last one (as on_ranges does for slots). Left
-        out: a pair naming an anchor the layout does not have (a forged set would otherwise grow the
-        kept pairs without bound) and a pair repeated within the set (its copy would be kept as a
-        row no later set updates); returns how many of each, for the caller to count."""
-        layout = self.anchor_positions
+        so a set names one pair; the others keep their last one (as on_ranges does for slots). Pairs
+        naming an anchor not in the layout, or repeated, are left out (`_screened`); returns how many,
+        for the caller to count."""
         pairs = list(zip(m.anchor_i, m.anchor_j, strict=True))
-        keep: list[int] = []
-        seen: set[tuple[int, int]] = set()
-        unknown = 0
-        for k, (i, j) in enumerate(pairs):
-            if i not in layout or j not in layout:
-                unknown += 1
-            elif (i, j) not in seen:
-                seen.add((i, j))
-                keep.append(k)
-        left_out = (unknown, len(pairs) - unknown - len(keep))
-        if not keep:
+        kept, unknown, repeated = _screened(m, pairs, _TDOA_ROWS, self.anchor_positions)
+        left_out = (unknown, repeated)
+        if kept is None:
             return left_out
-        if len(keep) < len(pairs):
-            pairs = [pairs[k] for k in keep]
-            m = TdoaSet(stamp=m.stamp, anchor_i=[p[0] for p in pairs], anchor_j=[p[1] for p in pairs],
-                        differences=[m.differences[k] for k in keep], valid=[m.valid[k] for k in keep],
-                        nlos=[m.nlos[k] for k in keep])
+        if kept is not m:
+            m = kept
+            pairs = list(zip(m.anchor_i, m.anchor_j, strict=True))
         self._tdoa_newer = True
         prev = self.tdoa
         known = list(zip(prev.anchor_i, prev.anchor_j, strict=True)) if prev is not None else []

@@ -515,10 +515,28 @@ def test_a_tdoa_pair_repeated_within_a_set_is_kept_once_and_counted() -> None:
         stamp=m.now, anchor_i=[a, a], anchor_j=[b, b], differences=[0.1, 0.1], valid=[True, True],
         nlos=[False, False]))
     m.fly(0.01)
-    assert m.bus.drop_counts().get(f"{Topic.TDOA.value}/repeated_pair") == 1
+    assert m.bus.drop_counts().get(f"{Topic.TDOA.value}/repeated") == 1
     assert s.tdoa is not None and list(zip(s.tdoa.anchor_i, s.tdoa.anchor_j, strict=True)).count((a, b)) == 1
     s.on_tdoa(TdoaSet(stamp=m.now, anchor_i=[b], anchor_j=[ids[2]], differences=[0.1], valid=[True], nlos=[False]))
     s.on_tdoa(TdoaSet(stamp=m.now, anchor_i=[a], anchor_j=[b], differences=[0.0], valid=[False], nlos=[False]))
     s.on_tdoa(TdoaSet(stamp=m.now, anchor_i=[ids[-1]], anchor_j=[a], differences=[0.0], valid=[False],
                       nlos=[False]))
     assert s.anchor_states()[a] == AnchorState.DROPPED
+
+
+def test_a_range_of_an_anchor_not_in_the_layout_or_named_twice_is_dropped_and_counted() -> None:
+    cfg = quiet_config(range_dropout=0.0)
+    m = start_mission(cfg)
+    m.fly(0.5)
+    s = m.state
+    ids = [a.id for a in cfg.uwb.anchors]
+    stranger = max(ids) + 100
+    m.buses[ServiceName.UWB].publish(Topic.RANGES, RangeSet(
+        stamp=m.now, anchor_ids=[stranger, ids[0], ids[0]], ranges=[1.0, 2.0, 3.0], valid=[True] * 3,
+        nlos=[False] * 3))
+    m.fly(0.01)
+    counts = m.bus.drop_counts()
+    assert counts.get(f"{Topic.RANGES.value}/unknown_anchor") == 1
+    assert counts.get(f"{Topic.RANGES.value}/repeated") == 1
+    assert s.ranges is not None and stranger not in s.ranges.anchor_ids
+    assert sorted(s.ranges.anchor_ids) == sorted(ids)
