@@ -187,8 +187,6 @@ def _cmd_up(ns: argparse.Namespace) -> int:
     if ns.connect:
         machine = replace(machine, connect=ns.connect[0])
     cfg = _fleet(_config(config), ns)
-    if ns.record and cfg.vehicles:
-        raise ConfigError("--record records one vehicle; a fleet is not recorded yet")
     recorder, recorder_joined = _record_child(ns, config, machine.endpoint) if ns.record else (None, None)
     try:
         return up(cfg, Path(config).resolve() if config else None, machine, router_conf,
@@ -272,11 +270,9 @@ def _cmd_sim(ns: argparse.Namespace) -> int:
         cfg = replace(cfg, seed=ns.seed)
     if ns.estimator is not None:
         cfg = replace(cfg, estimator=replace(cfg.estimator, kind=ns.estimator))
-    if cfg.vehicles:
-        if ns.record:
-            raise ConfigError("--record records one vehicle; a fleet is not recorded yet")
-        return _sim_fleet(cfg, ns.seconds, out)
     record = writable_file(ns.record, "--record") if ns.record else None
+    if cfg.vehicles:
+        return _sim_fleet(cfg, ns.seconds, out, record)
     result = simulate(cfg, ns.seconds, record=record)
     write_outputs(result, out, cfg, ns.seconds)
     shown = {k: v for k, v in result.summary.items() if k != "dropped"}
@@ -285,11 +281,12 @@ def _cmd_sim(ns: argparse.Namespace) -> int:
     return 0
 
 
-def _sim_fleet(cfg: StackConfig, seconds: float, out: Path) -> int:
-    """`sim` of a fleet: OUT/<vehicle>/flight.csv and summary.json per vehicle, a line each printed."""
+def _sim_fleet(cfg: StackConfig, seconds: float, out: Path, record: Path | None) -> int:
+    """`sim` of a fleet: OUT/<vehicle>/flight.csv and summary.json per vehicle, a line each printed;
+    with --record, every vehicle's messages in one fleet recording."""
     from uwbquad.flight.sim import simulate_fleet, write_outputs
 
-    results = simulate_fleet(cfg, seconds)
+    results = simulate_fleet(cfg, seconds, record=record)
     print(f"{'vehicle':<8} {'setpoint x, y (m)':<18} {'final error (m)':>15} {'rmse est-true (m)':>17}")
     for vcfg in cfg.fleet():
         res = results[vcfg.vehicle]
@@ -297,7 +294,8 @@ def _sim_fleet(cfg: StackConfig, seconds: float, out: Path) -> int:
         ref = vcfg.controller.reference
         print(f"{vcfg.vehicle:<8} {f'{ref[0]:.2f}, {ref[1]:.2f}':<18} {res.summary['final_position_error']:>15.3f} "
               f"{res.summary['rmse_est_vs_true']:>17.3f}")
-    print(f"wrote {out}/<vehicle>/flight.csv and summary.json for {len(results)} vehicles")
+    print(f"wrote {out}/<vehicle>/flight.csv and summary.json for {len(results)} vehicles"
+          + (f" and {record}" if record else ""))
     return 0
 
 
@@ -311,7 +309,7 @@ def _cmd_record(ns: argparse.Namespace) -> int:
     from uwbquad.app.launcher import open_client
     from uwbquad.flight.mcap_io import record_session
 
-    cfg = _config(ns.config)
+    cfg = _recorded(_fleet(_config(ns.config), ns), ns.vehicle)
     conf = _zenoh_conf(ns)
     session = _open_eagerly(conf, stop.event) if ns.eager else open_client(conf, stop.event, "recorder")
     if session is None:
@@ -329,6 +327,18 @@ def _cmd_record(ns: argparse.Namespace) -> int:
           + (f"; {stats.dropped_messages} messages ({stats.dropped_bytes} bytes) left out, the writer being behind"
              if stats.dropped else ""), flush=True)
     return 0
+
+
+def _recorded(cfg: StackConfig, vehicle: str | None) -> StackConfig:
+    """What `record` records: cfg (all of a fleet's vehicles), or with --vehicle ID that one vehicle's
+    configuration (StackConfig.fleet()), a one-vehicle recording."""
+    if vehicle is None:
+        return cfg
+    fleet = cfg.fleet()
+    for vcfg in fleet:
+        if vcfg.vehicle == vehicle:
+            return vcfg
+    raise ConfigError(f"--vehicle {vehicle}: the configuration flies {', '.join(v.vehicle for v in fleet)}")
 
 
 def _open_eagerly(conf: Any, stop: Any) -> Any:
@@ -356,7 +366,8 @@ def _record_child(ns: argparse.Namespace, config: str | None, endpoint: str) -> 
         raise ConfigError("--record needs --time-scale 1 (the recorder keeps bus time by the wall clock)")
     out = writable_file(ns.record, "--record")
     cmd = [sys.executable, "-m", "uwbquad.app.cli", "--log-level", logging.getLevelName(logging.getLogger().level),
-           "record", "--eager", "--out", str(out), "--connect", endpoint, *(["--config", config] if config else [])]
+           "record", "--eager", "--out", str(out), "--connect", endpoint, *(["--config", config] if config else []),
+           *(["--vehicles", str(ns.vehicles)] if ns.vehicles else [])]
     read_end, write_end = os.pipe()
     try:
         child = subprocess.Popen([*cmd, "--ready-fd", str(write_end)], pass_fds=(write_end,))
@@ -392,13 +403,14 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
             print(f"dashboard: http://{ns.host}:{ns.port}/", flush=True)
 
     result = replay(ns.file, estimator=ns.estimator, time_scale=None if ns.fast else ns.time_scale, cfg=cfg,
-                    observe=observe, stop=stop.event)
+                    observe=observe, stop=stop.event, **({"vehicle": ns.vehicle} if ns.vehicle else {}))
     if stop.event.is_set():
         print("uwbquad replay: stopped by a signal; what was replayed so far is scored below")
     written = write_replay_outputs(result, out)
     s = result.summary
     err = s.get("horizontal_error")
-    line = f"uwbquad replay: {s['estimates']} estimates with {s['estimator']}"
+    line = f"uwbquad replay: {s['estimates']} estimates with {s['estimator']}" + (
+        f" for {s['vehicle']}" if s.get("vehicle") else "")
     if err and err.get("n"):
         line += (f"; horizontal error against the recorded truth: RMSE {err['rmse_m']:.3f} m, median "
                  f"{err['median_m']:.3f} m, p95 {err['p95_m']:.3f} m over {err['n']} estimates")
@@ -646,7 +658,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a launch manifest (deploy/machines/*.toml): run only what it lists")
     _add_vehicles_arg(p)
     p.add_argument("--record", metavar="FILE.mcap", default=None,
-                   help="also record every message of the vehicle to this MCAP file (uwbquad record)")
+                   help="also record every message of the vehicle (every vehicle's, for a fleet) to this MCAP "
+                        "file (uwbquad record)")
     add_zenoh_args(p, default_mode="router")
     p.set_defaults(func=_cmd_up)
 
@@ -701,11 +714,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_vehicles_arg(p)
     p.add_argument("--out", default="out/sim", metavar="DIR", help="folder for flight.csv and summary.json")
     p.add_argument("--record", metavar="FILE.mcap", default=None,
-                   help="also record every message of the flight to this MCAP file")
+                   help="also record every message of the flight (every vehicle's, for a fleet) to this MCAP file")
     p.set_defaults(func=_cmd_sim)
 
     p = command(sub, "record", help="record a running stack's messages to an MCAP file",
                 description="Joins the zenoh network as a client and writes every message on the vehicle's keys "
+                            "(every vehicle's, for a fleet: --vehicles N or [[vehicles]]; --vehicle ID for one) "
                             "to an MCAP file: the wire payloads as they are, plus Foxglove channels (poses, frame "
                             "tree, anchors and rays) and JSON channels (ranges, fixes, health, commands) that "
                             "Foxglove opens with no set-up. Ctrl-C (or SIGTERM) closes the file cleanly.")
@@ -713,6 +727,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eager", action="store_true", help=argparse.SUPPRESS)  # up --record: join at once
     p.add_argument("--ready-fd", type=nonneg_int, default=None, help=argparse.SUPPRESS)  # up --record: joined
     _add_config_arg(p)
+    _add_vehicles_arg(p)
+    p.add_argument("--vehicle", default=None, metavar="ID",
+                   help="record only this vehicle of the fleet (default: every vehicle, a fleet's recording)")
     _add_time_scale_arg(p)
     _add_epoch_arg(p)
     add_zenoh_args(p, default_mode="client")
@@ -737,6 +754,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dashboard", action="store_true", help="serve the dashboard, following the replay")
     _add_dashboard_bind_args(p, only="with --dashboard: ")
     p.add_argument("--out", default="out/replay", metavar="DIR", help="folder for the estimates, summary and plots")
+    p.add_argument("--vehicle", default=None, metavar="ID",
+                   help="the vehicle of a fleet's recording to replay (required for one; docs/RECORDINGS.md)")
     p.set_defaults(func=_cmd_replay)
 
     p = command(sub, "convert", help="convert a recording into the range-log format (docs/RECORDINGS.md)")

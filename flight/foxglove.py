@@ -12,6 +12,8 @@ Two families of channels sit beside the raw wire channels of a recording (flight
 
 Frames: "world" is ENU (m), "body" is the vehicle's true FLU frame, "estimate" the estimated one
 (x, y and yaw estimated; z and roll/pitch from the truth and the IMU where known, else 0).
+A fleet's recording names each vehicle's views apart (FoxgloveViews(vehicle=...)): channels
+"/<vehicle>/pose/true", ..., frames "<vehicle>/body" and "<vehicle>/estimate" under the shared "world".
 """
 
 from __future__ import annotations
@@ -210,9 +212,14 @@ def _entity(stamp: float, eid: str, *, spheres: Sequence[Any] = (), lines: Seque
 class FoxgloveViews:
     """Turns wire messages into Foxglove-view messages: `views(topic, msg)` gives (channel, schema name,
     JSON object) triples. Remembers the latest truth, IMU attitude and anchors, which the estimate's
-    pose and the rays need."""
+    pose and the rays need. vehicle: one vehicle of a fleet, whose channels are prefixed "/<vehicle>"
+    and whose body and estimate frames "<vehicle>/" ("world" is shared); None: the one vehicle of a
+    recording, unprefixed."""
 
-    def __init__(self) -> None:
+    def __init__(self, vehicle: str | None = None) -> None:
+        self._prefix = f"/{vehicle}" if vehicle else ""
+        self.body, self.estimate_frame = (f"{vehicle}/{BODY}", f"{vehicle}/{ESTIMATE_FRAME}") if vehicle \
+            else (BODY, ESTIMATE_FRAME)
         self.truth: TruthState | None = None
         self.attitude = (0.0, 0.0)
         self.anchors: dict[int, tuple[float, float, float]] = {}
@@ -222,7 +229,10 @@ class FoxgloveViews:
 
     def views(self, msg: Message) -> list[tuple[str, str, dict[str, Any]]]:
         convert = self._convert.get(type(msg))
-        return convert(msg) if convert is not None else []
+        if convert is None:
+            return []
+        views = convert(msg)
+        return [(self._prefix + c, schema, obj) for c, schema, obj in views] if self._prefix else views
 
     def _truth(self, m: TruthState) -> list[tuple[str, str, dict[str, Any]]]:
         self.truth = m
@@ -232,7 +242,7 @@ class FoxgloveViews:
              {"timestamp": _time(m.stamp), "frame_id": WORLD,
               "pose": {"position": _vec3(m.position), "orientation": q}}),
             ("/tf", "foxglove.FrameTransforms", {"transforms": [
-                {"timestamp": _time(m.stamp), "parent_frame_id": WORLD, "child_frame_id": BODY,
+                {"timestamp": _time(m.stamp), "parent_frame_id": WORLD, "child_frame_id": self.body,
                  "translation": _vec3(m.position), "rotation": q}]}),
         ]
 
@@ -249,7 +259,7 @@ class FoxgloveViews:
             ("/pose/estimate", "foxglove.PoseInFrame",
              {"timestamp": _time(m.stamp), "frame_id": WORLD, "pose": {"position": position, "orientation": q}}),
             ("/tf", "foxglove.FrameTransforms", {"transforms": [
-                {"timestamp": _time(m.stamp), "parent_frame_id": WORLD, "child_frame_id": ESTIMATE_FRAME,
+                {"timestamp": _time(m.stamp), "parent_frame_id": WORLD, "child_frame_id": self.estimate_frame,
                  "translation": position, "rotation": q}]}),
             ("/estimate", "uwbquad.Estimate",
              {"stamp": m.stamp, "estimator": m.estimator, "x": s[X], "y": s[Y], "psi": s[PSI], "x_dot": s[X + 1],

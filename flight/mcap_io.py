@@ -14,6 +14,12 @@ A recording (`McapRecorder`) holds, for one vehicle:
 - the Foxglove view channels of flight.foxglove (JSON encoding, JSON schemas);
 - metadata "uwbquad": the schema version, root, vehicle, and the StackConfig when the recorder knows it.
 
+A fleet's recording (McapRecorder given each vehicle's Keys) holds the raw channels of every vehicle
+(each under its own key prefix), the Foxglove view channels of each vehicle prefixed "/<vehicle>" with
+frames "<vehicle>/body" and "<vehicle>/estimate" (flight.foxglove), and in metadata "uwbquad"
+"vehicles" (a JSON list of the ids, in fleet order) instead of "vehicle"; its "config" is the fleet's
+StackConfig, whose fleet() gives each vehicle's own (`recorded_vehicles`, `vehicle_keys`).
+
 Writing happens in the recorder's own thread: `put` only appends to a queue, so the loop it listens to
 is never held up. The queue is bounded to `max_queued_bytes` of payloads in flight (`QUEUE_BYTES`):
 what overflows is, with overflow "drop" (a live stack: the loop must not wait), left out and counted
@@ -32,7 +38,7 @@ import json
 import logging
 import queue
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -75,6 +81,19 @@ def topic_of(keys: Keys, key: str) -> tuple[str, type[WireMessage] | None]:
     return topic, TOPIC_MESSAGES.get(Topic(topic)) if topic in set(Topic) else None
 
 
+def recorded_vehicles(metadata: dict[str, str]) -> tuple[str, ...]:
+    """The vehicle ids a recording's "uwbquad" metadata names: the fleet's ("vehicles") or its one
+    ("vehicle"); () when it names none (not a uwbquad recording)."""
+    if "vehicles" in metadata:
+        ids = json.loads(metadata["vehicles"])
+        return tuple(str(v) for v in ids) if isinstance(ids, list) else ()
+    return (metadata["vehicle"],) if "vehicle" in metadata else ()
+
+
+def is_fleet_recording(metadata: dict[str, str]) -> bool:
+    return "vehicles" in metadata
+
+
 _STOP = object()
 
 
@@ -97,12 +116,14 @@ class RecorderStats:
 class McapRecorder:
     """Writes the payloads given to `put` (from any thread) into an MCAP file at `path` from its own thread.
 
-    `keys` names the vehicle; `metadata` goes into the file's "uwbquad" metadata record beside the schema
-    version. At most `max_queued_bytes` of payloads wait for the writer; beyond that `overflow` "drop"
-    leaves a payload out and counts it, "wait" blocks `put` until there is room (module docstring).
+    `keys` names the vehicle, or, a sequence of Keys under one root, the vehicles of a fleet (module
+    docstring; a sequence of one is a one-vehicle recording, as a Keys is); `metadata` goes into the
+    file's "uwbquad" metadata record beside the schema version. At most `max_queued_bytes` of payloads
+    wait for the writer; beyond that `overflow` "drop" leaves a payload out and counts it, "wait" blocks
+    `put` until there is room (module docstring).
     Close it (or leave its context) to finish the file with its summary and index."""
 
-    def __init__(self, path: str | Path, keys: Keys, *, metadata: dict[str, str] | None = None,
+    def __init__(self, path: str | Path, keys: Keys | Sequence[Keys], *, metadata: dict[str, str] | None = None,
                  chunk_period: float = 1.0, chunk_size: int = 256 * 1024, max_queued_bytes: int = QUEUE_BYTES,
                  overflow: str = "drop") -> None:
         if not chunk_period > 0:
@@ -111,24 +132,38 @@ class McapRecorder:
             raise ConfigError(f"max_queued_bytes must be an integer >= 1, got {max_queued_bytes!r}")
         if overflow not in ("drop", "wait"):
             raise ConfigError(f"overflow must be 'drop' or 'wait', got {overflow!r}")
+        fleet = (keys,) if isinstance(keys, Keys) else tuple(keys)
+        if not fleet:
+            raise ConfigError("a recorder needs at least one vehicle's keys")
+        if len({k.root for k in fleet}) != 1 or len({k.vehicle for k in fleet}) != len(fleet):
+            raise ConfigError(f"a fleet's recorder takes distinct vehicles under one root, got "
+                              f"{[k.prefix for k in fleet]}")
         self.max_queued_bytes = max_queued_bytes
         self._wait = overflow == "wait"
         self._queued = 0  # bytes in flight, under _room's lock
         self._room = threading.Condition()
         self.path = Path(path)
-        self.keys = keys
+        self.keys = fleet[0]
+        self.fleet = fleet
+        self._is_fleet = len(fleet) > 1
+        # key prefix "<root>/<vehicle>/" -> (Keys, views); one vehicle: unprefixed views, as ever
+        self._vehicles = {k.prefix + "/": (k, FoxgloveViews(k.vehicle if self._is_fleet else None)) for k in fleet}
+        self._root_depth = len(fleet[0].root.split("/"))
         self.stats = RecorderStats()
         self._chunk_ns = round(chunk_period * 1e9)
         self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 (closed in close())
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library="uwbquad")
-        meta = {"schema_version": str(SCHEMA_VERSION), "root": keys.root, "vehicle": keys.vehicle}
+        meta = {"schema_version": str(SCHEMA_VERSION), "root": self.keys.root}
+        if self._is_fleet:
+            meta["vehicles"] = json.dumps([k.vehicle for k in fleet])
+        else:
+            meta["vehicle"] = self.keys.vehicle
         self._writer.add_metadata(METADATA_NAME, {**meta, **(metadata or {})})
         self._schemas = {name: self._writer.register_schema(name, "jsonschema", schema_bytes(name))
                          for name in (*FOXGLOVE_SCHEMAS, *PROJECT_SCHEMAS)}
         self._file.flush()  # the header and metadata on disk at once: even an empty recording reads
         self._channels: dict[str, int] = {}
-        self._views = FoxgloveViews()
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._last_flush: int | None = None
         self._error: BaseException | None = None
@@ -220,9 +255,18 @@ class McapRecorder:
             self._channels[topic] = cid
         return cid
 
+    def _vehicle_of(self, key: str) -> tuple[Keys, FoxgloveViews]:
+        """The Keys and views of the vehicle whose prefix `key` has (the first vehicle's for a key of
+        none: recorded raw, its type unknown)."""
+        if not self._is_fleet:
+            return next(iter(self._vehicles.values()))
+        prefix = "/".join(key.split("/")[:self._root_depth + 1]) + "/"
+        return self._vehicles.get(prefix) or next(iter(self._vehicles.values()))
+
     def _write(self, key: str, payload: bytes, t: float) -> None:
         log_ns = stamp_ns(t)
-        _, msg_type = topic_of(self.keys, key)
+        keys, views = self._vehicle_of(key)
+        _, msg_type = topic_of(keys, key)
         msg: WireMessage | None = None
         if msg_type is not None:
             try:
@@ -234,7 +278,7 @@ class McapRecorder:
         self._writer.add_message(cid, log_ns, payload, publish_ns, msg.seq if msg is not None else 0)
         self.stats.raw[key] = self.stats.raw.get(key, 0) + 1
         if msg is not None:
-            for channel, schema, obj in self._views.views(msg):
+            for channel, schema, obj in views.views(msg):
                 vid = self._channel(channel, "json", schema, {})
                 self._writer.add_message(vid, log_ns, json.dumps(obj).encode(), publish_ns)
                 self.stats.views[channel] = self.stats.views.get(channel, 0) + 1
@@ -349,24 +393,28 @@ def config_metadata(cfg: StackConfig, mission_start: float | None = None) -> dic
 def record_session(session: Any, cfg: StackConfig, path: str | Path, stop: threading.Event, *,
                    time_scale: float = 1.0, epoch: float = 0.0,
                    on_ready: Callable[[], None] | None = None) -> RecorderStats:
-    """Record every payload on cfg's vehicle keys heard by zenoh `session` into `path` until `stop` is
-    set; the file is closed cleanly then (and on any error). Log times are bus time, (wall - epoch) *
-    time_scale, the stack's clock (ZenohBus). on_ready: called once the subscriber is declared."""
+    """Record every payload on cfg's vehicle keys (every vehicle's, cfg listing vehicles: a fleet's
+    recording) heard by zenoh `session` into `path` until `stop` is set; the file is closed cleanly then
+    (and on any error). Log times are bus time, (wall - epoch) * time_scale, the stack's clock
+    (ZenohBus). on_ready: called once the subscribers are declared."""
     import time
 
-    keys = Keys(cfg.root, cfg.vehicle)
-    with McapRecorder(path, keys, metadata=config_metadata(cfg)) as recorder:
+    fleet = [Keys(v.root, v.vehicle) for v in cfg.fleet()]
+    with McapRecorder(path, fleet, metadata=config_metadata(cfg)) as recorder:
         put = recorder.put
 
         def on_sample(sample: Any) -> None:  # zenoh's thread: enqueue only
             put(str(sample.key_expr), sample.payload.to_bytes(), (time.time() - epoch) * time_scale)
 
-        subscriber = session.declare_subscriber(f"{keys.prefix}/**", on_sample)
-        log.info("recording %s/** to %s; Ctrl-C stops", keys.prefix, path)
+        subscribers = []
         try:
+            for keys in fleet:
+                subscribers.append(session.declare_subscriber(f"{keys.prefix}/**", on_sample))
+                log.info("recording %s/** to %s; Ctrl-C stops", keys.prefix, path)
             if on_ready is not None:
                 on_ready()
             stop.wait()
         finally:
-            subscriber.undeclare()
+            for subscriber in subscribers:
+                subscriber.undeclare()
     return recorder.stats

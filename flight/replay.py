@@ -67,7 +67,7 @@ from uwbquad.common.messages import (
 )
 from uwbquad.common.model import PSI, X_DOT, Y_DOT, X, Y
 from uwbquad.common.vocabulary import EstimatorKind, FixMode, RangeMotion
-from uwbquad.flight.mcap_io import WIRE_ENCODING, read_recording, topic_of
+from uwbquad.flight.mcap_io import WIRE_ENCODING, is_fleet_recording, read_recording, recorded_vehicles, topic_of
 from uwbquad.flight.rangelog import RangeLog, RecordingError, is_range_log, read_range_log
 from uwbquad.services.estimator.service import period_index
 from uwbquad.services.graph import build_service
@@ -213,23 +213,31 @@ def range_log_config(cfg: StackConfig | None, fix_mode: str, altitude: float) ->
 
 def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: float | None = None,
                 cfg: StackConfig | None = None, observe: Observer | None = None,
-                stop: threading.Event | None = None) -> ReplayResult:
+                stop: threading.Event | None = None, vehicle: str | None = None) -> ReplayResult:
     """Re-run the estimator service on the MCAP recording at `path` (module docstring). estimator: another
     kind than the recorded one (then the recorded estimator commands are left out); cfg: the stack
     configuration (default: the one stored in the recording); observe(bus, cfg): a node built on the
-    replay's loop (the dashboard)."""
+    replay's loop (the dashboard); vehicle: the one vehicle of a fleet's recording to replay (required
+    for one; for a one-vehicle recording, its own id or None). A configuration listing vehicles (the
+    recorded fleet's, or cfg) gives the chosen vehicle's own (StackConfig.fleet())."""
     rec = read_recording(path)
     meta = rec.metadata
-    if "root" not in meta or "vehicle" not in meta:
+    present = recorded_vehicles(meta)
+    if "root" not in meta or not present:
         raise RecordingError(f"{rec.path}: an MCAP file, but not a uwbquad recording (no 'uwbquad' metadata)")
     if meta.get("schema_version") != str(SCHEMA_VERSION):
         raise RecordingError(f"{rec.path}: recorded with message schema {meta.get('schema_version', '?')}; this "
                              f"uwbquad reads schema {SCHEMA_VERSION} only (common/messages.py): record it again")
-    keys = Keys(meta["root"], meta["vehicle"])
+    fleet = is_fleet_recording(meta)
+    chosen = _choose_vehicle(rec.path, present, fleet, vehicle)
+    keys = Keys(meta["root"], chosen)
     recorded_cfg = from_dict(StackConfig, json.loads(meta["config"])) if "config" in meta else StackConfig()
-    cfg = _with_estimator(recorded_cfg if cfg is None else cfg, estimator)
+    recorded_cfg = _vehicle_config(recorded_cfg, chosen)
+    cfg = _with_estimator(recorded_cfg if cfg is None else _vehicle_config(cfg, chosen), estimator)
     replayed = {keys.key(t) for t in REPLAYED if not (t is Topic.ESTIMATOR_CMD and estimator is not None)}
     wire = [m for m in rec.messages if m.encoding == WIRE_ENCODING]
+    if fleet:  # the chosen vehicle's own channels: the others' share no key with it
+        wire = [m for m in wire if m.channel.startswith(keys.prefix + "/")]
     if not wire:
         why = "cut short before its first complete chunk" if rec.cut else "empty"
         raise RecordingError(f"{rec.path}: {why}: no messages recorded")
@@ -290,7 +298,33 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
         "fixes_taken_before_their_range_set": races,
         "reordered_as_consumed": moved, "vs_recorded": _vs_recorded(found.estimates, recorded),
     }
+    if fleet:
+        summary["vehicle"] = chosen
     return ReplayResult("mcap", str(cfg.estimator.kind), table, summary, skipped)
+
+
+def _choose_vehicle(path: Path, present: tuple[str, ...], fleet: bool, vehicle: str | None) -> str:
+    """The vehicle to replay: `vehicle`, which must be one the recording holds; None is the one
+    vehicle of a one-vehicle recording, and refused for a fleet's."""
+    if vehicle is None:
+        if fleet:
+            raise RecordingError(f"{path}: a fleet recording of {', '.join(present)}; choose one with --vehicle ID")
+        return present[0]
+    if vehicle not in present:
+        raise RecordingError(f"--vehicle {vehicle}: {path} records {'vehicles' if fleet else 'only'} "
+                             f"{', '.join(present)}")
+    return vehicle
+
+
+def _vehicle_config(cfg: StackConfig, vehicle: str) -> StackConfig:
+    """cfg itself, or with vehicles, the configuration of its vehicle `vehicle` (StackConfig.fleet())."""
+    if not cfg.vehicles:
+        return cfg
+    for vcfg in cfg.fleet():
+        if vcfg.vehicle == vehicle:
+            return vcfg
+    raise RecordingError(f"the configuration's vehicles ({', '.join(v.id for v in cfg.vehicles)}) do not "
+                         f"include the recorded vehicle {vehicle}")
 
 
 MAX_RACE_PASSES = 8  # headless replays looking for fixes that reached the estimator before their range set
@@ -746,6 +780,8 @@ def replay(path: str | Path, **kw: Any) -> ReplayResult:
     if not p.exists():
         raise RecordingError(f"{p}: no such file or folder")
     if is_range_log(p):
+        if kw.pop("vehicle", None) is not None:
+            raise RecordingError(f"--vehicle: {p} is a range log, which holds one vehicle and names none")
         return replay_range_log(p, **kw)
     if p.is_file():
         with open(p, "rb") as f:

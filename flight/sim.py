@@ -65,17 +65,32 @@ def _fly(cfg: StackConfig, seconds: float, keys: Keys, loop: SimLoop) -> SimResu
     return SimResult(data, summary, dropped, services)
 
 
-def simulate_fleet(cfg: StackConfig, seconds: float = 60.0, *, record_rows: bool = True) -> dict[str, SimResult]:
+def simulate_fleet(cfg: StackConfig, seconds: float = 60.0, *, record_rows: bool = True,
+                   record: str | Path | None = None) -> dict[str, SimResult]:
     """Fly every vehicle of cfg (StackConfig.fleet()) on one SimLoop for `seconds` of simulated time:
     each its own four services (own plant, ranging, estimator and controller state; random streams
     and link Generators from (seed, vehicle index), services.graph) on its own Keys, the tags sharing
     the UWB period (UwbService). Vehicle id -> its result (record_rows False: no recorder, empty
     data and summary, for timing the services alone). Bit-for-bit repeatable; vehicle 0 flies exactly
-    as fleet()[0] flown alone by `simulate` (the vehicles share nothing that changes a draw)."""
+    as fleet()[0] flown alone by `simulate` (the vehicles share nothing that changes a draw).
+    record: also write every payload of every vehicle to this MCAP file, a fleet recording
+    (flight.mcap_io), as `simulate` does for one; the flight is the same with or without it."""
     if not seconds > 0:
         raise ConfigError(f"seconds must be > 0, got {seconds!r}")
     loop = SimLoop(cfg.seed)
     fleet = cfg.fleet()
+    if record is None:
+        return _fly_fleet(cfg, fleet, seconds, loop, record_rows)
+    from uwbquad.flight.mcap_io import McapRecorder, config_metadata
+
+    keys = [Keys(vcfg.root, vcfg.vehicle) for vcfg in fleet]
+    with McapRecorder(record, keys, metadata=config_metadata(cfg, loop.mission_start), overflow="wait") as recorder:
+        loop.tap(recorder.put)
+        return _fly_fleet(cfg, fleet, seconds, loop, record_rows)
+
+
+def _fly_fleet(cfg: StackConfig, fleet: tuple[StackConfig, ...], seconds: float, loop: SimLoop,
+               record_rows: bool) -> dict[str, SimResult]:
     flown = []
     for k, vcfg in enumerate(fleet):
         keys = Keys(vcfg.root, vcfg.vehicle)

@@ -24,26 +24,28 @@ from uwbquad.flight.replay import replay
 pytestmark = pytest.mark.slow
 
 
-def _estimates_on_disk(path: Path) -> int:
+def _estimates_on_disk(path: Path, channels: tuple[str, ...]) -> int:
+    """The fewest estimates on any of the view `channels` of the recording at `path` so far."""
     if not path.exists() or path.stat().st_size < 8:
         return 0
-    return sum(1 for _ in read_recording(path).on("/estimate"))
+    rec = read_recording(path)
+    return min(sum(1 for _ in rec.on(c)) for c in channels)
 
 
-@pytest.mark.parametrize("kind", ["mcc_kf", "range_mcc"])
-def test_up_record_writes_every_channel_and_the_replay_reproduces_its_estimates(kind: str, tmp_path: Path) -> None:
-    cfg = unique_config()
+def _up_recorded(tmp_path: Path, config: dict[str, object], extra: list[str], channels: tuple[str, ...]) -> Path:
+    """`up --record` with `config` and `extra` arguments, stopped by SIGINT once every one of the view
+    `channels` holds 100 estimates; the recording's path."""
     config_file = tmp_path / "stack.json"
-    config_file.write_text(json.dumps({"root": cfg.root, "estimator": {"kind": kind}}))
+    config_file.write_text(json.dumps(config))
     path = tmp_path / "flight.mcap"
     log_file = tmp_path / "up.log"
     err = log_file.open("wb")
     up = subprocess.Popen([sys.executable, "-m", "uwbquad.app.cli", "--log-level", "WARNING", "up", "--record",
-                           str(path), "--no-dashboard", "--config", str(config_file),
+                           str(path), *extra, "--no-dashboard", "--config", str(config_file),
                            "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"],
                           stdout=subprocess.DEVNULL, stderr=err)
     try:
-        wait_for(lambda: _estimates_on_disk(path) >= 100, 120, "100 estimates recorded")
+        wait_for(lambda: _estimates_on_disk(path, channels) >= 100, 120, f"100 estimates recorded on {channels}")
         up.send_signal(signal.SIGINT)
         assert up.wait(timeout=60) == 130, log_file.read_text()[-3000:]
     finally:
@@ -51,6 +53,13 @@ def test_up_record_writes_every_channel_and_the_replay_reproduces_its_estimates(
             up.kill()
             up.wait()
         err.close()
+    return path
+
+
+@pytest.mark.parametrize("kind", ["mcc_kf", "range_mcc"])
+def test_up_record_writes_every_channel_and_the_replay_reproduces_its_estimates(kind: str, tmp_path: Path) -> None:
+    cfg = unique_config()
+    path = _up_recorded(tmp_path, {"root": cfg.root, "estimator": {"kind": kind}}, [], ("/estimate",))
     rec = read_recording(path)
     assert rec.cut is None  # closed cleanly, with its summary
     keys = Keys(cfg.root, cfg.vehicle)
@@ -96,3 +105,23 @@ def test_up_record_writes_every_channel_and_the_replay_reproduces_its_estimates(
     other = replay(path, estimator="kf")
     assert other.summary["vs_recorded"]["max_abs_diff_m"] > vs["max_abs_diff_m"]
     assert other.summary["horizontal_error"]["n"] > 100
+
+
+def test_up_record_of_a_fleet_records_each_vehicle_and_a_replay_of_one_reproduces_its_estimates(
+        tmp_path: Path) -> None:
+    cfg = unique_config()
+    path = _up_recorded(tmp_path, {"root": cfg.root}, ["--vehicles", "2"], ("/uav0/estimate", "/uav1/estimate"))
+    rec = read_recording(path)
+    assert rec.cut is None
+    assert json.loads(rec.metadata["vehicles"]) == ["uav0", "uav1"]
+    counts = rec.counts()
+    for v in ("uav0", "uav1"):
+        keys = Keys(cfg.root, v)
+        for topic in (Topic.TRUTH, Topic.IMU, Topic.FIX, Topic.ESTIMATE, Topic.CMD):
+            assert counts[keys.key(topic)] > 0, (v, topic)
+        assert counts[f"/{v}/pose/true"] == counts[keys.key(Topic.TRUTH)]
+        assert counts[f"/{v}/pose/estimate"] == counts[keys.key(Topic.ESTIMATE)]
+        assert counts[f"/{v}/tf"] == counts[keys.key(Topic.TRUTH)] + counts[keys.key(Topic.ESTIMATE)]
+    vs = replay(path, vehicle="uav1").summary["vs_recorded"]
+    assert vs["matched"] == vs["recorded"] == vs["replayed"] == counts[Keys(cfg.root, "uav1").key(Topic.ESTIMATE)], vs
+    assert vs["max_abs_state_diff"] <= 1e-9, vs

@@ -42,7 +42,7 @@ def listed(tmp_path: Path) -> Path:
     (["sim", "--vehicles", "101"], "--vehicles must be in [1, 100], got 101"),
     (["up", "--vehicles", "0"], "is not a whole number of 1 or more"),
     (["run", "plant", "--vehicles", "500"], "--vehicles must be in [1, 100], got 500"),
-    (["up", "--vehicles", "2", "--record", "x.mcap"], "--record records one vehicle"),
+    (["record", "--vehicles", "2", "--vehicle", "uav9"], "--vehicle uav9: the configuration flies uav0, uav1"),
     (["sim", "--vehicles", "3", "--config", "LISTED"], "lists its own 1 vehicles; give one or the other"),
     (["bench", "fleet", "--steps", "1,x"], "--steps must be comma-separated whole numbers"),
     (["bench", "fleet", "--no-zenoh", "--sim-steps", "200"], "bench fleet steps must be in [1, 100], got 200"),
