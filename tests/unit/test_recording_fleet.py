@@ -160,3 +160,68 @@ def test_a_fleet_recorder_refuses_vehicles_under_two_roots_or_twice(tmp_path: Pa
     for keys in ([Keys("a", "uav0"), Keys("b", "uav1")], [Keys("a", "uav0"), Keys("a", "uav0")], []):
         with pytest.raises(ConfigError, match="recorder"):
             McapRecorder(tmp_path / "x.mcap", keys)
+
+
+class _Sample:
+    def __init__(self, key: str, payload: bytes) -> None:
+        self.key_expr, self._payload = key, payload
+
+    @property
+    def payload(self) -> _Sample:
+        return self
+
+    def to_bytes(self) -> bytes:
+        return self._payload
+
+
+class _Session:
+    """What record_session asks of a zenoh session: subscribers, each fed the samples given to `feed`."""
+
+    def __init__(self) -> None:
+        self.subscribed: dict[str, Any] = {}
+        self.undeclared: list[str] = []
+
+    def declare_subscriber(self, key: str, callback: Any) -> Any:
+        self.subscribed[key] = callback
+        session = self
+
+        class _Sub:
+            def undeclare(self) -> None:
+                session.undeclared.append(key)
+        return _Sub()
+
+
+def test_record_session_of_a_fleet_subscribes_each_vehicle_and_writes_a_fleet_recording(
+        fleet: dict[str, Any], tmp_path: Path) -> None:
+    import threading
+
+    from uwbquad.flight.mcap_io import record_session
+
+    src = read_recording(fleet["path"])
+    wire = [m for m in src.messages if m.encoding == WIRE_ENCODING][:400]
+    session, stop = _Session(), threading.Event()
+
+    def ready() -> None:  # the subscribers are declared: feed them what the sim carried, then stop
+        for m in wire:
+            prefix = "/".join(m.channel.split("/")[:2]) + "/**"
+            session.subscribed[prefix](_Sample(m.channel, m.data))
+        stop.set()
+
+    out = tmp_path / "live.mcap"
+    stats = record_session(session, fleet["cfg"], out, stop, on_ready=ready)
+    assert set(session.subscribed) == set(session.undeclared) == {f"uwbquad/{v}/**" for v in VEHICLES}
+    rec = read_recording(out)
+    assert json.loads(rec.metadata["vehicles"]) == list(VEHICLES)
+    assert [(m.channel, m.data) for m in rec.messages if m.encoding == WIRE_ENCODING] == \
+        [(m.channel, m.data) for m in wire]
+    assert sum(stats.raw.values()) == len(wire)
+    assert {c.split("/")[1] for c in stats.views} == set(VEHICLES)
+    # One vehicle of the fleet (`record --vehicle uav1`): its configuration, a one-vehicle recording.
+    one = tmp_path / "uav1.mcap"
+    session, stop = _Session(), threading.Event()
+    wire = [m for m in wire if m.channel.startswith("uwbquad/uav1/")]
+    record_session(session, fleet["cfg"].fleet()[1], one, stop, on_ready=ready)
+    assert set(session.subscribed) == {"uwbquad/uav1/**"}
+    rec = read_recording(one)
+    assert rec.metadata["vehicle"] == "uav1" and "vehicles" not in rec.metadata
+    assert "/pose/true" in rec.channels and "/uav1/pose/true" not in rec.channels
