@@ -538,11 +538,11 @@ class LiveStart:
 
 def live_start(wire: list[Any], keys: Keys, rate_hz: float) -> LiveStart:
     """The inputs the live estimator started from (`wire` in the recorder's order, `rate_hz` its recorded
-    estimator.rate_hz). The start fix: for range_mcc, its first AnchorHealthSet follows the first range (or TDoA) set it
-      fused, S1, and its first Estimate the first set of a later estimator period than the start fix
-      (EstimatorService), S_e; so the start fix is the last real fix recorded before S1 if its period
-      allows that (every set from S1 to before S_e in its period or an earlier one, S_e in a later one),
-    else a real fix recorded after S1 and stamped no later than it, which then reached the estimator
+    estimator.rate_hz). The start fix: for range_mcc, its first AnchorHealthSet follows the first range
+    (or TDoA) set it fused, S1, and its first Estimate the first set of a later estimator period than the
+    start fix (EstimatorService), S_e; so the start fix is the last real fix recorded before S1 if its
+    period allows that (every set from S1 to before S_e in its period or an earlier one, S_e in a later
+    one), else a real fix recorded after S1 and stamped no later than it, which then reached the estimator
     before S1 (on zenoh an estimator that has just joined can hear two publications of the uwb service in
     the other order than the recorder did) and is moved before it. For the fix kinds the start rule takes
     a fix and the one before it (EstimatorCore): the one before its first estimate's fix. The fixes
