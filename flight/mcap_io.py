@@ -83,11 +83,24 @@ def topic_of(keys: Keys, key: str) -> tuple[str, type[WireMessage] | None]:
 
 def recorded_vehicles(metadata: dict[str, str]) -> tuple[str, ...]:
     """The vehicle ids a recording's "uwbquad" metadata names: the fleet's ("vehicles") or its one
-    ("vehicle"); () when it names none (not a uwbquad recording)."""
+    ("vehicle"); () when it names none (not a uwbquad recording). ConfigError saying what is wrong
+    when "vehicles" is not a JSON list of distinct vehicle ids, or an id is not one (Keys)."""
     if "vehicles" in metadata:
-        ids = json.loads(metadata["vehicles"])
-        return tuple(str(v) for v in ids) if isinstance(ids, list) else ()
-    return (metadata["vehicle"],) if "vehicle" in metadata else ()
+        try:
+            ids = json.loads(metadata["vehicles"])
+        except ValueError:
+            ids = None
+        if not isinstance(ids, list) or not ids or not all(isinstance(v, str) for v in ids):
+            raise ConfigError(f"metadata 'vehicles' is not a non-empty JSON list of vehicle ids: "
+                              f"{metadata['vehicles'][:80]!r}")
+        if len(set(ids)) != len(ids):
+            raise ConfigError(f"metadata 'vehicles' names a vehicle twice: {ids}")
+        present = tuple(ids)
+    else:
+        present = (metadata["vehicle"],) if "vehicle" in metadata else ()
+    for v in present:
+        Keys(metadata.get("root", Keys.root), v)  # a ConfigError naming the id (or root) that is no key segment
+    return present
 
 
 def is_fleet_recording(metadata: dict[str, str]) -> bool:

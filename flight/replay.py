@@ -222,7 +222,10 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
     recorded fleet's, or cfg) gives the chosen vehicle's own (StackConfig.fleet())."""
     rec = read_recording(path)
     meta = rec.metadata
-    present = recorded_vehicles(meta)
+    try:
+        present = recorded_vehicles(meta)
+    except ConfigError as exc:
+        raise RecordingError(f"{rec.path}: {exc}") from None
     if "root" not in meta or not present:
         raise RecordingError(f"{rec.path}: an MCAP file, but not a uwbquad recording (no 'uwbquad' metadata)")
     if meta.get("schema_version") != str(SCHEMA_VERSION):
@@ -231,9 +234,13 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
     fleet = is_fleet_recording(meta)
     chosen = _choose_vehicle(rec.path, present, fleet, vehicle)
     keys = Keys(meta["root"], chosen)
-    recorded_cfg = from_dict(StackConfig, json.loads(meta["config"])) if "config" in meta else StackConfig()
-    recorded_cfg = _vehicle_config(recorded_cfg, chosen)
-    cfg = _with_estimator(recorded_cfg if cfg is None else _vehicle_config(cfg, chosen), estimator)
+    try:
+        recorded_cfg = from_dict(StackConfig, json.loads(meta["config"])) if "config" in meta else StackConfig()
+    except ValueError as exc:  # ConfigError is one too
+        raise RecordingError(f"{rec.path}: metadata 'config' is not a stack configuration ({exc})") from None
+    recorded_cfg = _vehicle_config(recorded_cfg, chosen, f"{rec.path}: its recorded configuration's")
+    cfg = _with_estimator(recorded_cfg if cfg is None else _vehicle_config(cfg, chosen, "the configuration's"),
+                          estimator)
     replayed = {keys.key(t) for t in REPLAYED if not (t is Topic.ESTIMATOR_CMD and estimator is not None)}
     wire = [m for m in rec.messages if m.encoding == WIRE_ENCODING]
     if fleet:  # the chosen vehicle's own channels: the others' share no key with it
@@ -316,14 +323,15 @@ def _choose_vehicle(path: Path, present: tuple[str, ...], fleet: bool, vehicle: 
     return vehicle
 
 
-def _vehicle_config(cfg: StackConfig, vehicle: str) -> StackConfig:
-    """cfg itself, or with vehicles, the configuration of its vehicle `vehicle` (StackConfig.fleet())."""
+def _vehicle_config(cfg: StackConfig, vehicle: str, whose: str) -> StackConfig:
+    """cfg itself, or with vehicles, the configuration of its vehicle `vehicle` (StackConfig.fleet());
+    whose: the error's start ("<file>: its recorded configuration's")."""
     if not cfg.vehicles:
         return cfg
     for vcfg in cfg.fleet():
         if vcfg.vehicle == vehicle:
             return vcfg
-    raise RecordingError(f"the configuration's vehicles ({', '.join(v.id for v in cfg.vehicles)}) do not "
+    raise RecordingError(f"{whose} vehicles ({', '.join(v.id for v in cfg.vehicles)}) do not "
                          f"include the recorded vehicle {vehicle}")
 
 

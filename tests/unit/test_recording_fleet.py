@@ -143,6 +143,30 @@ def test_a_one_vehicle_recording_takes_its_own_id_and_refuses_another(tmp_path: 
     assert f"--vehicle uav1: {path} records only uav0" in err
 
 
+@pytest.mark.parametrize(("metadata", "words"), [
+    ({"vehicles": "{bad"}, "metadata 'vehicles' is not a non-empty JSON list of vehicle ids"),
+    ({"vehicles": '{"uav0": 1}'}, "metadata 'vehicles' is not a non-empty JSON list of vehicle ids"),
+    ({"vehicles": "[]"}, "metadata 'vehicles' is not a non-empty JSON list of vehicle ids"),
+    ({"vehicles": "[0, null]"}, "metadata 'vehicles' is not a non-empty JSON list of vehicle ids"),
+    ({"vehicles": '["uav0", "uav0"]'}, "metadata 'vehicles' names a vehicle twice"),
+    ({"vehicles": '["uav0", "a/b"]'}, "vehicle id must be letters, digits, '_' or '-', got 'a/b'"),
+    ({"vehicles": '["uav0", "uav7"]', "config": json.dumps({"vehicles": [
+        {"id": "uav0", "start": [0, 0, 0], "setpoint": [0, 0, 1]}]})},
+     "its recorded configuration's vehicles (uav0) do not include the recorded vehicle uav7"),
+    ({"config": "{bad"}, "metadata 'config' is not a stack configuration"),
+    ({"config": "[1]"}, "metadata 'config' is not a stack configuration"),
+])
+def test_a_recording_with_broken_vehicle_metadata_is_one_line_naming_the_file(
+        metadata: dict[str, str], words: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "hostile.mcap"
+    with McapRecorder(path, [Keys("uwbquad", v) for v in VEHICLES], metadata=metadata):
+        pass
+    vehicle = "uav7" if "uav7" in words else "uav0"
+    code, _, err = _cli(["replay", str(path), "--fast", "--vehicle", vehicle, "--out", str(tmp_path)], capsys)
+    assert code == 2 and err.count("\n") == 1, err
+    assert f"{path}: " in err and words in err, err
+
+
 def test_a_range_log_refuses_a_vehicle(tmp_path: Path) -> None:
     (tmp_path / "anchors.csv").write_text("anchor_id,x,y,z\n0,0,0,1\n")
     (tmp_path / "ranges.csv").write_text("t,anchor_id,range\n0.1,0,1.0\n")
