@@ -175,9 +175,14 @@ def schema_bytes(name: str) -> bytes:
 # --- Conversions ---
 
 
+_MAX_NS = 2**64 - 1  # MCAP times are uint64
+
+
 def stamp_ns(stamp: float) -> int:
-    """Bus time (s) as MCAP nanoseconds (a time before 0 is clamped to 0: MCAP times are unsigned)."""
-    return max(0, round(stamp * 1e9))
+    """Bus time (s) as MCAP nanoseconds, clamped to MCAP's unsigned 64 bits (a time before 0 is 0; a
+    forged stamp past 2**64 ns, such as 1e308 s, the last ns, where it would stop the recorder)."""
+    ns = stamp * 1e9
+    return max(0, round(ns)) if ns < _MAX_NS else _MAX_NS
 
 
 def _time(stamp: float) -> dict[str, int]:

@@ -590,15 +590,16 @@ def _range_start(wire: list[Any], keys: Keys, rate_hz: float) -> tuple[int | Non
     set_types = {keys.key(Topic.RANGES): RangeSet, keys.key(Topic.TDOA): TdoaSet}
     sets: list[tuple[int, float]] = []  # (index, stamp) of the range and TDoA sets
     fixes: list[tuple[int, float]] = []  # (index, stamp) of the real fixes
-    for i, m in enumerate(wire):
+    for i, m in enumerate(wire):  # a stamp of no estimator period (a forged 1e308) is left out of both
         if m.channel in set_types and (st := _stamp(m, set_types[m.channel])) is not None:
-            sets.append((i, st))
+            if math.isfinite(st * rate_hz):
+                sets.append((i, st))
         elif m.channel == fix_key:
             try:
                 fix = decode(m.data, UwbFix)
             except MessageError:
                 continue
-            if fix.n_used > 0:
+            if fix.n_used > 0 and math.isfinite(fix.stamp * rate_hz):
                 fixes.append((i, fix.stamp))
     s1 = next((i for i, st in sets if st == health[1].stamp and i < health[0]), None)
     se = next((i for i, st in sets if st == first[1].fix_stamp and s1 is not None and s1 <= i < first[0]), None)

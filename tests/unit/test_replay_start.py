@@ -127,3 +127,25 @@ def test_a_fix_that_reached_a_lost_estimator_before_its_range_set_is_replayed_be
     assert s["fixes_taken_before_their_range_set"] == 1
     assert vs["matched"] == vs["recorded"] == vs["replayed"] > 50
     assert vs["max_abs_state_diff"] == 0.0
+
+
+def test_a_forged_start_fix_stamp_is_recorded_and_replayed_as_a_dropped_fix(tmp_path: Path) -> None:
+    # A fix decodes (finite) but stamps 1e308 s: no estimator period holds it (period_index overflowed),
+    # nor MCAP's uint64 ns (the recorder's writer stopped). It is recorded, and the replay drops and counts it.
+    simulate(StackConfig(), 4.0, record=tmp_path / "flight.mcap")
+    rec = read_recording(tmp_path / "flight.mcap")
+    fix_key = "uwbquad/uav0/uwb/fix"
+    health, _ = _first_stamps(tmp_path / "flight.mcap")
+    wire = [m for m in rec.messages if m.encoding == WIRE_ENCODING]
+    s1 = next(n for n, m in enumerate(wire) if m.channel == "uwbquad/uav0/uwb/ranges"
+              and decode(m.data, RangeSet).stamp == health)
+    forged = max(n for n, m in enumerate(wire[:s1]) if m.channel == fix_key)  # the start fix
+    meta = {k: v for k, v in rec.metadata.items() if k not in ("schema_version", "root", "vehicle")}
+    with McapRecorder(tmp_path / "forged.mcap", Keys(), metadata=meta, overflow="wait") as w:
+        for n, m in enumerate(wire):
+            data = encode(msgspec.structs.replace(decode(m.data, UwbFix), stamp=1e308)) if n == forged else m.data
+            w.put(m.channel, data, m.log_time / 1e9)
+    assert w.stats.raw[fix_key] == sum(m.channel == fix_key for m in wire)
+    s = replay(tmp_path / "forged.mcap").summary
+    assert s["skipped"] == {"uwb/fix/future_stamp": 1}
+    assert s["vs_recorded"]["matched"] > 30
