@@ -79,6 +79,7 @@ log = logging.getLogger(__name__)
 REPLAYED = (Topic.IMU, Topic.CMD, Topic.FIX, Topic.RANGES, Topic.TDOA, Topic.ANCHORS, Topic.ESTIMATOR_CMD,
             Topic.LINK_CMD, Topic.TRUTH, Topic.SETPOINT)
 PACE_STEP = 0.05  # s of bus time between two looks at the wall clock when paced
+FAST_STEP = 10.0  # s of bus time between two looks at `stop` when not paced (Ctrl-C ends a long --fast run)
 IDLE_SKIP = 5.0  # s: a gap with nothing to replay longer than this is skipped over (_run)
 IDLE_MARGIN = 1.0  # s of such a gap run as usual first (a dashboard sees the last messages age)
 
@@ -145,8 +146,10 @@ def _run(loop: SimLoop, end: float, time_scale: float | None, stop: threading.Ev
 
 def _pace(loop: SimLoop, end: float, time_scale: float | None, stop: threading.Event | None) -> None:
     if time_scale is None:
-        loop.run_until(end)
-        return
+        while True:
+            loop.run_until(min(end, loop.now + FAST_STEP))
+            if loop.now >= end or (stop is not None and stop.is_set()):
+                return
     t0_bus, t0_wall = loop.now, time.monotonic()
     t = loop.now
     while t < end and not (stop is not None and stop.is_set()):
@@ -283,11 +286,11 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
     end = max([start] + [t for _, t in schedule])
 
     found: _Pass | None = None
-    races = 0
+    races = passes = 0
     if recorded_health and recorded[:1] and recorded[0].estimator == EstimatorKind.RANGE_MCC:
         rcfg = _with_estimator(recorded_cfg, str(EstimatorKind.RANGE_MCC))  # the live estimator's
-        schedule, found, races = _fix_races(schedule, keys, recorded_health, lambda sched: _replay_pass(
-            sched, keys, rcfg, start, mission_start, end, None, None, None))
+        schedule, found, races, passes = _fix_races(schedule, keys, recorded_health, lambda sched: _replay_pass(
+            sched, keys, rcfg, start, mission_start, end, None, stop, None), stop)
     if found is None or found.cfg != cfg or time_scale is not None or observe is not None:
         found = _replay_pass(schedule, keys, cfg, start, mission_start, end, time_scale, stop, observe)
     for reason, n in found.drops.items():
@@ -302,7 +305,7 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
         "skipped": skipped, "cut": rec.cut, "dropped_by_recorder": rec.dropped_by_recorder,
         "fixes_before_the_recorded_start": live.fixes_before_start,
         "start_fix_taken_before_its_range_set": live.fix_moved,
-        "fixes_taken_before_their_range_set": races,
+        "fixes_taken_before_their_range_set": races, "fix_race_passes": passes,
         "reordered_as_consumed": moved, "vs_recorded": _vs_recorded(found.estimates, recorded),
     }
     if fleet:
@@ -373,13 +376,15 @@ def _health_key(h: AnchorHealthSet) -> tuple[Any, ...]:
 
 
 def _fix_races(schedule: list[tuple[Any, float]], keys: Keys, recorded: list[AnchorHealthSet],
-               run: Callable[[list[tuple[Any, float]]], _Pass]) -> tuple[list[tuple[Any, float]], _Pass, int]:
+               run: Callable[[list[tuple[Any, float]]], _Pass], stop: threading.Event | None = None,
+               ) -> tuple[list[tuple[Any, float]], _Pass, int, int]:
     """Put back the fixes that reached the live range estimator before the range set of their instant,
     published just before them (on zenoh the two race to an estimator that has just joined or is loaded;
     only a start or a re-start at a fix is changed by it, seen where the replay's AnchorHealthSets first
     differ from the recorded ones, at the set of stamp t or the next): the fix of stamp t, else the fix
     before that set, is moved before its set if the replay then agrees further on (at most
-    MAX_RACE_PASSES runs). Returns (the schedule, its run, the fixes moved)."""
+    MAX_RACE_PASSES runs; none after `stop` is set). Returns (the schedule, its run, the fixes moved, the
+    runs made)."""
     fix_key, set_keys = keys.key(Topic.FIX), (keys.key(Topic.RANGES), keys.key(Topic.TDOA))
     uwb = (fix_key, *set_keys)
 
@@ -399,7 +404,7 @@ def _fix_races(schedule: list[tuple[Any, float]], keys: Keys, recorded: list[Anc
     worst = first_mismatch(best)
     moved = 0
     passes = 1
-    while worst is not None and passes < MAX_RACE_PASSES:
+    while worst is not None and passes < MAX_RACE_PASSES and not (stop is not None and stop.is_set()):
         t = recorded[worst].stamp
         at = next((i for i, (m, _) in enumerate(schedule) if m.channel in set_keys
                    and _stamp(m, _set_type(keys, m)) == t), None)
@@ -417,13 +422,15 @@ def _fix_races(schedule: list[tuple[Any, float]], keys: Keys, recorded: list[Anc
             trial = [*schedule[:i], (schedule[j][0], schedule[i][1]), *schedule[i:j], *schedule[j + 1:]]
             p = run(trial)
             passes += 1
+            if stop is not None and stop.is_set():  # a run cut short: not evidence either way
+                break
             n = first_mismatch(p)
             if n is None or n > worst:
                 schedule, best, worst, moved, tried = trial, p, n, moved + 1, True
                 break
         if not tried:
             break
-    return schedule, best, moved
+    return schedule, best, moved, passes
 
 
 def _set_type(keys: Keys, m: Any) -> type[Any]:

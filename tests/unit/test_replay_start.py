@@ -5,6 +5,7 @@ just joined can): it starts from what the live estimator started from, and repro
 from __future__ import annotations
 
 import json
+import threading
 from pathlib import Path
 
 import msgspec
@@ -16,7 +17,7 @@ from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import AnchorHealthSet, Estimate, RangeSet, UwbFix, decode, encode
 from uwbquad.common.vocabulary import ServiceName
 from uwbquad.flight.mcap_io import WIRE_ENCODING, McapRecorder, read_recording
-from uwbquad.flight.replay import replay
+from uwbquad.flight.replay import FAST_STEP, replay
 from uwbquad.flight.sim import simulate
 from uwbquad.services.graph import build_service
 
@@ -149,3 +150,17 @@ def test_a_forged_start_fix_stamp_is_recorded_and_replayed_as_a_dropped_fix(tmp_
     s = replay(tmp_path / "forged.mcap").summary
     assert s["skipped"] == {"uwb/fix/future_stamp": 1}
     assert s["vs_recorded"]["matched"] > 30
+
+
+def test_a_stop_ends_a_fast_replay_and_its_search_for_fixes_before_their_range_set(tmp_path: Path) -> None:
+    # Ctrl-C (the CLI's stop event) ran on through every headless search pass and the whole --fast run.
+    simulate(StackConfig(), 30.0, record=tmp_path / "flight.mcap")
+    late = _late_estimator(tmp_path / "flight.mcap", tmp_path / "late.mcap", fix_first=0, blackout=(5.0, 5.4))
+    whole = replay(late)
+    assert whole.summary["fix_race_passes"] >= 2 and whole.estimates[-1, 0] > 25.0
+    stop = threading.Event()
+    stop.set()
+    cut = replay(late, stop=stop)
+    assert cut.summary["fix_race_passes"] == 1
+    assert 0 < len(cut.estimates) < len(whole.estimates)
+    assert cut.estimates[-1, 0] < FAST_STEP + 1.0  # one step run, from the recording's start
