@@ -247,7 +247,10 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
     replayed = {keys.key(t) for t in REPLAYED if not (t is Topic.ESTIMATOR_CMD and estimator is not None)}
     wire = [m for m in rec.messages if m.encoding == WIRE_ENCODING]
     if fleet:  # the chosen vehicle's own channels: the others' share no key with it
-        wire = [m for m in wire if m.channel.startswith(keys.prefix + "/")]
+        fleet_wire, wire = wire, [m for m in wire if m.channel.startswith(keys.prefix + "/")]
+        if fleet_wire and not wire:
+            raise RecordingError(f"{rec.path}: a fleet recording of {', '.join(present)} with no messages of "
+                                 f"{chosen} (only the others')")
     if not wire:
         why = "cut short before its first complete chunk" if rec.cut else "empty"
         raise RecordingError(f"{rec.path}: {why}: no messages recorded")

@@ -16,7 +16,7 @@ from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import Estimate, decode
 from uwbquad.flight import sim
 from uwbquad.flight.foxglove import FoxgloveViews
-from uwbquad.flight.mcap_io import WIRE_ENCODING, McapRecorder, read_recording
+from uwbquad.flight.mcap_io import WIRE_ENCODING, McapRecorder, config_metadata, read_recording
 from uwbquad.flight.rangelog import RecordingError
 from uwbquad.flight.replay import replay
 
@@ -165,6 +165,20 @@ def test_a_recording_with_broken_vehicle_metadata_is_one_line_naming_the_file(
     code, _, err = _cli(["replay", str(path), "--fast", "--vehicle", vehicle, "--out", str(tmp_path)], capsys)
     assert code == 2 and err.count("\n") == 1, err
     assert f"{path}: " in err and words in err, err
+
+
+def test_a_fleet_vehicle_with_no_messages_is_one_line_naming_it_not_an_empty_file(
+        fleet: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # uav2's services never ran (or crashed): the file holds uav0's and uav1's messages, not nothing.
+    path = tmp_path / "three.mcap"
+    with McapRecorder(path, [Keys("uwbquad", v) for v in (*VEHICLES, "uav2")], overflow="wait",
+                      metadata=config_metadata(grid_fleet(StackConfig(), 3))) as w:
+        for m in read_recording(fleet["path"]).messages:
+            if m.encoding == WIRE_ENCODING:
+                w.put(m.channel, m.data, m.log_time / 1e9)
+    code, _, err = _cli(["replay", str(path), "--fast", "--vehicle", "uav2", "--out", str(tmp_path)], capsys)
+    assert code == 2 and err.count("\n") == 1, err
+    assert f"{path}: a fleet recording of uav0, uav1, uav2 with no messages of uav2" in err
 
 
 def test_a_range_log_refuses_a_vehicle(tmp_path: Path) -> None:
