@@ -589,11 +589,27 @@ def _first(wire: list[Any], key: str, msg_type: type[W]) -> tuple[int, W] | None
     return None
 
 
+def _first_estimate(wire: list[Any], keys: Keys) -> tuple[int, Estimate] | None:
+    """(index, message) of the first decodable Estimate in `wire` made at or after its fix (or range set):
+    EstimatorService stamps each so; one stamped before its fix_stamp is forged or corrupt, and taking it
+    for the first would leave out every fix before its fix_stamp."""
+    key = keys.key(Topic.ESTIMATE)
+    for i, m in enumerate(wire):
+        if m.channel == key:
+            try:
+                e = decode(m.data, Estimate)
+            except MessageError:
+                continue
+            if e.fix_stamp <= e.stamp:
+                return i, e
+    return None
+
+
 def _range_start(wire: list[Any], keys: Keys, rate_hz: float) -> tuple[int | None, int | None]:
     """(index in `wire` of range_mcc's start fix, index it is to be moved from, else None) (live_start);
     (None, None) when the recorded estimator did not start as range_mcc in the recording."""
     health = _first(wire, keys.key(Topic.ANCHOR_HEALTH), AnchorHealthSet)
-    first = _first(wire, keys.key(Topic.ESTIMATE), Estimate)
+    first = _first_estimate(wire, keys)
     if health is None or first is None or first[1].estimator != EstimatorKind.RANGE_MCC:
         return None, None
     fix_key = keys.key(Topic.FIX)
@@ -635,7 +651,7 @@ def _first_fix_used(wire: list[Any], keys: Keys) -> int:
     fix of its first estimate (the start rule takes a fix and the one before it, EstimatorCore); 0 when
     nothing was estimated."""
     fix_key = keys.key(Topic.FIX)
-    first = _first(wire, keys.key(Topic.ESTIMATE), Estimate)
+    first = _first_estimate(wire, keys)
     if first is None:
         return 0
     previous = 0

@@ -164,3 +164,20 @@ def test_a_stop_ends_a_fast_replay_and_its_search_for_fixes_before_their_range_s
     assert cut.summary["fix_race_passes"] == 1
     assert 0 < len(cut.estimates) < len(whole.estimates)
     assert cut.estimates[-1, 0] < FAST_STEP + 1.0  # one step run, from the recording's start
+
+
+def test_a_forged_first_estimate_does_not_leave_out_every_fix(tmp_path: Path) -> None:
+    # The first Estimate decodes but names a fix_stamp of 1e308 s, after its own stamp (no estimator
+    # makes one so): taken for the start, every fix before it was left out and nothing matched.
+    simulate(StackConfig(), 4.0, record=tmp_path / "flight.mcap")
+    rec = read_recording(tmp_path / "flight.mcap")
+    wire = [m for m in rec.messages if m.encoding == WIRE_ENCODING]
+    first = next(n for n, m in enumerate(wire) if m.channel == "uwbquad/uav0/estimate")
+    meta = {k: v for k, v in rec.metadata.items() if k not in ("schema_version", "root", "vehicle")}
+    with McapRecorder(tmp_path / "forged.mcap", Keys(), metadata=meta, overflow="wait") as w:
+        for n, m in enumerate(wire):
+            data = encode(msgspec.structs.replace(decode(m.data, Estimate), fix_stamp=1e308)) if n == first else m.data
+            w.put(m.channel, data, m.log_time / 1e9)
+    s = replay(tmp_path / "forged.mcap").summary
+    assert s["fixes_before_the_recorded_start"] <= 1
+    assert s["vs_recorded"]["matched"] == s["vs_recorded"]["recorded"] - 1 > 30
