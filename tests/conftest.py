@@ -4,6 +4,7 @@ configs that reach it, and a key root unique to each test (so tests never hear o
 from __future__ import annotations
 
 import re
+import signal
 import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -14,6 +15,16 @@ import zenoh
 from uwbquad.common.bus.zenoh_config import make_config
 from uwbquad.common.keys import Keys
 from uwbquad.flight.inprocess import free_tcp_port
+
+
+@pytest.fixture
+def keep_signal_handlers() -> Iterator[None]:
+    """A command run in process that got as far as installing its stop handlers must not leave them in
+    pytest (use with pytest.mark.usefixtures)."""
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    yield
+    for s, handler in saved.items():
+        signal.signal(s, handler)
 
 
 @pytest.fixture

@@ -4,13 +4,13 @@ what it does and what it defaults to, outputs are checked before anything flies.
 from __future__ import annotations
 
 import argparse
-import signal
 import socket
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
+from tests.cli import run_cli
 from uwbquad.app import cli
 from uwbquad.app.cli import build_parser, main
 from uwbquad.app.endpoints import check_endpoint, host_port
@@ -22,23 +22,9 @@ from uwbquad.common.keys import Keys
 from uwbquad.flight.nodes import build_node
 from uwbquad.services.plant.service import PlantService
 
-
-@pytest.fixture(autouse=True)
-def _keep_signal_handlers() -> Iterator[None]:
-    """A command that got as far as installing its stop handlers must not leave them in pytest."""
-    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
-    yield
-    for s, handler in saved.items():
-        signal.signal(s, handler)
+pytestmark = pytest.mark.usefixtures("keep_signal_handlers")
 
 
-def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
-    """Exit code and stderr of `uwbquad argv`, whether it returns or argparse exits."""
-    try:
-        code = main(argv)
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    return code, capsys.readouterr().err
 
 
 def _walk(parser: argparse.ArgumentParser, path: str = "uwbquad") -> Iterator[tuple[str, argparse.ArgumentParser]]:
@@ -75,7 +61,7 @@ def _walk(parser: argparse.ArgumentParser, path: str = "uwbquad") -> Iterator[tu
 ])
 def test_a_command_line_mistake_is_one_line_on_stderr_and_exit_code_2(
         argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
-    code, err = _run(argv, capsys)
+    code, _, err = run_cli(argv, capsys)
     assert code == 2
     assert len(err.strip().splitlines()) == 1, err
     assert "Traceback" not in err and ".rs:" not in err and err.startswith("uwbquad")
@@ -133,7 +119,7 @@ def test_sim_refuses_an_out_path_that_is_a_file_before_flying(tmp_path: Path, ca
     monkeypatch.setattr(sim, "simulate", no_flight)
     blocker = tmp_path / "taken"
     blocker.write_text("")
-    code, err = _run(["sim", "--out", str(blocker / "sub")], capsys)
+    code, _, err = run_cli(["sim", "--out", str(blocker / "sub")], capsys)
     assert code == 2 and "--out" in err and str(blocker) in err and len(err.splitlines()) == 1
 
 
@@ -152,15 +138,15 @@ def test_bench_creates_and_checks_its_out_folder_before_flying(
     monkeypatch.setattr(module, f"run_{bench}", no_flights)
     monkeypatch.setattr(module, "report", lambda *args: "")
     out = tmp_path / "new" / "results"
-    assert _run(["bench", bench, "--out", str(out)], capsys)[0] == 0
+    assert run_cli(["bench", bench, "--out", str(out)], capsys)[0] == 0
     assert seen == [True]  # the folder exists before the first flight
     (tmp_path / "file").write_text("")
-    code, err = _run(["bench", bench, "--out", str(tmp_path / "file")], capsys)
+    code, _, err = run_cli(["bench", bench, "--out", str(tmp_path / "file")], capsys)
     assert code == 2 and "is a file" in err and seen == [True]
 
 
 def test_bench_perf_refuses_a_json_path_it_cannot_write(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    code, err = _run(["bench", "perf", "--json", str(tmp_path)], capsys)
+    code, _, err = run_cli(["bench", "perf", "--json", str(tmp_path)], capsys)
     assert code == 2 and "is a folder" in err
 
 
@@ -223,5 +209,5 @@ def test_a_node_given_no_endpoint_reaches_the_router_on_this_machine() -> None:
 
 def test_bench_perf_refuses_a_json_path_that_names_a_folder_to_be(tmp_path: Path,
                                                                   capsys: pytest.CaptureFixture[str]) -> None:
-    code, err = _run(["bench", "perf", "--json", f"{tmp_path / 'new'}/"], capsys)
+    code, _, err = run_cli(["bench", "perf", "--json", f"{tmp_path / 'new'}/"], capsys)
     assert code == 2 and "is a folder" in err and not (tmp_path / "new").exists()

@@ -4,31 +4,18 @@ anything starts; `sim --vehicles N` writes each vehicle's flight."""
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
+from tests.cli import run_cli
 from uwbquad.app.cli import main
 
-
-@pytest.fixture(autouse=True)
-def _keep_signal_handlers() -> Iterator[None]:
-    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
-    yield
-    for s, handler in saved.items():
-        signal.signal(s, handler)
+pytestmark = pytest.mark.usefixtures("keep_signal_handlers")
 
 
-def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
-    try:
-        code = main(argv)
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    return code, capsys.readouterr().err
 
 
 @pytest.fixture
@@ -55,7 +42,7 @@ def listed(tmp_path: Path) -> Path:
 ])
 def test_a_fleet_that_cannot_fly_is_one_line_and_exit_code_2(argv: list[str], words: str, listed: Path,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
-    code, err = _run([str(listed) if a == "LISTED" else a for a in argv], capsys)
+    code, _, err = run_cli([str(listed) if a == "LISTED" else a for a in argv], capsys)
     assert code == 2
     assert err.count("\n") == 1, err
     assert words in err

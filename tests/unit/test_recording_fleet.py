@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from tests.unit.test_replay import _cli, _keep_signal_handlers  # noqa: F401 (an autouse fixture, a helper)
+from tests.cli import run_cli
 from uwbquad.common.config import StackConfig, grid_fleet
 from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import Estimate, decode
@@ -25,6 +25,9 @@ VEHICLES = ("uav0", "uav1")
 # The views one wire message gives: (wire topic, view channel without the vehicle prefix) per view.
 VIEWS_OF = {Topic.TRUTH: ("/pose/true", "/tf"), Topic.ESTIMATE: ("/pose/estimate", "/tf", "/estimate"),
             Topic.FIX: ("/uwb/fix",), Topic.ANCHORS: ("/scene/anchors",), Topic.CMD: ("/cmd",)}
+
+pytestmark = pytest.mark.usefixtures("keep_signal_handlers")
+
 
 
 @pytest.fixture(scope="module")
@@ -111,10 +114,10 @@ def test_replaying_one_vehicle_reproduces_its_recorded_estimates_exactly(fleet: 
 def test_sim_record_of_a_fleet_then_replay_of_a_vehicle_on_the_command_line(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "f.mcap"
-    code, out, _ = _cli(["sim", "--vehicles", "2", "--seconds", "3", "--out", str(tmp_path / "sim"),
+    code, out, _ = run_cli(["sim", "--vehicles", "2", "--seconds", "3", "--out", str(tmp_path / "sim"),
                          "--record", str(path)], capsys)
     assert code == 0 and f"and {path}" in out
-    code, out, _ = _cli(["replay", str(path), "--fast", "--vehicle", "uav0", "--out", str(tmp_path / "r")], capsys)
+    code, out, _ = run_cli(["replay", str(path), "--fast", "--vehicle", "uav0", "--out", str(tmp_path / "r")], capsys)
     assert code == 0
     assert "estimates with range_mcc for uav0" in out and "largest difference 0 m" in out
 
@@ -127,7 +130,7 @@ def test_a_fleet_replay_without_a_known_vehicle_is_one_line_naming_the_vehicles(
         fleet: dict[str, Any], vehicle: str | None, words: str, tmp_path: Path,
         capsys: pytest.CaptureFixture[str]) -> None:
     argv = ["replay", str(fleet["path"]), "--fast", "--out", str(tmp_path)]
-    code, _, err = _cli(argv + (["--vehicle", vehicle] if vehicle else []), capsys)
+    code, _, err = run_cli(argv + (["--vehicle", vehicle] if vehicle else []), capsys)
     assert code == 2
     assert err.count("\n") == 1, err
     assert words.replace("FILE", str(fleet["path"])) in err
@@ -138,7 +141,7 @@ def test_a_one_vehicle_recording_takes_its_own_id_and_refuses_another(tmp_path: 
     path = tmp_path / "one.mcap"
     sim.simulate(StackConfig(), 3.0, record=path)
     assert replay(path, vehicle="uav0").summary == replay(path).summary
-    code, _, err = _cli(["replay", str(path), "--fast", "--vehicle", "uav1", "--out", str(tmp_path)], capsys)
+    code, _, err = run_cli(["replay", str(path), "--fast", "--vehicle", "uav1", "--out", str(tmp_path)], capsys)
     assert code == 2 and err.count("\n") == 1
     assert f"--vehicle uav1: {path} records only uav0" in err
 
@@ -162,7 +165,7 @@ def test_a_recording_with_broken_vehicle_metadata_is_one_line_naming_the_file(
     with McapRecorder(path, [Keys("uwbquad", v) for v in VEHICLES], metadata=metadata):
         pass
     vehicle = "uav7" if "uav7" in words else "uav0"
-    code, _, err = _cli(["replay", str(path), "--fast", "--vehicle", vehicle, "--out", str(tmp_path)], capsys)
+    code, _, err = run_cli(["replay", str(path), "--fast", "--vehicle", vehicle, "--out", str(tmp_path)], capsys)
     assert code == 2 and err.count("\n") == 1, err
     assert f"{path}: " in err and words in err, err
 
@@ -176,7 +179,7 @@ def test_a_fleet_vehicle_with_no_messages_is_one_line_naming_it_not_an_empty_fil
         for m in read_recording(fleet["path"]).messages:
             if m.encoding == WIRE_ENCODING:
                 w.put(m.channel, m.data, m.log_time / 1e9)
-    code, _, err = _cli(["replay", str(path), "--fast", "--vehicle", "uav2", "--out", str(tmp_path)], capsys)
+    code, _, err = run_cli(["replay", str(path), "--fast", "--vehicle", "uav2", "--out", str(tmp_path)], capsys)
     assert code == 2 and err.count("\n") == 1, err
     assert f"{path}: a fleet recording of uav0, uav1, uav2 with no messages of uav2" in err
 

@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import json
 import re
-import signal
-from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -16,7 +14,7 @@ from typing import Any
 import msgspec
 import pytest
 
-from uwbquad.app.cli import main
+from tests.cli import run_cli
 from uwbquad.common.config import StackConfig
 from uwbquad.common.keys import Keys
 from uwbquad.common.messages import SCHEMA_VERSION, Estimate, decode, encode
@@ -29,12 +27,7 @@ from uwbquad.flight.sim import simulate
 LIAS = Path(__file__).resolve().parents[1] / "data" / "lias"
 
 
-@pytest.fixture(autouse=True)
-def _keep_signal_handlers() -> Iterator[None]:
-    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
-    yield
-    for s, handler in saved.items():
-        signal.signal(s, handler)
+pytestmark = pytest.mark.usefixtures("keep_signal_handlers")
 
 
 @pytest.fixture(scope="module")
@@ -50,13 +43,6 @@ def lias_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
                         tmp_path_factory.mktemp("lias") / "log")
 
 
-def _cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
-    try:
-        code = main(argv)
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def test_replay_with_the_recorded_estimator_reproduces_the_recorded_estimates(flight: Path) -> None:
@@ -75,7 +61,7 @@ def test_replay_with_the_recorded_estimator_reproduces_the_recorded_estimates(fl
 
 def test_replay_with_another_estimator_is_a_different_evaluated_run(flight: Path, tmp_path: Path,
                                                                     capsys: pytest.CaptureFixture[str]) -> None:
-    code, out, _ = _cli(["replay", str(flight), "--fast", "--estimator", "kf", "--out", str(tmp_path)], capsys)
+    code, out, _ = run_cli(["replay", str(flight), "--fast", "--estimator", "kf", "--out", str(tmp_path)], capsys)
     assert code == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["estimator"] == "kf" and summary["recorded_estimator"] == StackConfig().estimator.kind
@@ -181,7 +167,7 @@ def test_a_recording_of_another_message_schema_is_refused_in_one_line_naming_it(
     path = tmp_path / "old.mcap"
     with McapRecorder(path, Keys(), metadata={"schema_version": "3"}):
         pass
-    code, _, err = _cli(["replay", str(path), "--fast", "--out", str(tmp_path / "out")], capsys)
+    code, _, err = run_cli(["replay", str(path), "--fast", "--out", str(tmp_path / "out")], capsys)
     assert code == 2 and len(err.strip().splitlines()) == 1
     assert f"{path}: recorded with message schema 3; this uwbquad reads schema {SCHEMA_VERSION} only" in err
 
@@ -206,7 +192,7 @@ def test_replay_of_the_lias_range_log_prints_the_error_against_motion_capture(
         kind: str, lias_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     # The stack's default estimator needs no --estimator.
     choose = [] if kind == StackConfig().estimator.kind else ["--estimator", kind]
-    code, out, _ = _cli(["replay", str(lias_log), "--fast", *choose, "--out", str(tmp_path)], capsys)
+    code, out, _ = run_cli(["replay", str(lias_log), "--fast", *choose, "--out", str(tmp_path)], capsys)
     assert code == 0
     rmse, median, p95, n = _lias_numbers(out, "against the recorded truth")
     assert (rmse, median, p95) == pytest.approx(LIAS_PINNED[kind], abs=0.005)
@@ -238,7 +224,7 @@ def test_a_replay_that_gives_no_estimate_says_why_on_the_command_line(lias_log: 
                                                                       capsys: pytest.CaptureFixture[str]) -> None:
     stack = tmp_path / "stack.json"
     stack.write_text("{}")  # the stack's own tuning: range_mcc cannot start on these uncalibrated ranges
-    code, out, _ = _cli(["replay", str(lias_log), "--fast", "--config", str(stack), "--out", str(tmp_path / "o")],
+    code, out, _ = run_cli(["replay", str(lias_log), "--fast", "--config", str(stack), "--out", str(tmp_path / "o")],
                         capsys)
     assert code == 0 and "uwbquad replay: 0 estimates with range_mcc" in out
     assert "uwbquad replay: no estimate: range_mcc never started from the" in out
@@ -285,7 +271,7 @@ def _ranges(n: int = 40, extra: str = "") -> str:
 def test_a_bad_range_log_is_one_line_naming_the_file(files: tuple[str | None, str | None], expected: str,
                                                      tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     folder = _log(tmp_path / "log", *files)
-    code, _, err = _cli(["replay", str(folder), "--fast", "--out", str(tmp_path / "out")], capsys)
+    code, _, err = run_cli(["replay", str(folder), "--fast", "--out", str(tmp_path / "out")], capsys)
     assert code == 2
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert expected in err and str(folder) in err
@@ -294,7 +280,7 @@ def test_a_bad_range_log_is_one_line_naming_the_file(files: tuple[str | None, st
 def test_an_unknown_file_format_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bad = tmp_path / "flight.bag"
     bad.write_bytes(b"#ROSBAG V2.0\n")
-    code, _, err = _cli(["replay", str(bad), "--fast", "--out", str(tmp_path / "out")], capsys)
+    code, _, err = run_cli(["replay", str(bad), "--fast", "--out", str(tmp_path / "out")], capsys)
     assert code == 2 and err.strip() == f"uwbquad replay: error: {bad}: unknown format (expected an MCAP " \
         "recording or a range-log folder with anchors.csv and ranges.csv or tdoa.csv, optional truth.csv)"
 
@@ -307,7 +293,7 @@ def test_an_mcap_file_of_another_program_is_refused(tmp_path: Path, capsys: pyte
         w = Writer(f)
         w.start()
         w.finish()
-    code, _, err = _cli(["replay", str(path), "--fast", "--out", str(tmp_path / "out")], capsys)
+    code, _, err = run_cli(["replay", str(path), "--fast", "--out", str(tmp_path / "out")], capsys)
     assert code == 2 and "not a uwbquad recording" in err and len(err.strip().splitlines()) == 1
 
 
@@ -320,7 +306,7 @@ def test_a_partly_broken_range_log_replays_what_is_valid_and_says_what_it_skippe
         extra: str, reason: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     truth = "stamp,x,y,z\n0,5,5,1\n10,5,5,1\n"
     folder = _log(tmp_path / "log", ANCHORS, _ranges(extra=extra), truth)
-    code, out, _ = _cli(["replay", str(folder), "--fast", "--out", str(tmp_path / "out")], capsys)
+    code, out, _ = run_cli(["replay", str(folder), "--fast", "--out", str(tmp_path / "out")], capsys)
     assert code == 0
     assert f"skipped 1 invalid entries: 1 {reason}" in out
     assert f"{folder / 'ranges.csv'}:86" in out  # the skipped line: after the header and 21 rounds of 4
@@ -334,7 +320,7 @@ def test_a_cut_mcap_recording_replays_its_complete_chunks(flight: Path, tmp_path
     data = flight.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) * 2 // 3])
-    code, out, _ = _cli(["replay", str(cut), "--fast", "--out", str(tmp_path / "out")], capsys)
+    code, out, _ = run_cli(["replay", str(cut), "--fast", "--out", str(tmp_path / "out")], capsys)
     assert code == 0
     assert "the recording is cut short" in out
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
