@@ -334,11 +334,9 @@ def _recorded(cfg: StackConfig, vehicle: str | None) -> StackConfig:
     configuration (StackConfig.fleet()), a one-vehicle recording."""
     if vehicle is None:
         return cfg
-    fleet = cfg.fleet()
-    for vcfg in fleet:
-        if vcfg.vehicle == vehicle:
-            return vcfg
-    raise ConfigError(f"--vehicle {vehicle}: the configuration flies {', '.join(v.vehicle for v in fleet)}")
+    if (vcfg := cfg.vehicle_config(vehicle)) is not None:
+        return vcfg
+    raise ConfigError(f"--vehicle {vehicle}: the configuration flies {', '.join(v.vehicle for v in cfg.fleet())}")
 
 
 def _open_eagerly(conf: Any, stop: Any) -> Any:

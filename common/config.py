@@ -535,6 +535,10 @@ class StackConfig:
                 controller=replace(self.controller, reference=v.setpoint)))
         return tuple(out)
 
+    def vehicle_config(self, vehicle: str) -> StackConfig | None:
+        """The configuration of fleet vehicle `vehicle` (fleet()), None when the fleet has no such id."""
+        return next((vcfg for vcfg in self.fleet() if vcfg.vehicle == vehicle), None)
+
 
 # Cells of a generated grid keep this far (m) inside the room's box: the anchors' edges give poor fixes.
 GRID_INSET = 1.0

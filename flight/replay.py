@@ -334,9 +334,8 @@ def _vehicle_config(cfg: StackConfig, vehicle: str, whose: str) -> StackConfig:
     whose: the error's start ("<file>: its recorded configuration's")."""
     if not cfg.vehicles:
         return cfg
-    for vcfg in cfg.fleet():
-        if vcfg.vehicle == vehicle:
-            return vcfg
+    if (vcfg := cfg.vehicle_config(vehicle)) is not None:
+        return vcfg
     raise RecordingError(f"{whose} vehicles ({', '.join(v.id for v in cfg.vehicles)}) do not "
                          f"include the recorded vehicle {vehicle}")
 
