@@ -319,19 +319,7 @@ class BusCore(Bus):
         if stamp < now - self._max_age:
             self._drop(sub.topic, "stale_stamp", f"{key}: stamp {stamp:.6f} s, now {now:.6f} s")
             return
-        # The common case of _sequence_ok inline (the next seq of a publisher heard lately): one call
-        # less for each of the ~460 deliveries per vehicle and second.
-        publisher = (key, msg.boot)
-        table = sub.publishers
-        state = table.get(publisher)
-        if state is not None and 0 < msg.seq - state.last <= SEQ_WINDOW and now - state.heard <= self._max_age:
-            state.candidate = None
-            state.last = msg.seq
-            state.heard = now
-            if len(table) > 1:  # re-inserted last: the dict's order is recency
-                del table[publisher]
-                table[publisher] = state
-        elif not self._sequence_ok(sub, key, msg, now):
+        if not self._sequence_ok(sub, key, msg, now):
             return
         self.delivered += 1
         try:

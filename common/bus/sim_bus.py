@@ -250,10 +250,6 @@ class SimLoop:
         counter = self._counter
         due: list[tuple[SimBus, Subscription]] = []  # zero delay: delivered now, in route order
         for bus, sub in self._route(key):
-            if sub.link.ideal:  # BusCore._arrive's ideal case, one call less per delivery
-                bus.received += 1
-                due.append((bus, sub))
-                continue
             delay = bus._arrive(sub)
             if delay is None:
                 continue
