@@ -37,6 +37,7 @@ from uwbquad.app.endpoints import endpoints_of, host_port
 from uwbquad.app.manifest import MachineManifest
 from uwbquad.app.stopping import STOP_SIGNALS, StopRequest
 from uwbquad.common.bus.base import check_time
+from uwbquad.common.bus.bundle import bundle_key, flatten
 from uwbquad.common.bus.zenoh_bus import ZenohBus
 from uwbquad.common.bus.zenoh_config import RECONNECT, make_config
 from uwbquad.common.config import StackConfig
@@ -367,8 +368,7 @@ def up(cfg: StackConfig, config_path: Path | None, machine: MachineManifest, rou
             if router is None:
                 return _stopped_code(stop)
             stack.callback(router.close)
-            last_seen = _Latest(router, {(topic, v.vehicle): Keys(v.root, v.vehicle).key(topic)
-                                         for v in cfg.fleet() for topic in RESUMES_FROM.values()})
+            last_seen = _Latest(router, [Keys(v.root, v.vehicle) for v in cfg.fleet()], list(RESUMES_FROM.values()))
             stack.callback(last_seen.close)
         if machine.dashboard:
             check_port_free(machine.dashboard_host, machine.dashboard_port, what="dashboard", flag="--port")
@@ -452,17 +452,25 @@ def _await_ready(children: dict[str, subprocess.Popen[bytes]], read_end: int, st
 
 
 class _Latest:
-    """The newest payload of each (topic, vehicle), seen by `up`'s own router session (kept as bytes:
-    the zenoh callback does no work), for a restarted node to resume from."""
+    """The newest payload of each (topic, vehicle), seen by `up`'s own router session on the vehicles'
+    keys and in fleet bundles (kept as bytes: the zenoh callback only unpacks), for a restarted node to
+    resume from."""
 
-    def __init__(self, session: zenoh.Session, keys: dict[tuple[Topic, str], str]) -> None:
+    def __init__(self, session: zenoh.Session, fleet: Sequence[Keys], topics: Sequence[Topic]) -> None:
         self.payloads: dict[tuple[Topic, str], bytes] = {}
-        self._subs = [session.declare_subscriber(key, self._keeper(what)) for what, key in keys.items()]
+        self._wanted = {keys.key(topic): (topic, keys.vehicle) for keys in fleet for topic in topics}
+        bundles = {bundle_key(keys.root, topic.value) for keys in fleet for topic in topics}
+        self._subs = [session.declare_subscriber(key, self._keep) for key in (*self._wanted, *sorted(bundles))]
 
-    def _keeper(self, what: tuple[Topic, str]) -> Callable[[zenoh.Sample], None]:
-        def keep(sample: zenoh.Sample) -> None:
-            self.payloads[what] = sample.payload.to_bytes()
-        return keep
+    def _keep(self, sample: zenoh.Sample) -> None:
+        try:
+            messages = flatten(str(sample.key_expr), sample.payload.to_bytes())
+        except MessageError:
+            return  # a malformed bundle holds nothing to resume from
+        for key, payload in messages:
+            what = self._wanted.get(key)
+            if what is not None:
+                self.payloads[what] = payload
 
     def of(self, topic: Topic) -> dict[str, bytes]:
         """Vehicle id -> the newest payload of `topic` from it."""

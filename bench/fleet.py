@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from uwbquad.bench.paper import json_safe
+from uwbquad.common.bus.bundle import bundle_key, flatten
 from uwbquad.common.config import StackConfig, grid_fleet
 from uwbquad.common.constraints import VEHICLES
 from uwbquad.common.errors import ConfigError
@@ -163,7 +164,7 @@ def measure_zenoh(n: int, window: float = WINDOW, cfg: StackConfig | None = None
                                      "--vehicles", str(n), "--epoch", repr(epoch),
                                      "--mission-start", repr(mission_start)], env=env) for name in SERVICE_NAMES}
     ranges: list[tuple[str, bytes]] = []
-    cmds: list[tuple[float, bytes]] = []
+    cmds: list[tuple[float, str, bytes]] = []
     health: list[tuple[str, bytes]] = []
     lock = threading.Lock()
     window_open = threading.Event()
@@ -180,13 +181,14 @@ def measure_zenoh(n: int, window: float = WINDOW, cfg: StackConfig | None = None
 
             def on_cmd(sample: zenoh.Sample) -> None:
                 if window_open.is_set():
-                    item = (time.time() - epoch, sample.payload.to_bytes())
+                    item = (time.time() - epoch, str(sample.key_expr), sample.payload.to_bytes())
                     with lock:
                         cmds.append(item)
 
-            subs = [session.declare_subscriber(f"{root}/*/uwb/ranges", keep(ranges)),
-                    session.declare_subscriber(f"{root}/*/cmd", on_cmd),
-                    session.declare_subscriber(f"{root}/*/health/*", keep(health))]
+            # Each topic on every vehicle's key and in the fleet processes' bundles (common/bus/bundle.py).
+            subs = [session.declare_subscriber(key, callback) for topic, callback in
+                    (("uwb/ranges", keep(ranges)), ("cmd", on_cmd), ("health/*", keep(health)))
+                    for key in (f"{root}/*/{topic}", bundle_key(root, topic))]
             opens = mission_start + WARM_UP
             time.sleep(max(0.0, opens - time.time()))
             cpu0 = {name: _cpu_ticks(p.pid) for name, p in {**procs, "router": router}.items()}
@@ -215,7 +217,7 @@ def measure_zenoh(n: int, window: float = WINDOW, cfg: StackConfig | None = None
     span = t1 - t0
     # (a) missed periods: per vehicle, gaps between consecutive RangeSet stamps.
     stamps: dict[str, list[float]] = {}
-    for key, payload in ranges:
+    for key, payload in unbundled(ranges):
         stamps.setdefault(key, []).append(decode(payload, RangeSet).stamp)
     missed = 0
     for series in stamps.values():
@@ -223,17 +225,18 @@ def measure_zenoh(n: int, window: float = WINDOW, cfg: StackConfig | None = None
         missed += int(np.sum(np.round(gaps[gaps > MISSED_GAP]) - 1))
     missed += sum(1 for v in fleet_cfg.fleet() if f"{root}/{v.vehicle}/uwb/ranges" not in stamps) * int(span / period)
     latencies, computed = [], []
-    for arrival, payload in cmds:
-        cmd = decode(payload, Command)
-        if cmd.fix_stamp >= 0:
-            latencies.append(arrival - cmd.fix_stamp)
-            computed.append(cmd.stamp - cmd.fix_stamp)
+    for arrival, key, bundled in cmds:
+        for _, payload in unbundled([(key, bundled)]):
+            cmd = decode(payload, Command)
+            if cmd.fix_stamp >= 0:
+                latencies.append(arrival - cmd.fix_stamp)
+                computed.append(cmd.stamp - cmd.fix_stamp)
     lat = np.array(latencies) * 1e3 if latencies else np.array([math.nan])
     comp = np.array(computed) * 1e3 if computed else np.array([math.nan])
     # (c) published messages per second: each bus's counter, first and last health of the window.
     first: dict[str, ServiceHealth] = {}
     last: dict[str, ServiceHealth] = {}
-    for key, payload in health:
+    for key, payload in unbundled(health):
         h = decode(payload, ServiceHealth)
         first.setdefault(key, h)
         last[key] = h
@@ -243,6 +246,11 @@ def measure_zenoh(n: int, window: float = WINDOW, cfg: StackConfig | None = None
     return ZenohStep(n, span, n * int(span / period), missed, len(ranges), float(np.percentile(lat, 50)),
                      float(np.percentile(lat, 99)), float(np.percentile(comp, 99)), len(latencies), cpu, float(rate),
                      1e3 * period)
+
+
+def unbundled(samples: list[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
+    """(key, payload) of every message of `samples`, a bundle's entries each under its own key."""
+    return [message for key, payload in samples for message in flatten(key, payload)]
 
 
 def measure_sim(n: int, seconds: float = 10.0, cfg: StackConfig | None = None,

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from uwbquad.common.constraints import (
+    BUNDLE_WINDOW,
     CLOCK_SKEW,
     COUNT,
     FALSE_ALARM,
@@ -381,11 +382,17 @@ class BusConfig:
     max_future: float = 1.0     # s: a stamp further ahead of the receiver's clock is rejected
     max_age: float = 10.0       # s: a stamp older than this is rejected
     health_period: float = 1.0  # s between ServiceHealth publications
+    # A fleet process puts each topic's messages as bundles (common/bus/bundle.py), gathered over at
+    # most bundle_window s (0: one pass of its thread); off: one put per message, on each vehicle's key
+    # (for foreign subscribers to those keys).
+    bundle: bool = True
+    bundle_window: float = 0.005
 
     def __post_init__(self) -> None:
         POSITIVE.check("bus.max_future", self.max_future)
         POSITIVE.check("bus.max_age", self.max_age)
         HEALTH_PERIOD.check("bus.health_period", self.health_period)
+        BUNDLE_WINDOW.check("bus.bundle_window", self.bundle_window)
 
 
 @dataclass(frozen=True)

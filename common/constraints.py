@@ -156,6 +156,8 @@ PROCESS_VARIANCE = Constraint("process noise variance", ge=0.0, le=1e6)
 # The propagation matrices grow as substeps squared (20000: 89 GiB); 200 is 20x the default 1 kHz.
 SUBSTEPS = Constraint("integration substeps per publication", ge=1, le=200, integer=True)
 HEALTH_PERIOD = Constraint("health period", unit="s", ge=0.01, le=60.0)
+# s a fleet process holds what it publishes to bundle it (common/bus/bundle.py): each hop's added delay.
+BUNDLE_WINDOW = Constraint("bundle window", unit="s", ge=0.0, le=0.05)
 NOISE_STD = Constraint("noise standard deviation", ge=0.0, le=100.0)
 TIMEOUT = Constraint("timeout", unit="s", gt=0.0, le=60.0)
 WINDOW = Constraint("window length (samples)", ge=0, le=99, integer=True)

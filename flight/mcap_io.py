@@ -48,6 +48,7 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from uwbquad.common.bus.bundle import bundle_key, unpack
 from uwbquad.common.config import StackConfig
 from uwbquad.common.errors import ConfigError, MessageError
 from uwbquad.common.keys import Keys, Topic
@@ -409,21 +410,37 @@ def record_session(session: Any, cfg: StackConfig, path: str | Path, stop: threa
     """Record every payload on cfg's vehicle keys (every vehicle's, cfg listing vehicles: a fleet's
     recording) heard by zenoh `session` into `path` until `stop` is set; the file is closed cleanly then
     (and on any error). Log times are bus time, (wall - epoch) * time_scale, the stack's clock
-    (ZenohBus). on_ready: called once the subscribers are declared."""
+    (ZenohBus). A fleet process's bundles (common/bus/bundle.py) are recorded as their entries, each on
+    its vehicle's key, as with bundling off; a malformed one is kept as it came, on its bundle key.
+    on_ready: called once the subscribers are declared."""
     import time
 
     fleet = [Keys(v.root, v.vehicle) for v in cfg.fleet()]
     with McapRecorder(path, fleet, metadata=config_metadata(cfg)) as recorder:
         put = recorder.put
+        prefixes = {keys.prefix for keys in fleet}
 
         def on_sample(sample: Any) -> None:  # zenoh's thread: enqueue only
             put(str(sample.key_expr), sample.payload.to_bytes(), (time.time() - epoch) * time_scale)
+
+        def on_bundle(sample: Any) -> None:  # zenoh's thread: unpack and enqueue only
+            key, payload, t = str(sample.key_expr), sample.payload.to_bytes(), (time.time() - epoch) * time_scale
+            try:
+                entries = unpack(key, payload)
+            except MessageError:
+                put(key, payload, t)
+                return
+            for prefix, inner, data in entries:
+                if prefix in prefixes:  # another fleet's vehicles under this root are not this recording's
+                    put(inner, data, t)
 
         subscribers = []
         try:
             for keys in fleet:
                 subscribers.append(session.declare_subscriber(f"{keys.prefix}/**", on_sample))
                 log.info("recording %s/** to %s; Ctrl-C stops", keys.prefix, path)
+            for root in sorted({keys.root for keys in fleet}):
+                subscribers.append(session.declare_subscriber(bundle_key(root, "**"), on_bundle))
             if on_ready is not None:
                 on_ready()
             stop.wait()

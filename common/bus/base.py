@@ -190,6 +190,24 @@ class Subscription:
         return {p: s.last for p, s in self.publishers.items()}
 
 
+def key_matches(expr: str, key: str) -> bool:
+    """Whether zenoh key expression `expr` ("*" one chunk, "**" any number) matches `key`."""
+    if "*" not in expr:
+        return expr == key
+    return _match(expr.split("/"), key.split("/"))
+
+
+def _match(expr: list[str], key: list[str]) -> bool:
+    if not expr:
+        return not key
+    head = expr[0]
+    if head == "**":
+        return any(_match(expr[1:], key[i:]) for i in range(len(key) + 1))
+    if not key:
+        return False
+    return (head == "*" or head == key[0]) and _match(expr[1:], key[1:])
+
+
 def check_time(name: str, value: float) -> None:
     """Refuse a clock setting (epoch, mission start; s) that is not a finite number."""
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):

@@ -28,7 +28,15 @@ from typing import Any
 
 import numpy as np
 
-from uwbquad.common.bus.base import CALL, BusCore, LivelinessCallback, Subscription, TimerCallback, check_time
+from uwbquad.common.bus.base import (
+    CALL,
+    BusCore,
+    LivelinessCallback,
+    Subscription,
+    TimerCallback,
+    check_time,
+    key_matches,
+)
 from uwbquad.common.bus.links import stable_hash
 from uwbquad.common.config import BusConfig, LinkConfig
 from uwbquad.common.errors import ConfigError
@@ -38,24 +46,6 @@ from uwbquad.common.messages import Message
 # A heap entry: (time s, FIFO counter, function, arguments).
 _Event = tuple[float, int, Callable[..., None], tuple[Any, ...]]
 LIVELINESS = "alive"  # the "topic" under which failing liveliness callbacks are counted
-
-
-def key_matches(expr: str, key: str) -> bool:
-    """Whether zenoh key expression `expr` ("*" one chunk, "**" any number) matches `key`."""
-    if "*" not in expr:
-        return expr == key
-    return _match(expr.split("/"), key.split("/"))
-
-
-def _match(expr: list[str], key: list[str]) -> bool:
-    if not expr:
-        return not key
-    head = expr[0]
-    if head == "**":
-        return any(_match(expr[1:], key[i:]) for i in range(len(key) + 1))
-    if not key:
-        return False
-    return (head == "*" or head == key[0]) and _match(expr[1:], key[1:])
 
 
 class _Timer:

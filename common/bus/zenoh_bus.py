@@ -13,7 +13,16 @@ and does all decoding, callbacks and publishing, so service code is single-threa
 A fleet in one process (`share=`): the buses of one service for many vehicles share the first one's
 session, receive queue, timer heap and thread of control; each is a view with its own Keys, sequence
 numbers, boot id, links, counters and liveliness token. Queue items carry the view they are for, so one
-spin() runs every vehicle's callbacks and timers, in the order they fall due.
+spin() runs every vehicle's callbacks and timers, in the order they fall due. What a fleet's views
+publish from spin()'s thread is put as one bundle per topic (common/bus/bundle.py) at the end of the
+pass (one received sample, or the timers due), and every bus unpacks the bundles of the keys it
+subscribes to: a fleet costs a put and a wake-up per topic and pass, not per vehicle and message.
+After timers, a pass is held open while another timer falls due within BusConfig.bundle_window s:
+the tags range in turn (services/uwb/service.py), so each uwb timer pass holds one tag's ranges, and
+without the window the chain from ranges to commands stayed at one put per vehicle. The chain's
+later hops are driven by what they receive, so a bundle in gives a bundle out, with no wait. A
+key is published on one path only (bundled from the spin thread, or put at once from any other
+thread), so its messages keep their order.
 
 Publishers use CongestionControl.BLOCK: all message loss is meant to come from the link emulation,
 where it is drawn, counted and reproducible. DROP silently lost about half of a flood when we
@@ -36,10 +45,19 @@ from typing import Any
 
 import zenoh
 
-from uwbquad.common.bus.base import CALL, BusCore, LivelinessCallback, Subscription, TimerCallback, check_time
+from uwbquad.common.bus.base import (
+    CALL,
+    BusCore,
+    LivelinessCallback,
+    Subscription,
+    TimerCallback,
+    check_time,
+    key_matches,
+)
+from uwbquad.common.bus.bundle import MAX_BUNDLE_BYTES, batches, bundle_key, pack, unpack
 from uwbquad.common.bus.zenoh_config import make_config
 from uwbquad.common.config import BusConfig, LinkConfig, StackConfig
-from uwbquad.common.errors import ConfigError
+from uwbquad.common.errors import ConfigError, MessageError
 from uwbquad.common.keys import Keys, Topic
 from uwbquad.common.messages import Message, ServiceHealth
 
@@ -53,10 +71,57 @@ MAX_QUEUE = 4096              # samples waiting for the service thread
 MAX_QUEUE_BYTES = 16 * 2**20  # their payload bytes
 MAX_DELAYED = 65536           # deliveries held back by link delays (a flood on a delayed link)
 LIVELINESS = "alive"
+BUNDLE = "bundle"  # the "topic" under which refused bundles are counted
+MAX_ROUTES = 4096  # inner keys whose subscriptions a fleet remembers (forged topic names cannot grow it further)
 
-# Queue items: (bus, subscription, receipt bus time, key, payload) for samples; (bus, None, what, fn,
-# args) for work to run in the service thread; None to wake spin.
+# Queue items: (bus, subscription, receipt bus time, key, payload) for samples, the subscription being
+# _BUNDLE_SUB for a bundle; (bus, None, what, fn, args) for work to run in the service thread; None to
+# wake spin.
 _Item = tuple[Any, Any, Any, Any, Any] | None
+_BUNDLE_SUB = object()
+
+
+class _Fleet:
+    """What the buses of one process's fleet share for bundling (module docstring): its members by
+    vehicle prefix, the thread running spin(), the outbox (bus, key, payload) with the bus time `due`
+    it must be put by, and the routes from an inner key of a bundle to the members' subscriptions."""
+
+    __slots__ = ("bundle_keys", "due", "members", "outbox", "owner", "routes", "spinner")
+
+    def __init__(self, owner: ZenohBus) -> None:
+        self.owner = owner
+        self.members: dict[str, list[ZenohBus]] = {}
+        self.spinner: int | None = None
+        self.outbox: list[tuple[ZenohBus, str, bytes]] = []
+        self.due = 0.0
+        self.bundle_keys: set[str] = set()  # bundle key expressions subscribed to
+        self.routes: dict[str, list[tuple[ZenohBus, Subscription]]] = {}
+
+    def join(self, bus: ZenohBus) -> None:
+        self.members.setdefault(bus.keys.prefix, []).append(bus)
+        self.routes.clear()
+
+    def leave(self, bus: ZenohBus) -> None:
+        buses = self.members.get(bus.keys.prefix, [])
+        if bus in buses:
+            buses.remove(bus)
+        self.routes.clear()
+
+    @property
+    def batching(self) -> bool:
+        """Whether publishes from the spin thread are bundled: several vehicles, and bundling on."""
+        return self.owner.bus_cfg.bundle and sum(map(len, self.members.values())) > 1
+
+    def route(self, prefix: str, key: str) -> list[tuple[ZenohBus, Subscription]]:
+        """The open subscriptions of this process's bus for vehicle `prefix` that match `key`."""
+        route = self.routes.get(key)
+        if route is None:
+            route = [(bus, sub) for bus in self.members.get(prefix, ()) for sub in bus._subs
+                     if key_matches(sub.key, key)]
+            if len(self.routes) >= MAX_ROUTES:
+                self.routes.clear()
+            self.routes[key] = route
+        return route
 
 
 class _Timer:
@@ -111,6 +176,7 @@ class ZenohBus(BusCore):
         self._heap: list[tuple[float, int, Callable[..., None], tuple[Any, ...]]] = (
             [] if share is None else share._heap)
         self._counter: itertools.count[int] = itertools.count() if share is None else share._counter
+        self._fleet: _Fleet = _Fleet(self) if share is None else share._fleet
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._closed = False
@@ -123,6 +189,7 @@ class ZenohBus(BusCore):
         self.session: zenoh.Session = session if session is not None else zenoh.open(conf if conf is not None
                                                                        else make_config())
         try:
+            self._fleet.join(self)
             self._token = self.session.liveliness().declare_token(keys.key(Topic.ALIVE, service))
             self._start()
         except BaseException:
@@ -194,6 +261,15 @@ class ZenohBus(BusCore):
             super().publish(topic, msg, service=service)
 
     def _send(self, key: str, payload: bytes) -> None:
+        fleet = self._fleet
+        if fleet.spinner == threading.get_ident() and fleet.batching:
+            if not fleet.outbox:
+                fleet.due = self.now() + fleet.owner.bus_cfg.bundle_window
+            fleet.outbox.append((self, key, payload))  # put by fleet.due (_flush)
+            return
+        self._put(key, payload)
+
+    def _put(self, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)
         if pub is None:
             pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -201,17 +277,32 @@ class ZenohBus(BusCore):
         pub.put(payload)
 
     def _declare(self, sub: Subscription) -> None:
+        sub.handle = self.session.declare_subscriber(sub.key, self._enqueuer(sub, sub.topic, sub.max_bytes))
+        self._handles.append(sub.handle)
+        self._fleet.routes.clear()
+        if self.bus_cfg.bundle:
+            self._fleet.owner._declare_bundle(bundle_key(self.keys.root, sub.key[len(self.keys.prefix) + 1:]))
+
+    def _declare_bundle(self, expr: str) -> None:
+        """Hear the bundles on key expression `expr` (once per fleet); they are counted on this bus."""
+        fleet = self._fleet
+        if expr not in fleet.bundle_keys:
+            fleet.bundle_keys.add(expr)
+            self._handles.append(self.session.declare_subscriber(expr, self._enqueuer(_BUNDLE_SUB, BUNDLE,
+                                                                                      MAX_BUNDLE_BYTES)))
+
+    def _enqueuer(self, sub: Any, name: str, max_bytes: int) -> Callable[[zenoh.Sample], None]:
+        """The zenoh callback of `sub`: queue each sample for spin(), unless it is over `max_bytes`
+        or the queue is full (refusals counted under `name`)."""
         put = self._queue.put
         now = self.now
-
         lock = self._backlog_lock
         refused = self._refused
-        name = sub.topic
 
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh's thread: enqueue only
             size = len(sample.payload)
             with lock:
-                if size > sub.max_bytes:
+                if size > max_bytes:
                     reason = f"{name}/oversize"
                 elif self._backlog >= MAX_QUEUE or self._backlog_bytes + size > MAX_QUEUE_BYTES:
                     reason = f"{name}/queue_full"
@@ -224,8 +315,7 @@ class ZenohBus(BusCore):
                     return
             put((self, sub, now(), str(sample.key_expr), sample.payload.to_bytes()))
 
-        sub.handle = self.session.declare_subscriber(sub.key, on_sample)
-        self._handles.append(sub.handle)
+        return on_sample
 
     def watch_liveliness(self, callback: LivelinessCallback | None = None) -> None:
         """Call callback(node name, alive) in the service thread whenever a node of this vehicle
@@ -270,14 +360,28 @@ class ZenohBus(BusCore):
     def spin(self, stop: threading.Event | None = None, timeout: float | None = None) -> None:
         """Run timers, deliveries and callbacks in this thread until stop() or `stop` is set (or
         `timeout` s of wall time pass)."""
+        fleet = self._fleet
+        fleet.spinner = threading.get_ident()
+        try:
+            self._spin(stop, timeout)
+        finally:
+            self._flush(force=True)
+            fleet.spinner = None
+
+    def _spin(self, stop: threading.Event | None, timeout: float | None) -> None:
         q = self._queue
         heap = self._heap
+        flush = self._flush
+        fleet = self._fleet
         give_up = None if timeout is None else time.monotonic() + timeout
         while not self._stop.is_set() and not (stop is not None and stop.is_set()):
             self._run_due()
+            flush()
             wait = MAX_WAIT
             if heap:
                 wait = min(wait, (heap[0][0] - self.now()) / self._time_scale)
+            if fleet.outbox:
+                wait = min(wait, (fleet.due - self.now()) / self._time_scale)
             if give_up is not None:
                 left = give_up - time.monotonic()
                 if left <= 0:
@@ -289,6 +393,7 @@ class ZenohBus(BusCore):
                 continue
             if item is not None:
                 item[0]._handle(item)
+                flush(after_timers=False)
             for _ in range(DRAIN_BATCH):
                 try:
                     item = q.get_nowait()
@@ -296,6 +401,33 @@ class ZenohBus(BusCore):
                     break
                 if item is not None:
                     item[0]._handle(item)
+                    flush(after_timers=False)
+
+    def _flush(self, *, after_timers: bool = True, force: bool = False) -> None:
+        """Put what the fleet's buses published: each topic's payloads as bundles, in the order the
+        topics were first published. After timers, held while another timer falls due before the
+        window (fleet.due) closes (module docstring)."""
+        fleet = self._fleet
+        if not fleet.outbox:
+            return
+        if after_timers and not force:
+            heap = self._heap
+            if self.now() < fleet.due and heap and heap[0][0] <= fleet.due:
+                return
+        outbox, fleet.outbox = fleet.outbox, []
+        owner = fleet.owner
+        if owner._closed:
+            for bus, key, _ in outbox:
+                bus._drop(key, "bus_closed", "published while the fleet's session closed")
+            return
+        topics: dict[str, list[tuple[str, bytes]]] = {}
+        for bus, key, payload in outbox:
+            keys = bus.keys
+            topics.setdefault(bundle_key(keys.root, key[len(keys.prefix) + 1:]), []).append(
+                (keys.vehicle, payload))
+        for key, entries in topics.items():
+            for vehicles, payloads in batches(entries):
+                owner._put(key, pack(vehicles, payloads))
 
     def _run_due(self) -> None:
         heap = self._heap
@@ -315,6 +447,27 @@ class ZenohBus(BusCore):
             self._backlog_bytes -= len(payload)
         if self._refused:
             self._fold_refused()
+        if sub is _BUNDLE_SUB:
+            self._unbundle(t, key, payload)
+        else:
+            self._receive(sub, t, key, payload)
+
+    def _unbundle(self, t: float, key: str, payload: bytes) -> None:
+        """Hand each entry of a bundle to the fleet's subscriptions of its vehicle's key, as if it had
+        been heard on that key at `t`; entries for vehicles not in this process are left alone."""
+        try:
+            entries = unpack(key, payload)
+        except MessageError as exc:
+            self._drop(BUNDLE, exc.reason, exc.detail)
+            return
+        route = self._fleet.route
+        for prefix, inner_key, data in entries:
+            for bus, sub in route(prefix, inner_key):
+                if not bus._closed:
+                    bus._receive(sub, t, inner_key, data)
+
+    def _receive(self, sub: Subscription, t: float, key: str, payload: bytes) -> None:
+        """A payload on `key` heard at bus time `t` reaches `sub`: through its link, then delivered."""
         delay = self._arrive(sub)
         if delay is None:
             return
@@ -352,6 +505,7 @@ class ZenohBus(BusCore):
                 return
             self._closed = True
         self.stop()
+        self._fleet.leave(self)
         for sub in self._subs:
             sub.active = False
         entities: list[Any] = [*self._handles, *self._publishers.values()]

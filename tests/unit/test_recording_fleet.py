@@ -195,6 +195,34 @@ def test_a_one_vehicle_recorder_names_its_views_as_ever() -> None:
     assert FoxgloveViews().body == "body" and FoxgloveViews("uav3").body == "uav3/body"
 
 
+def test_record_session_writes_a_fleet_bundle_as_its_vehicles_messages(fleet: dict[str, Any],
+                                                                          tmp_path: Path) -> None:
+    """A fleet process puts each topic's messages as bundles (common/bus/bundle.py): the recording
+    holds each entry on its vehicle's key, as with bundling off; an entry of a vehicle not recorded
+    is left out, and a malformed bundle is kept as it came."""
+    import threading
+
+    from uwbquad.common.bus.bundle import bundle_key, pack
+    from uwbquad.flight.mcap_io import record_session
+
+    src = read_recording(fleet["path"])
+    truths = {v: next(m for m in src.messages if m.channel == f"uwbquad/{v}/truth") for v in VEHICLES}
+    session, stop = _Session(), threading.Event()
+    key = bundle_key("uwbquad", "truth")
+
+    def ready() -> None:
+        feed = session.subscribed["uwbquad/@fleet/**"]
+        feed(_Sample(key, pack([*VEHICLES, "uav9"], [truths["uav0"].data, truths["uav1"].data, b"x"])))
+        feed(_Sample(key, b"\xc1not a bundle"))
+        stop.set()
+
+    out = tmp_path / "bundled.mcap"
+    record_session(session, fleet["cfg"], out, stop, on_ready=ready)
+    wire = [(m.channel, m.data) for m in read_recording(out).messages if m.encoding == WIRE_ENCODING]
+    assert wire == [("uwbquad/uav0/truth", truths["uav0"].data), ("uwbquad/uav1/truth", truths["uav1"].data),
+                    (key, b"\xc1not a bundle")]
+
+
 def test_a_fleet_recorder_refuses_vehicles_under_two_roots_or_twice(tmp_path: Path) -> None:
     from uwbquad.common.errors import ConfigError
 
@@ -250,7 +278,8 @@ def test_record_session_of_a_fleet_subscribes_each_vehicle_and_writes_a_fleet_re
 
     out = tmp_path / "live.mcap"
     stats = record_session(session, fleet["cfg"], out, stop, on_ready=ready)
-    assert set(session.subscribed) == set(session.undeclared) == {f"uwbquad/{v}/**" for v in VEHICLES}
+    assert set(session.subscribed) == set(session.undeclared) == {f"uwbquad/{v}/**" for v in VEHICLES} | {
+        "uwbquad/@fleet/**"}
     rec = read_recording(out)
     assert json.loads(rec.metadata["vehicles"]) == list(VEHICLES)
     assert [(m.channel, m.data) for m in rec.messages if m.encoding == WIRE_ENCODING] == \
@@ -262,7 +291,7 @@ def test_record_session_of_a_fleet_subscribes_each_vehicle_and_writes_a_fleet_re
     session, stop = _Session(), threading.Event()
     wire = [m for m in wire if m.channel.startswith("uwbquad/uav1/")]
     record_session(session, fleet["cfg"].fleet()[1], one, stop, on_ready=ready)
-    assert set(session.subscribed) == {"uwbquad/uav1/**"}
+    assert set(session.subscribed) == {"uwbquad/uav1/**", "uwbquad/@fleet/**"}
     rec = read_recording(one)
     assert rec.metadata["vehicle"] == "uav1" and "vehicles" not in rec.metadata
     assert "/pose/true" in rec.channels and "/uav1/pose/true" not in rec.channels
