@@ -86,7 +86,7 @@ class _Fleet:
     vehicle prefix, the thread running spin(), the outbox (bus, key, payload) with the bus time `due`
     it must be put by, and the routes from an inner key of a bundle to the members' subscriptions."""
 
-    __slots__ = ("bundle_keys", "due", "members", "outbox", "owner", "routes", "spinner")
+    __slots__ = ("batching", "bundle_keys", "due", "members", "outbox", "owner", "routes", "spinner")
 
     def __init__(self, owner: ZenohBus) -> None:
         self.owner = owner
@@ -96,21 +96,22 @@ class _Fleet:
         self.due = 0.0
         self.bundle_keys: set[str] = set()  # bundle key expressions subscribed to
         self.routes: dict[str, list[tuple[ZenohBus, Subscription]]] = {}
+        # Whether publishes from the spin thread are bundled: several vehicles, and bundling on.
+        self.batching = False
 
     def join(self, bus: ZenohBus) -> None:
         self.members.setdefault(bus.keys.prefix, []).append(bus)
-        self.routes.clear()
+        self._changed()
 
     def leave(self, bus: ZenohBus) -> None:
         buses = self.members.get(bus.keys.prefix, [])
         if bus in buses:
             buses.remove(bus)
-        self.routes.clear()
+        self._changed()
 
-    @property
-    def batching(self) -> bool:
-        """Whether publishes from the spin thread are bundled: several vehicles, and bundling on."""
-        return self.owner.bus_cfg.bundle and sum(map(len, self.members.values())) > 1
+    def _changed(self) -> None:
+        self.routes.clear()
+        self.batching = self.owner.bus_cfg.bundle and sum(map(len, self.members.values())) > 1
 
     def route(self, prefix: str, key: str) -> list[tuple[ZenohBus, Subscription]]:
         """The open subscriptions of this process's bus for vehicle `prefix` that match `key`."""
