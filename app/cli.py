@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any, NoReturn
 
 from uwbquad.app.stopping import StopRequest
 from uwbquad.common.config import StackConfig, load_config
+from uwbquad.common.constraints import SIM_WORKERS
 from uwbquad.common.errors import ConfigError, UwbquadError
 from uwbquad.common.vocabulary import EstimatorKind, NodeName, ServiceName
 
@@ -271,8 +272,14 @@ def _cmd_sim(ns: argparse.Namespace) -> int:
     if ns.estimator is not None:
         cfg = replace(cfg, estimator=replace(cfg.estimator, kind=ns.estimator))
     record = writable_file(ns.record, "--record") if ns.record else None
+    SIM_WORKERS.check("--workers", ns.workers)
+    if ns.workers > 1 and record is not None:
+        raise ConfigError(f"--record writes one loop's messages: a fleet recording needs --workers 1, got {ns.workers}")
     if cfg.vehicles:
-        return _sim_fleet(cfg, ns.seconds, out, record)
+        return _sim_fleet(cfg, ns.seconds, out, record, ns.workers)
+    if ns.workers != 1:
+        raise ConfigError(f"--workers {ns.workers}: one vehicle flies in one process; --workers cuts a fleet "
+                          "(--vehicles N or [[vehicles]]) between processes")
     result = simulate(cfg, ns.seconds, record=record)
     write_outputs(result, out, cfg, ns.seconds)
     shown = {k: v for k, v in result.summary.items() if k != "dropped"}
@@ -281,12 +288,13 @@ def _cmd_sim(ns: argparse.Namespace) -> int:
     return 0
 
 
-def _sim_fleet(cfg: StackConfig, seconds: float, out: Path, record: Path | None) -> int:
+def _sim_fleet(cfg: StackConfig, seconds: float, out: Path, record: Path | None, workers: int) -> int:
     """`sim` of a fleet: OUT/<vehicle>/flight.csv and summary.json per vehicle, a line each printed;
-    with --record, every vehicle's messages in one fleet recording."""
+    with --record, every vehicle's messages in one fleet recording; --workers K, the fleet cut over K
+    processes (the same flights)."""
     from uwbquad.flight.sim import simulate_fleet, write_outputs
 
-    results = simulate_fleet(cfg, seconds, record=record)
+    results = simulate_fleet(cfg, seconds, record=record, workers=workers)
     print(f"{'vehicle':<8} {'setpoint x, y (m)':<18} {'final error (m)':>15} {'rmse est-true (m)':>17}")
     for vcfg in cfg.fleet():
         res = results[vcfg.vehicle]
@@ -713,6 +721,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/sim", metavar="DIR", help="folder for flight.csv and summary.json")
     p.add_argument("--record", metavar="FILE.mcap", default=None,
                    help="also record every message of the flight (every vehicle's, for a fleet) to this MCAP file")
+    p.add_argument("--workers", type=positive_int, default=1, metavar="K",
+                   help="fly a fleet in K processes, each a contiguous share of the vehicles on its own loop: the "
+                        "same flights, bit for bit (not with --record)")
     p.set_defaults(func=_cmd_sim)
 
     p = command(sub, "record", help="record a running stack's messages to an MCAP file",

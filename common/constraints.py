@@ -125,6 +125,8 @@ MAX_ANCHORS = 64
 # tags (services/uwb/service.py): at the default 20 Hz, 100 tags leave each one a 0.5 ms slot.
 MAX_VEHICLES = 100
 VEHICLES = Constraint("number of vehicles in one fleet", ge=1, le=MAX_VEHICLES, integer=True)
+# Processes one deterministic fleet flight may be cut over (flight.sim.simulate_fleet): one per vehicle at most.
+SIM_WORKERS = Constraint("worker processes of a deterministic fleet flight", ge=1, le=MAX_VEHICLES, integer=True)
 # m: the closest two setpoints (or starts) of a generated grid may be (`uwbquad up --vehicles N`).
 MIN_VEHICLE_SPACING = 0.5
 # m: a vehicle's start altitude (`[[vehicles]]` start z): on the floor (z = 0) or above it, and under

@@ -37,12 +37,17 @@ def listed(tmp_path: Path) -> Path:
     (["bench", "fleet", "--steps", "1,2,"], "--steps must be comma-separated whole numbers"),
     (["bench", "fleet", "--steps", "5,2"], "--steps must list increasing vehicle counts, got '5,2'"),
     (["bench", "fleet", "--no-zenoh", "--sim-steps", "1,1"], "--sim-steps must list increasing vehicle counts"),
+    (["sim", "--vehicles", "2", "--workers", "0"], "--workers: '0' is not a whole number of 1 or more"),
+    (["sim", "--vehicles", "2", "--workers", "101"], "--workers must be in [1, 100], got 101"),
+    (["sim", "--workers", "2"], "--workers 2: one vehicle flies in one process"),
+    (["sim", "--vehicles", "2", "--workers", "2", "--record", "MCAP"], "a fleet recording needs --workers 1, got 2"),
     (["run", "plant", "--vehicles", "2", "--resume", "uav0:00", "--resume", "uav0:01", "--connect",
       "tcp/127.0.0.1:9"], "--resume names uav0 more than once"),
 ])
 def test_a_fleet_that_cannot_fly_is_one_line_and_exit_code_2(argv: list[str], words: str, listed: Path,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
-    code, _, err = run_cli([str(listed) if a == "LISTED" else a for a in argv], capsys)
+    files = {"LISTED": str(listed), "MCAP": str(listed.with_suffix(".mcap"))}
+    code, _, err = run_cli([files.get(a, a) for a in argv], capsys)
     assert code == 2
     assert err.count("\n") == 1, err
     assert words in err
