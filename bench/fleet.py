@@ -11,8 +11,13 @@
     The machine is shared, so an N that does not hold is flown once more and the better flight
     (fewer missed periods, then lower p99) is the one reported (`tries`); stepping stops after the
     first N that does not hold twice.
-(b) Deterministic speed: simulated s per wall s of N vehicles (common.config.grid_fleet) on one
-    SimLoop in this process, no recorder. Goal: GOAL_SIM_N vehicles at GOAL_SIM_SPEED x or faster.
+(b) Deterministic speed: simulated s per wall s of N vehicles (common.config.grid_fleet), no
+    recorder: on one SimLoop in this process (the loop's run alone), and cut over `workers` processes
+    (default: the cores; flight.sim.simulate_fleet workers=K, the whole call: the pool, each worker
+    building its share, the flights, the results back). The two flights are the same, bit for bit.
+    Goal: GOAL_SIM_N vehicles at GOAL_SIM_SPEED x or faster, judged on the faster of the two. The
+    workers' start-up is measured apart: a flight of almost nothing, the first in this process (the
+    forkserver starts and imports the services) and once more (the pool alone).
 (c) Growth: CPU of each service process (% of one core over the window) and the messages published
     per second (from every bus's ServiceHealth counters) against N.
 
@@ -109,6 +114,20 @@ class SimStep:
 
 
 @dataclass(frozen=True)
+class SplitStep:
+    """n vehicles flown `seconds` simulated s over `workers` processes: wall s of the whole call."""
+
+    n: int
+    workers: int
+    seconds: float
+    wall_s: float
+
+    @property
+    def speed(self) -> float:
+        return self.seconds / self.wall_s
+
+
+@dataclass(frozen=True)
 class FleetResults:
     zenoh: tuple[ZenohStep, ...]
     sim: tuple[SimStep, ...]
@@ -116,6 +135,8 @@ class FleetResults:
     cores: int
     load_before: float
     load_after: float
+    sim_split: tuple[SplitStep, ...] = ()  # the same flights over worker processes
+    split_start_s: tuple[float, float] = (math.nan, math.nan)  # workers' start-up, s: first pool, a later one
 
     @property
     def zenoh_largest_holding(self) -> int:
@@ -123,7 +144,20 @@ class FleetResults:
         return max(held) if held else 0
 
     def sim_speed_at(self, n: int) -> float:
+        """One process."""
         return next((s.speed for s in self.sim if s.n == n), math.nan)
+
+    def split_speed_at(self, n: int) -> float:
+        return next((s.speed for s in self.sim_split if s.n == n), math.nan)
+
+    @property
+    def sim_goal(self) -> tuple[float, str]:
+        """The faster GOAL_SIM_N speed and where it was flown ("one process", "2 processes")."""
+        one, split = self.sim_speed_at(GOAL_SIM_N), self.split_speed_at(GOAL_SIM_N)
+        if split > one or (math.isnan(one) and not math.isnan(split)):
+            workers = next(s.workers for s in self.sim_split if s.n == GOAL_SIM_N)
+            return split, f"{workers} processes"
+        return one, "one process"
 
 
 def _cpu_ticks(pid: int) -> int:
@@ -277,11 +311,31 @@ def measure_sim(n: int, seconds: float = 10.0, cfg: StackConfig | None = None,
     return SimStep(n, seconds, wall, cpu, sum(b.published for b in buses)), text
 
 
+def measure_split(n: int, workers: int, seconds: float = 10.0, cfg: StackConfig | None = None) -> SplitStep:
+    """Fly n vehicles `seconds` simulated s over `workers` processes (simulate_fleet); the whole call timed."""
+    from uwbquad.flight.sim import simulate_fleet
+
+    fleet_cfg = grid_fleet(cfg or StackConfig(), n)
+    wall0 = time.perf_counter()
+    simulate_fleet(fleet_cfg, seconds, record_rows=False, workers=workers)
+    return SplitStep(n, workers, seconds, time.perf_counter() - wall0)
+
+
+def measure_split_start(workers: int, cfg: StackConfig | None = None) -> tuple[float, float]:
+    """Wall s of a `workers`-vehicle flight of one UWB period over `workers` processes: the first in
+    this process (the forkserver starts), then once more (a new pool of forks)."""
+    base = cfg or StackConfig()
+    period = 1.0 / base.uwb.rate_hz
+    first, again = (measure_split(workers, workers, period, base).wall_s for _ in range(2))
+    return first, again
+
+
 def run_fleet(steps: tuple[int, ...] = STEPS, sim_steps: tuple[int, ...] = SIM_STEPS, *, window: float = WINDOW,
               sim_seconds: float = 10.0, profile: bool = False, zenoh: bool = True,
-              cfg: StackConfig | None = None) -> FleetResults:
-    """(a) zenoh steps until one does not hold, (b) deterministic steps; the profile of the GOAL_SIM_N
-    deterministic flight when asked or when it falls short of GOAL_SIM_SPEED."""
+              cfg: StackConfig | None = None, workers: int | None = None) -> FleetResults:
+    """(a) zenoh steps until one does not hold, (b) deterministic steps, each on one process and over
+    `workers` (default os.cpu_count(); fewer than 2: one process only), alternated; the profile of the
+    one-process GOAL_SIM_N deterministic flight when asked or when both fall short of GOAL_SIM_SPEED."""
     for n in (*steps, *sim_steps):
         VEHICLES.check("bench fleet steps", n)
     load_before = os.getloadavg()[0]
@@ -299,21 +353,32 @@ def run_fleet(steps: tuple[int, ...] = STEPS, sim_steps: tuple[int, ...] = SIM_S
             if not step.holds:
                 break
     ssteps: list[SimStep] = []
+    splits: list[SplitStep] = []
     text = ""
+    workers = (os.cpu_count() or 1) if workers is None else workers
+    start = measure_split_start(workers, cfg) if workers > 1 and sim_steps else (math.nan, math.nan)
     for n in sim_steps:
         timed, _ = measure_sim(n, sim_seconds, cfg)
         ssteps.append(timed)
-    goal = next((s for s in ssteps if s.n == GOAL_SIM_N), None)
-    if profile or (goal is not None and goal.speed < GOAL_SIM_SPEED):
+        if workers > 1:
+            splits.append(measure_split(n, workers, sim_seconds, cfg))
+    res = FleetResults(tuple(zsteps), tuple(ssteps), "", os.cpu_count() or 0, load_before, os.getloadavg()[0],
+                       tuple(splits), start)
+    speed, _ = res.sim_goal
+    if profile or speed < GOAL_SIM_SPEED:
         _, text = measure_sim(GOAL_SIM_N, min(sim_seconds, 5.0), cfg, profile=True)
-    return FleetResults(tuple(zsteps), tuple(ssteps), text, os.cpu_count() or 0, load_before, os.getloadavg()[0])
+    return replace(res, profile=text)
 
 
 def fleet_json(res: FleetResults) -> dict[str, object]:
     data: dict[str, object] = json_safe(res)
     data["zenoh_largest_holding"] = res.zenoh_largest_holding
     data["goals"] = {"zenoh_n": GOAL_ZENOH_N, "sim_n": GOAL_SIM_N, "sim_speed": GOAL_SIM_SPEED}
-    data["sim_speed_at_goal_n"] = res.sim_speed_at(GOAL_SIM_N)
+    speed, where = res.sim_goal
+    data["sim_speed_at_goal_n"] = speed  # the faster of one process and the worker processes
+    data["sim_goal_flown_on"] = where
+    data["sim_speed_at_goal_n_one_process"] = res.sim_speed_at(GOAL_SIM_N)
+    data["sim_speed_at_goal_n_split"] = res.split_speed_at(GOAL_SIM_N)
     return data
 
 
@@ -345,19 +410,31 @@ def report(res: FleetResults) -> str:
                      "without the last hop); CPU in % of one core over the window")
         lines.append("")
     if res.sim:
-        lines.append("(b, c) deterministic transport, one process")
-        lines.append(f"{'N':>4} {'sim s/wall s':>12} {'vehicle-s/wall s':>16} {'sim s/CPU s':>11} {'msg/sim s':>10}")
+        split = {s.n: s for s in res.sim_split}
+        workers = res.sim_split[0].workers if res.sim_split else 0
+        lines.append("(b, c) deterministic transport: one process (the loop's run), and the same flights over "
+                     + (f"{workers} worker processes (the whole call)" if workers else "worker processes: not flown"))
+        lines.append(f"{'N':>4} {'sim s/wall s':>12} {'vehicle-s/wall s':>16} {'sim s/CPU s':>11} {'msg/sim s':>10}"
+                     + (f" {f'{workers} procs':>8} {'vehicle-s/wall s':>16}" if workers else ""))
         for sim in res.sim:
-            lines.append(f"{sim.n:>4} {sim.speed:>12.2f} {sim.speed * sim.n:>16.1f} {sim.seconds / sim.cpu_s:>11.2f} "
-                         f"{sim.published_per_sim_s:>10.0f}")
+            line = (f"{sim.n:>4} {sim.speed:>12.2f} {sim.speed * sim.n:>16.1f} {sim.seconds / sim.cpu_s:>11.2f} "
+                    f"{sim.published_per_sim_s:>10.0f}")
+            if sim.n in split:
+                line += f" {split[sim.n].speed:>8.2f} {split[sim.n].speed * sim.n:>16.1f}"
+            lines.append(line)
+        if workers:
+            first, again = res.split_start_s
+            lines.append(f"{workers} procs: sim s per wall s of simulate_fleet(workers={workers}), start-up included "
+                         f"(N < {workers}: one worker per vehicle; N = 1: this process); the workers' start-up (a "
+                         f"flight of one UWB period): {first:.2f} s the first in this process, {again:.2f} s later")
         lines.append("")
     largest = res.zenoh_largest_holding
-    speed = res.sim_speed_at(GOAL_SIM_N)
+    speed, where = res.sim_goal
     if res.zenoh:
         lines.append(f"goal: largest N holding real time over zenoh >= {GOAL_ZENOH_N}: measured {largest} "
                      f"(steps tried {', '.join(str(s.n) for s in res.zenoh)}) -> {_goal(largest >= GOAL_ZENOH_N)}")
     lines.append(f"goal: N = {GOAL_SIM_N} on the deterministic transport at >= {GOAL_SIM_SPEED:g}x: measured "
-                 f"{speed:.2f}x -> {_goal(speed >= GOAL_SIM_SPEED)}")
+                 f"{speed:.2f}x -> {_goal(speed >= GOAL_SIM_SPEED)} (the faster flight: {where})")
     if res.profile:
         lines += ["", f"profile of the deterministic N = {GOAL_SIM_N} flight (top functions by own time):",
                   res.profile.strip()]

@@ -4,11 +4,13 @@ messages, and the report sets each goal beside the measured value."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 from uwbquad.bench.fleet import (
     GOAL_SIM_N,
     FleetResults,
     SimStep,
+    SplitStep,
     ZenohStep,
     fleet_json,
     measure_sim,
@@ -41,3 +43,16 @@ def test_the_report_gives_the_largest_holding_n_and_each_goal_beside_its_measure
     assert "measured 2.50x -> NOT met" in text
     data = json.loads(json.dumps(fleet_json(res)))
     assert data["zenoh_largest_holding"] == 5 and data["sim_speed_at_goal_n"] == 2.5
+
+
+def test_the_deterministic_goal_is_judged_on_the_faster_flight_and_says_which() -> None:
+    one = SimStep(GOAL_SIM_N, 10.0, 4.0, 4.0, 1000)  # 2.5x
+    res = FleetResults((), (one,), "", 2, 1.0, 1.0, (SplitStep(GOAL_SIM_N, 2, 10.0, 2.0),), (0.8, 0.1))
+    text = report(res)
+    assert "measured 5.00x -> met (the faster flight: 2 processes)" in text
+    assert "0.80 s the first in this process, 0.10 s later" in text
+    data = json.loads(json.dumps(fleet_json(res)))
+    assert (data["sim_speed_at_goal_n"], data["sim_goal_flown_on"]) == (5.0, "2 processes")
+    assert data["sim_speed_at_goal_n_one_process"] == 2.5
+    slower = replace(res, sim_split=(SplitStep(GOAL_SIM_N, 2, 10.0, 5.0),))
+    assert "measured 2.50x -> NOT met (the faster flight: one process)" in report(slower)
