@@ -148,12 +148,21 @@ def _fly_fleet_in_workers(cfg: StackConfig, vehicles: int, seconds: float, recor
     # Each worker rebuilds the fleet from cfg and flies its own range of it.
     ctx = _worker_context()
     level = logging.getLogger().getEffectiveLevel()
-    with ProcessPoolExecutor(max_workers=groups, mp_context=ctx, initializer=_init_worker, initargs=(level,)) as pool:
+    pool = ProcessPoolExecutor(max_workers=groups, mp_context=ctx, initializer=_init_worker, initargs=(level,))
+    try:
         futures = [pool.submit(_fly_group, cfg, members, seconds, record_rows)
                    for members in fleet_groups(vehicles, groups)]
         results: dict[str, SimResult] = {}
         for fut in futures:  # in fleet order
             results.update(fut.result())
+    except BaseException:
+        # Ctrl-C (or a worker's error): stop the other workers' flights now rather than wait them out.
+        # ProcessPoolExecutor has no public way to (Python 3.14's terminate_workers).
+        for process in list(getattr(pool, "_processes", {}).values()):
+            process.terminate()
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
     return results
 
 
