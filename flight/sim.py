@@ -168,9 +168,9 @@ def _fly_fleet_in_workers(cfg: StackConfig, vehicles: int, seconds: float, recor
 
 def _worker_context() -> multiprocessing.context.BaseContext:
     """forkserver where there is one, else spawn; never fork, as the caller may hold threads (a
-    recorder's, a dashboard's) that fork does not carry over safely. The forkserver imports the
-    services once, when it starts (about 0.8 s), and forks every later worker from that (0.01 s); a
-    spawned worker imports them itself (about 0.9 s each)."""
+    recorder's, a dashboard's) that fork does not carry over safely. The forkserver (one per process;
+    its preload list is set here before it starts) imports the services once (about 0.8 s) and forks
+    every later worker from that (0.01 s); a spawned worker imports them itself (about 0.9 s each)."""
     if "forkserver" not in multiprocessing.get_all_start_methods():
         return multiprocessing.get_context("spawn")
     ctx = multiprocessing.get_context("forkserver")
