@@ -366,7 +366,7 @@ class ZenohBus(BusCore):
         try:
             self._spin(stop, timeout)
         finally:
-            self._flush(force=True)
+            self._flush()
             fleet.spinner = None
 
     def _spin(self, stop: threading.Event | None, timeout: float | None) -> None:
@@ -377,7 +377,7 @@ class ZenohBus(BusCore):
         give_up = None if timeout is None else time.monotonic() + timeout
         while not self._stop.is_set() and not (stop is not None and stop.is_set()):
             self._run_due()
-            flush()
+            flush(after_timers=True)
             wait = MAX_WAIT
             if heap:
                 wait = min(wait, (heap[0][0] - self.now()) / self._time_scale)
@@ -394,7 +394,7 @@ class ZenohBus(BusCore):
                 continue
             if item is not None:
                 item[0]._handle(item)
-                flush(after_timers=False)
+                flush()
             for _ in range(DRAIN_BATCH):
                 try:
                     item = q.get_nowait()
@@ -402,16 +402,16 @@ class ZenohBus(BusCore):
                     break
                 if item is not None:
                     item[0]._handle(item)
-                    flush(after_timers=False)
+                    flush()
 
-    def _flush(self, *, after_timers: bool = True, force: bool = False) -> None:
+    def _flush(self, *, after_timers: bool = False) -> None:
         """Put what the fleet's buses published: each topic's payloads as bundles, in the order the
         topics were first published. After timers, held while another timer falls due before the
         window (fleet.due) closes (module docstring)."""
         fleet = self._fleet
         if not fleet.outbox:
             return
-        if after_timers and not force:
+        if after_timers:
             heap = self._heap
             if self.now() < fleet.due and heap and heap[0][0] <= fleet.due:
                 return
@@ -419,7 +419,7 @@ class ZenohBus(BusCore):
         owner = fleet.owner
         if owner._closed:
             for bus, key, _ in outbox:
-                bus._drop(key, "bus_closed", "published while the fleet's session closed")
+                bus._drop(key[len(bus.keys.prefix) + 1:], "bus_closed", "published as the fleet's session closed")
             return
         topics: dict[str, list[tuple[str, bytes]]] = {}
         for bus, key, payload in outbox:
