@@ -81,7 +81,7 @@ def simulate_fleet(cfg: StackConfig, seconds: float = 60.0, *, record_rows: bool
     record: also write every payload of every vehicle to this MCAP file, a fleet recording
     (flight.mcap_io), as `simulate` does for one; the flight is the same with or without it.
     workers: > 1 cuts the fleet into min(workers, vehicles) contiguous groups of (nearly) equal size,
-    each flown on its own SimLoop in its own spawned process (SIM_WORKERS bounds it). Each vehicle
+    each flown on its own SimLoop in a worker process of its own (SIM_WORKERS bounds it). Each vehicle
     keeps its index in the whole fleet and the fleet's size (its streams, link seeds and UWB tag
     slot), so its data, summary and drop counts are those of the one-loop flight, bit for bit; only
     the buses' boot ids (drawn per loop, which nothing a vehicle computes reads) differ. Such results
