@@ -151,3 +151,55 @@ def test_the_loop_flies_over_mtls_and_the_acl_refuses_strangers_and_unauthorised
         assert set(probe.health) >= set(MACHINE_OF)  # every service's health crossed the ACL
         with intruder_seen.lock:  # a certificate the ACL does not name receives nothing either
             assert intruder_seen.u == [] and intruder_seen.references == []
+
+
+def test_a_fleets_bundles_cross_the_acl_from_the_machine_that_may_publish_them_only(tmp_path: Path) -> None:
+    """A fleet process puts bundles on ROOT/@fleet/TOPIC (common/bus/bundle.py): the anchors' bundled
+    fixes reach an onboard fleet, a ground fleet's bundled commands do not."""
+    from uwbquad.common.config import grid_fleet
+    from uwbquad.common.messages import UwbFix
+
+    tls = make_certs(tmp_path / "tls")
+    fleet = grid_fleet(unique_config(), 2).fleet()
+    endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
+
+    def fleet_of(name: str, machine: str) -> Callable[[], ZenohBus]:
+        def make() -> ZenohBus:
+            hub = ZenohBus.from_config(name, fleet[0], conf=client_config(tls, endpoint, machine))
+            views.setdefault(name, [hub, hub.view(name, fleet[1], seed=1)])
+            return hub
+        return make
+
+    views: dict[str, list[ZenohBus]] = {}
+    fixes: dict[str, int] = {v.vehicle: 0 for v in fleet}
+    commands: list[Command] = []
+    sent: list[float] = []  # the ground fleet's commands
+
+    def hear(hub: ZenohBus) -> None:
+        for bus, v in zip(views["estimator"], fleet, strict=True):
+            bus.subscribe(Topic.FIX, UwbFix, lambda m, v=v.vehicle: fixes.__setitem__(v, fixes[v] + 1))
+            bus.subscribe(Topic.CMD, Command, commands.append)
+
+    def every_vehicle_publishes(send: Callable[[ZenohBus, float], None]) -> Callable[[ZenohBus], None]:
+        def build(hub: ZenohBus) -> None:
+            start = hub.now() + 1.0  # the subscriptions cross the router meanwhile
+            for bus in views[hub.service]:  # due together: one pass, one bundle
+                bus.every(0.05, lambda t, bus=bus: send(bus, t), start=start)
+        return build
+
+    def fix(bus: ZenohBus, t: float) -> None:
+        bus.publish(Topic.FIX, UwbFix(stamp=t, position=[1.0, 2.0, 1.0], n_used=4, residual_rms=0.01,
+                                      filtered=False))
+
+    def cmd(bus: ZenohBus, t: float) -> None:
+        bus.publish(Topic.CMD, Command(stamp=t, u=FORGED, saturated=False, fix_stamp=t))
+        sent.append(t)
+
+    with zenoh.open(router_config(tls, endpoint)), contextlib.ExitStack() as stack:
+        for name, machine, build in (("estimator", "onboard", hear), ("uwb", "anchors", every_vehicle_publishes(fix)),
+                                     ("controller", "ground", every_vehicle_publishes(cmd))):
+            stack.enter_context(spinning(fleet_of(name, machine), build))
+            stack.callback(views[name][1].close)  # the view before its hub
+        wait_for(lambda: min(fixes.values()) >= 20, 30, "the anchors' bundled fixes on the onboard fleet")
+        assert len(sent) >= 40
+        assert commands == []  # the ground's bundles of commands never crossed the router
