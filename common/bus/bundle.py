@@ -1,8 +1,9 @@
 """Fleet bundles: the payloads of one topic from many vehicles of one process, in one zenoh put.
 
 A fleet process (`uwbquad run NODE --vehicles N`) publishes, at each instant, a message per vehicle on
-the same topic: N puts of a few hundred bytes, each woken into Python once at every subscriber. Over
-zenoh that per-message cost was about four fifths of a fleet's CPU. So the buses of one process
+the same topic: N puts of a few hundred bytes, each woken into Python once at every subscriber. That
+per-message cost was about four fifths of a fleet's CPU (20 vehicles: 107 % of a core over zenoh, the
+same flights 22 % on the deterministic transport). So the buses of one process
 (ZenohBus views) gather what they publish while one pass of their thread runs (the timers due, or one
 received sample) and put each topic's payloads as one bundle on
 
