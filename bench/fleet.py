@@ -1,9 +1,10 @@
 """`uwbquad bench fleet`: how many vehicles one machine flies, measured, each figure beside its goal.
 
 (a) Real time over zenoh: a router process and the four service processes, each hosting every vehicle
-    (`uwbquad run NODE --vehicles N`, as `uwbquad up --vehicles N` starts them; no dashboard), at time
-    scale 1, for N stepped up through `steps` with a short flight each. This process listens beside
-    them (raw zenoh subscribers that only keep the payloads, decoded after the flight) to every
+    (`uwbquad run NODE --vehicles N`, as `uwbquad up --vehicles N` starts them, bundling as the
+    configuration's bus says; no dashboard), at time scale 1, for N stepped up through `steps` with a
+    short flight each. This process listens beside them (raw zenoh subscribers on the vehicles' keys and
+    the bundles' that only keep the payloads, unpacked and decoded after the flight) to every
     vehicle's ranges, commands and health. N holds real time when, over the window, no UWB period
     was missed (a gap between two RangeSets of one vehicle longer than 1.5 periods counts the
     periods it skipped) and the fix-to-command p99 (from a fix's stamp to the command computed from
