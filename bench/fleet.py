@@ -43,6 +43,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 from uwbquad.bench.paper import json_safe
@@ -175,6 +176,14 @@ def service_env() -> dict[str, str]:
     return {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
 
 
+def service_config_file(cfg: StackConfig, root: str) -> str:
+    """A temporary --config file for the service processes: the whole of `cfg` (the bench's --config)
+    under the flight's own `root`; they lay out the fleet from it with --vehicles, as `up` does."""
+    with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
+        json.dump(msgspec.to_builtins(replace(cfg, root=root)), f)
+    return f.name
+
+
 def measure_zenoh(n: int, window: float = WINDOW, cfg: StackConfig | None = None) -> ZenohStep:
     """Fly n vehicles in real time over zenoh (module docstring, (a)) and measure the window."""
     import zenoh
@@ -187,9 +196,7 @@ def measure_zenoh(n: int, window: float = WINDOW, cfg: StackConfig | None = None
     fleet_cfg = grid_fleet(replace(base_cfg, root=root), n)
     period = 1.0 / fleet_cfg.uwb.rate_hz
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
-        json.dump({"root": root}, f)
-        cfg_path = f.name
+    cfg_path = service_config_file(base_cfg, root)
     epoch = 0.0  # bus time = Unix time
     mission_start = time.time() + LEAD_BASE + LEAD_PER_VEHICLE * n
     cli = [sys.executable, "-m", "uwbquad.app.cli", "--log-level", "ERROR"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 from uwbquad.bench.fleet import (
     GOAL_SIM_N,
@@ -56,3 +57,17 @@ def test_the_deterministic_goal_is_judged_on_the_faster_flight_and_says_which() 
     assert data["sim_speed_at_goal_n_one_process"] == 2.5
     slower = replace(res, sim_split=(SplitStep(GOAL_SIM_N, 2, 10.0, 5.0),))
     assert "measured 2.50x -> NOT met (the faster flight: one process)" in report(slower)
+
+
+def test_the_service_processes_fly_the_benchs_whole_configuration_under_the_flights_root() -> None:
+    """The zenoh part's processes read service_config_file: the bench's --config, not only its root."""
+    from uwbquad.bench.fleet import service_config_file
+    from uwbquad.common.config import BusConfig, StackConfig, UwbConfig, load_config
+
+    cfg = StackConfig(bus=BusConfig(bundle=False, bundle_window=0.01), uwb=UwbConfig(rate_hz=10.0),
+                      estimator=replace(StackConfig().estimator, rate_hz=10.0))
+    path = Path(service_config_file(cfg, "bench/fleet1x2"))
+    try:
+        assert load_config(path) == replace(cfg, root="bench/fleet1x2")
+    finally:
+        path.unlink()
