@@ -191,7 +191,8 @@ class Subscription:
 
 
 def key_matches(expr: str, key: str) -> bool:
-    """Whether zenoh key expression `expr` ("*" one chunk, "**" any number) matches `key`."""
+    """Whether zenoh key expression `expr` ("*" one chunk, "**" any number) matches `key`. A chunk
+    starting with "@" is verbatim, as in zenoh: only the same chunk matches it, no wildcard."""
     if "*" not in expr:
         return expr == key
     return _match(expr.split("/"), key.split("/"))
@@ -202,10 +203,11 @@ def _match(expr: list[str], key: list[str]) -> bool:
         return not key
     head = expr[0]
     if head == "**":
-        return any(_match(expr[1:], key[i:]) for i in range(len(key) + 1))
+        return any(_match(expr[1:], key[i:]) for i in range(len(key) + 1)
+                   if not any(chunk.startswith("@") for chunk in key[:i]))
     if not key:
         return False
-    return (head == "*" or head == key[0]) and _match(expr[1:], key[1:])
+    return (head == key[0] or (head == "*" and not key[0].startswith("@"))) and _match(expr[1:], key[1:])
 
 
 def check_time(name: str, value: float) -> None:

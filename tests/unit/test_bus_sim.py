@@ -512,14 +512,17 @@ def test_health_messages_carry_each_service_counters_and_state() -> None:
 def test_key_matching_agrees_with_zenoh() -> None:
     cases = [("a/b/c", "a/b/c"), ("a/b/*", "a/b/c"), ("a/b/*", "a/b"), ("a/b/*", "a/b/c/d"),
              ("a/**", "a"), ("a/**", "a/b/c"), ("a/**/c", "a/c"), ("a/**/c", "a/x/y/c"), ("*/b", "a/b"),
-             ("a/*/c/**", "a/b/c"), ("a/*/c/**", "a/b/d")]
+             ("a/*/c/**", "a/b/c"), ("a/*/c/**", "a/b/d"),
+             # verbatim chunks (a fleet's bundles, common/bus/bundle.py): only themselves match them
+             ("a/*/c", "a/@fleet/c"), ("a/**", "a/@fleet/c"), ("a/**/c", "a/@fleet/c"), ("a/@fleet/*", "a/@fleet/c"),
+             ("**/@fleet/**", "a/@fleet/b/c"), ("a/@fleet/c", "a/@fleet/c"), ("**/c", "@x/c")]
     for expr, key in cases:
         assert key_matches(expr, key) == zenoh.KeyExpr(expr).includes(zenoh.KeyExpr(key)), (expr, key)
 
 
-@settings(max_examples=150, deadline=None)
-@given(expr=st.lists(st.sampled_from(["a", "b", "*", "**"]), min_size=1, max_size=5),
-       key=st.lists(st.sampled_from(["a", "b"]), min_size=1, max_size=5))
+@settings(max_examples=300, deadline=None)
+@given(expr=st.lists(st.sampled_from(["a", "b", "@b", "*", "**"]), min_size=1, max_size=5),
+       key=st.lists(st.sampled_from(["a", "b", "@b"]), min_size=1, max_size=5))
 def test_key_matching_agrees_with_zenoh_on_random_expressions(expr: list[str], key: list[str]) -> None:
     text = "/".join(expr)
     try:
