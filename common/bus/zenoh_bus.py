@@ -81,6 +81,17 @@ _Item = tuple[Any, Any, Any, Any, Any] | None
 _BUNDLE_SUB = object()
 
 
+class _Backlog:
+    """Samples and payload bytes waiting on one receive queue, under `lock`."""
+
+    __slots__ = ("bytes", "lock", "samples")
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.samples = 0
+        self.bytes = 0
+
+
 class _Fleet:
     """What the buses of one process's fleet share for bundling (module docstring): its members by
     vehicle prefix, the thread running spin(), the outbox (bus, key, payload) with the bus time `due`
@@ -168,12 +179,12 @@ class ZenohBus(BusCore):
         self.epoch: float = float(epoch)
         self._mission_start = self.now() if mission_start is None else float(mission_start)
         self._queue: queue.SimpleQueue[_Item] = queue.SimpleQueue() if share is None else share._queue
-        # Samples and bytes on the queue, and refusals by zenoh's threads ("topic/reason" -> n), folded
-        # into the drop counts by the service thread; all under _backlog_lock.
-        self._backlog = 0
-        self._backlog_bytes = 0
+        # Samples and bytes on the queue (one count for a fleet's shared queue, so MAX_QUEUE and
+        # MAX_QUEUE_BYTES bound the queue, not each view), and this bus's refusals by zenoh's threads
+        # ("topic/reason" -> n), folded into its drop counts by the service thread; all under the lock.
+        self._backlog: _Backlog = _Backlog() if share is None else share._backlog
         self._refused: dict[str, int] = {}
-        self._backlog_lock = threading.Lock()
+        self._backlog_lock = self._backlog.lock
         self._heap: list[tuple[float, int, Callable[..., None], tuple[Any, ...]]] = (
             [] if share is None else share._heap)
         self._counter: itertools.count[int] = itertools.count() if share is None else share._counter
@@ -297,7 +308,8 @@ class ZenohBus(BusCore):
         or the queue is full (refusals counted under `name`)."""
         put = self._queue.put
         now = self.now
-        lock = self._backlog_lock
+        backlog = self._backlog
+        lock = backlog.lock
         refused = self._refused
 
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh's thread: enqueue only
@@ -305,11 +317,11 @@ class ZenohBus(BusCore):
             with lock:
                 if size > max_bytes:
                     reason = f"{name}/oversize"
-                elif self._backlog >= MAX_QUEUE or self._backlog_bytes + size > MAX_QUEUE_BYTES:
+                elif backlog.samples >= MAX_QUEUE or backlog.bytes + size > MAX_QUEUE_BYTES:
                     reason = f"{name}/queue_full"
                 else:
-                    self._backlog += 1
-                    self._backlog_bytes += size
+                    backlog.samples += 1
+                    backlog.bytes += size
                     reason = ""
                 if reason:
                     refused[reason] = refused.get(reason, 0) + 1
@@ -444,8 +456,8 @@ class ZenohBus(BusCore):
             self._call(t, key, payload)
             return
         with self._backlog_lock:
-            self._backlog -= 1
-            self._backlog_bytes -= len(payload)
+            self._backlog.samples -= 1
+            self._backlog.bytes -= len(payload)
         if self._refused:
             self._fold_refused()
         if sub is _BUNDLE_SUB:
@@ -487,7 +499,7 @@ class ZenohBus(BusCore):
         for name, n in refused.items():
             topic, reason = name.rsplit("/", 1)
             self.received += n
-            self._drop(topic, reason, f"{n} samples not queued ({self._backlog} waiting)", n=n)
+            self._drop(topic, reason, f"{n} samples not queued ({self._backlog.samples} waiting)", n=n)
 
     def health(self) -> ServiceHealth:
         if self._refused:

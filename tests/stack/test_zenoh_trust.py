@@ -1,6 +1,6 @@
 """Issue 9 on real zenoh: a forged sequence number from a raw publisher does not blind the
-subscriber (reproduction 2), and a flood finds the receive queue bounded, counted, with oversized
-payloads never queued (reproduction 6's flood behind the layout)."""
+subscriber (reproduction 2), and a flood finds the receive queue (one per fleet process) bounded,
+counted, with oversized payloads never queued (reproduction 6's flood behind the layout)."""
 
 from __future__ import annotations
 
@@ -92,3 +92,38 @@ def test_a_flood_finds_the_receive_queue_bounded_and_counted(
             assert wait_until(lambda: fix_drops(est) == {"uwb/fix/queue_full": flood - 8, "uwb/fix/oversize": 1})
         pub.undeclare()
         assert [m.seq for _, m in inbox.got[delivered:]] == list(range(seq + 1, seq + 9))
+
+
+def test_a_flood_on_every_vehicle_of_a_fleet_finds_one_bound_for_the_queue_they_share(
+        zenoh_router: Router, zenoh_session: Callable[[str], zenoh.Session], monkeypatch: pytest.MonkeyPatch) -> None:
+    """A fleet's views share one receive queue: MAX_QUEUE bounds it, not each view (three views held
+    three times the bound before)."""
+    from uwbquad.common.config import StackConfig, grid_fleet
+
+    monkeypatch.setattr(zenoh_bus, "MAX_QUEUE", 8)
+    fleet = grid_fleet(StackConfig(root="test/fleetflood"), 3).fleet()
+    raw = zenoh_session("client")
+    hub = ZenohBus.from_config("estimator", fleet[0], conf=zenoh_router.peer_config())
+    buses = [hub, *(hub.view("estimator", v, seed=k) for k, v in enumerate(fleet[1:], 1))]
+    try:
+        inboxes = [Inbox(bus) for bus in buses]
+        for bus, inbox in zip(buses, inboxes, strict=True):
+            bus.subscribe(Topic.FIX, UwbFix, inbox)
+        pubs = [raw.declare_publisher(Keys(v.root, v.vehicle).key(Topic.FIX),
+                                      congestion_control=zenoh.CongestionControl.BLOCK) for v in fleet]
+        with spin_until_exit(hub):
+            seqs = [probe_route(pub, inbox) for pub, inbox in zip(pubs, inboxes, strict=True)]
+        delivered = [len(inbox.got) for inbox in inboxes]
+        flood = 20
+        for k in range(flood):
+            for pub, seq in zip(pubs, seqs, strict=True):
+                pub.put(raw_fix(seq=seq + k))
+        # Nothing spins: zenoh's threads queue 8 of the 60 in all and refuse the rest.
+        assert wait_until(lambda: sum(sum(b._refused.values()) for b in buses) == 3 * flood - 8)
+        with spin_until_exit(hub):
+            assert wait_until(lambda: sum(len(i.got) for i in inboxes) == sum(delivered) + 8)
+        for pub in pubs:
+            pub.undeclare()
+    finally:
+        for bus in reversed(buses):
+            bus.close()
