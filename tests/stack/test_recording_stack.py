@@ -22,6 +22,9 @@ from uwbquad.flight.mcap_io import WIRE_ENCODING, read_recording
 from uwbquad.flight.replay import replay
 
 pytestmark = pytest.mark.slow
+# Estimates a recording holds before `up` is stopped: a replay with another estimator, which starts a
+# few fixes later at its own validated fix, still has more than 100 (at exactly 100 it once had not).
+RECORDED = 120
 
 
 def _estimates_on_disk(path: Path, channels: tuple[str, ...]) -> int:
@@ -34,7 +37,7 @@ def _estimates_on_disk(path: Path, channels: tuple[str, ...]) -> int:
 
 def _up_recorded(tmp_path: Path, config: dict[str, object], extra: list[str], channels: tuple[str, ...]) -> Path:
     """`up --record` with `config` and `extra` arguments, stopped by SIGINT once every one of the view
-    `channels` holds 100 estimates; the recording's path."""
+    `channels` holds RECORDED estimates; the recording's path."""
     config_file = tmp_path / "stack.json"
     config_file.write_text(json.dumps(config))
     path = tmp_path / "flight.mcap"
@@ -45,7 +48,8 @@ def _up_recorded(tmp_path: Path, config: dict[str, object], extra: list[str], ch
                            "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"],
                           stdout=subprocess.DEVNULL, stderr=err)
     try:
-        wait_for(lambda: _estimates_on_disk(path, channels) >= 100, 120, f"100 estimates recorded on {channels}")
+        wait_for(lambda: _estimates_on_disk(path, channels) >= RECORDED, 120,
+                 f"{RECORDED} estimates recorded on {channels}")
         up.send_signal(signal.SIGINT)
         assert up.wait(timeout=60) == 130, log_file.read_text()[-3000:]
     finally:
