@@ -4,8 +4,9 @@ A fleet process (`uwbquad run NODE --vehicles N`) publishes, at each instant, a 
 the same topic: N puts of a few hundred bytes, each woken into Python once at every subscriber. That
 per-message cost was about four fifths of a fleet's CPU (20 vehicles: 107 % of a core over zenoh, the
 same flights 22 % on the deterministic transport). So the buses of one process
-(ZenohBus views) gather what they publish while one pass of their thread runs (the timers due, or one
-received sample) and put each topic's payloads as one bundle on
+(ZenohBus views) gather what they publish while one pass of their thread runs (one received sample,
+or the timers due, held open up to BusConfig.bundle_window while more fall due) and put each topic's
+payloads as one bundle on
 
     <root>/@fleet/<topic>     e.g. uwbquad/@fleet/uwb/ranges, uwbquad/@fleet/health/plant
 
