@@ -46,6 +46,7 @@ from typing import IO, Any
 import msgspec
 import zenoh
 
+from uwbquad.common.bus.bundle import MAX_BUNDLE_ENTRIES, bundle_key, pack
 from uwbquad.common.bus.zenoh_bus import ZenohBus
 from uwbquad.common.bus.zenoh_config import RECONNECT, make_config
 from uwbquad.common.config import StackConfig
@@ -88,7 +89,8 @@ KILLED: dict[str, tuple[NodeName, str]] = {  # fault -> (node, the topic it publ
     "kill-controller": (NodeName.CONTROLLER, Topic.CMD.value),
     "kill-dashboard": (NodeName.DASHBOARD, "page"),  # what a person sees: the page answers again
 }
-FORGED = ("forged-seq-cmd", "forged-seq-truth", "forged-cmd", "forged-setpoint", "forged-layout", "boot-flood")
+FORGED = ("forged-seq-cmd", "forged-seq-truth", "forged-cmd", "forged-setpoint", "forged-layout", "forged-bundle",
+          "boot-flood")
 FAULTS: tuple[str, ...] = (*KILLED, "router-restart", "anchors-lost", *FORGED)
 
 
@@ -459,6 +461,16 @@ class _Bench:
             t0 = time.monotonic()
             self.put(Topic.ANCHORS, payload)
             note = f"{n} anchors, {len(payload) / 1e6:.1f} MB"
+        elif fault == "forged-bundle":  # a fleet bundle (common/bus/bundle.py) on the commands' bundle key
+            topic = Topic.CMD
+            key = bundle_key(self.keys.root, Topic.CMD.value)
+            command = encode(Command(stamp=now, boot=fresh, u=[1e9, 1e9, 1e9], saturated=False, fix_stamp=now))
+            ghosts = [f"ghost{k}" for k in range(MAX_BUNDLE_ENTRIES - 1)]
+            t0 = time.monotonic()
+            self.raw.put(key, b"\xc1 not a bundle")
+            self.raw.put(key, pack([self.keys.vehicle, *ghosts], [command] * MAX_BUNDLE_ENTRIES))
+            note = (f"a garbage bundle, then u = 1e9 for {self.keys.vehicle} from a stranger's boot among "
+                    f"{len(ghosts)} entries for vehicles nobody flies")
         else:  # boot-flood: setpoints at the setpoint flown, each from a fresh boot
             topic = Topic.CMD
             pid = self.stack.child_pid(NodeName.CONTROLLER)

@@ -1,6 +1,7 @@
-"""`uwbquad bench faults` on real zenoh, short: one kill and one forged message through the CLI, and
-the router restart the issue's reproductions left out. The goals' times are the benchmark's to
-print (no timed assertions here): these check that each fault is flown, measured and refused."""
+"""`uwbquad bench faults` on real zenoh, short: one kill and one forged message through the CLI, a
+forged fleet bundle, and the router restart the issue's reproductions left out. The goals' times are
+the benchmark's to print (no timed assertions here): these check that each fault is flown, measured
+and refused."""
 
 from __future__ import annotations
 
@@ -44,3 +45,13 @@ def test_the_loop_comes_back_by_itself_after_its_router_is_killed_and_restarted(
     (result,) = run_faults(["router-restart"])
     assert result.fault == "router-restart" and result.gap is not None  # cmd flowed again, no hand action
     assert result.worst < DEVIATION_GOAL
+
+
+def test_a_forged_fleet_bundle_is_refused_and_counted_by_each_subscriber_of_the_commands() -> None:
+    """Garbage on the commands' bundle key, then a bundle of u = 1e9 for the vehicle among hundreds of
+    entries for vehicles nobody flies: each subscriber counts the garbage, clips the command as it
+    clips one on the vehicle's own key, and the commands go on."""
+    (result,) = run_faults(["forged-bundle"])
+    assert {"plant: bundle/garbage", "estimator: bundle/garbage", "plant: cmd/clipped",
+            "estimator: cmd/clipped"} <= set(result.refusals), result.refusals
+    assert result.gap is not None and result.worst < DEVIATION_GOAL
