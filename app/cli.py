@@ -409,7 +409,7 @@ def _cmd_replay(ns: argparse.Namespace) -> int:
             print(f"dashboard: http://{ns.host}:{ns.port}/", flush=True)
 
     result = replay(ns.file, estimator=ns.estimator, time_scale=None if ns.fast else ns.time_scale, cfg=cfg,
-                    observe=observe, stop=stop.event, **({"vehicle": ns.vehicle} if ns.vehicle else {}))
+                    observe=observe, stop=stop.event, vehicle=ns.vehicle)
     if stop.event.is_set():
         print("uwbquad replay: stopped by a signal; what was replayed so far is scored below")
     written = write_replay_outputs(result, out)

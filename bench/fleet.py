@@ -268,7 +268,7 @@ def measure_zenoh(n: int, window: float = WINDOW, cfg: StackConfig | None = None
     missed += sum(1 for v in fleet_cfg.fleet() if f"{root}/{v.vehicle}/uwb/ranges" not in stamps) * int(span / period)
     latencies, computed = [], []
     for arrival, key, bundled in cmds:
-        for _, payload in unbundled([(key, bundled)]):
+        for _, payload in flatten(key, bundled):
             cmd = decode(payload, Command)
             if cmd.fix_stamp >= 0:
                 latencies.append(arrival - cmd.fix_stamp)

@@ -158,7 +158,6 @@ class McapRecorder:
         self._room = threading.Condition()
         self.path = Path(path)
         self.keys = fleet[0]
-        self.fleet = fleet
         self._is_fleet = len(fleet) > 1
         # key prefix "<root>/<vehicle>/" -> (Keys, views); one vehicle: unprefixed views, as ever
         self._vehicles = {k.prefix + "/": (k, FoxgloveViews(k.vehicle if self._is_fleet else None)) for k in fleet}
@@ -438,7 +437,7 @@ def record_session(session: Any, cfg: StackConfig, path: str | Path, stop: threa
         try:
             for keys in fleet:
                 subscribers.append(session.declare_subscriber(f"{keys.prefix}/**", on_sample))
-                log.info("recording %s/** to %s; Ctrl-C stops", keys.prefix, path)
+            log.info("recording %s to %s; Ctrl-C stops", ", ".join(f"{k.prefix}/**" for k in fleet), path)
             for root in sorted({keys.root for keys in fleet}):
                 subscribers.append(session.declare_subscriber(bundle_key(root, "**"), on_bundle))
             if on_ready is not None:

@@ -292,6 +292,9 @@ def replay_mcap(path: str | Path, *, estimator: str | None = None, time_scale: f
     races = passes = 0
     if recorded_health and recorded[:1] and recorded[0].estimator == EstimatorKind.RANGE_MCC:
         rcfg = _with_estimator(recorded_cfg, str(EstimatorKind.RANGE_MCC))  # the live estimator's
+        if time_scale is not None or observe is not None:  # the watched replay waits for this search
+            log.info("matching the recording's fixes to its range sets first (headless, at most %d passes)",
+                     MAX_RACE_PASSES)
         schedule, found, races, passes = _fix_races(schedule, keys, recorded_health, lambda sched: _replay_pass(
             sched, keys, rcfg, start, mission_start, end, None, stop, None), stop)
     if found is None or found.cfg != cfg or time_scale is not None or observe is not None:
@@ -577,14 +580,17 @@ def live_start(wire: list[Any], keys: Keys, rate_hz: float) -> LiveStart:
     return LiveStart(wire, fixes, len(fixes), moved_from is not None)
 
 
-def _first(wire: list[Any], key: str, msg_type: type[W]) -> tuple[int, W] | None:
-    """(index, message) of the first decodable message on `key` in `wire`."""
+def _first(wire: list[Any], key: str, msg_type: type[W],
+           accept: Callable[[W], bool] = lambda _: True) -> tuple[int, W] | None:
+    """(index, message) of the first decodable message on `key` in `wire` that `accept` takes."""
     for i, m in enumerate(wire):
         if m.channel == key:
             try:
-                return i, decode(m.data, msg_type)
+                msg = decode(m.data, msg_type)
             except MessageError:
                 continue
+            if accept(msg):
+                return i, msg
     return None
 
 
@@ -592,16 +598,7 @@ def _first_estimate(wire: list[Any], keys: Keys) -> tuple[int, Estimate] | None:
     """(index, message) of the first decodable Estimate in `wire` made at or after its fix (or range set):
     EstimatorService stamps each so; one stamped before its fix_stamp is forged or corrupt, and taking it
     for the first would leave out every fix before its fix_stamp."""
-    key = keys.key(Topic.ESTIMATE)
-    for i, m in enumerate(wire):
-        if m.channel == key:
-            try:
-                e = decode(m.data, Estimate)
-            except MessageError:
-                continue
-            if e.fix_stamp <= e.stamp:
-                return i, e
-    return None
+    return _first(wire, keys.key(Topic.ESTIMATE), Estimate, lambda e: e.fix_stamp <= e.stamp)
 
 
 def _range_start(wire: list[Any], keys: Keys, rate_hz: float) -> tuple[int | None, int | None]:

@@ -5,11 +5,12 @@ from __future__ import annotations
 import json
 import logging
 import multiprocessing
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from itertools import pairwise
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import msgspec
 import numpy as np
@@ -45,14 +46,24 @@ def simulate(cfg: StackConfig, seconds: float = 60.0, *, record: str | Path | No
         raise ConfigError("simulate flies one vehicle; a configuration with vehicles flies with simulate_fleet")
     keys = Keys(cfg.root, cfg.vehicle)
     loop = SimLoop(cfg.seed)
+    return _recorded(cfg, loop, keys, record, lambda: _fly(cfg, seconds, keys, loop))
+
+
+T = TypeVar("T")
+
+
+def _recorded(cfg: StackConfig, loop: SimLoop, keys: Keys | list[Keys], record: str | Path | None,
+              fly: Callable[[], T]) -> T:
+    """fly(), with every payload put on `loop` written to `record` (an MCAP file of the vehicle(s) of
+    `keys`) when given; the file is closed however the flight ends."""
     if record is None:
-        return _fly(cfg, seconds, keys, loop)
+        return fly()
     from uwbquad.flight.mcap_io import McapRecorder, config_metadata
 
     # overflow "wait": the simulated loop has no deadline, so it waits for the writer rather than lose data.
     with McapRecorder(record, keys, metadata=config_metadata(cfg, loop.mission_start), overflow="wait") as recorder:
         loop.tap(recorder.put)
-        return _fly(cfg, seconds, keys, loop)
+        return fly()
 
 
 def _fly(cfg: StackConfig, seconds: float, keys: Keys, loop: SimLoop) -> SimResult:
@@ -97,14 +108,8 @@ def simulate_fleet(cfg: StackConfig, seconds: float = 60.0, *, record_rows: bool
     if groups > 1:
         return _fly_fleet_in_workers(cfg, len(fleet), seconds, record_rows, groups)
     loop = SimLoop(cfg.seed)
-    if record is None:
-        return _fly_fleet(cfg, fleet, seconds, loop, record_rows)
-    from uwbquad.flight.mcap_io import McapRecorder, config_metadata
-
-    keys = [Keys(vcfg.root, vcfg.vehicle) for vcfg in fleet]
-    with McapRecorder(record, keys, metadata=config_metadata(cfg, loop.mission_start), overflow="wait") as recorder:
-        loop.tap(recorder.put)
-        return _fly_fleet(cfg, fleet, seconds, loop, record_rows)
+    return _recorded(cfg, loop, [Keys(vcfg.root, vcfg.vehicle) for vcfg in fleet], record,
+                     lambda: _fly_fleet(cfg, fleet, seconds, loop, record_rows))
 
 
 def _fly_fleet(cfg: StackConfig, fleet: tuple[StackConfig, ...], seconds: float, loop: SimLoop,

@@ -181,10 +181,9 @@ class ZenohBus(BusCore):
         self._queue: queue.SimpleQueue[_Item] = queue.SimpleQueue() if share is None else share._queue
         # Samples and bytes on the queue (one count for a fleet's shared queue, so MAX_QUEUE and
         # MAX_QUEUE_BYTES bound the queue, not each view), and this bus's refusals by zenoh's threads
-        # ("topic/reason" -> n), folded into its drop counts by the service thread; all under the lock.
+        # ("topic/reason" -> n), folded into its drop counts by the service thread; all under its lock.
         self._backlog: _Backlog = _Backlog() if share is None else share._backlog
         self._refused: dict[str, int] = {}
-        self._backlog_lock = self._backlog.lock
         self._heap: list[tuple[float, int, Callable[..., None], tuple[Any, ...]]] = (
             [] if share is None else share._heap)
         self._counter: itertools.count[int] = itertools.count() if share is None else share._counter
@@ -274,7 +273,7 @@ class ZenohBus(BusCore):
 
     def _send(self, key: str, payload: bytes) -> None:
         fleet = self._fleet
-        if fleet.spinner == threading.get_ident() and fleet.batching:
+        if fleet.batching and fleet.spinner == threading.get_ident():
             if not fleet.outbox:
                 fleet.due = self.now() + fleet.owner.bus_cfg.bundle_window
             fleet.outbox.append((self, key, payload))  # put by fleet.due (_flush)
@@ -389,7 +388,8 @@ class ZenohBus(BusCore):
         give_up = None if timeout is None else time.monotonic() + timeout
         while not self._stop.is_set() and not (stop is not None and stop.is_set()):
             self._run_due()
-            flush(after_timers=True)
+            if fleet.outbox:
+                flush(after_timers=True)
             wait = MAX_WAIT
             if heap:
                 wait = min(wait, (heap[0][0] - self.now()) / self._time_scale)
@@ -406,7 +406,8 @@ class ZenohBus(BusCore):
                 continue
             if item is not None:
                 item[0]._handle(item)
-                flush()
+                if fleet.outbox:
+                    flush()
             for _ in range(DRAIN_BATCH):
                 try:
                     item = q.get_nowait()
@@ -414,7 +415,8 @@ class ZenohBus(BusCore):
                     break
                 if item is not None:
                     item[0]._handle(item)
-                    flush()
+                    if fleet.outbox:
+                        flush()
 
     def _flush(self, *, after_timers: bool = False) -> None:
         """Put what the fleet's buses published: each topic's payloads as bundles, in the order the
@@ -455,7 +457,7 @@ class ZenohBus(BusCore):
         if sub is None:
             self._call(t, key, payload)
             return
-        with self._backlog_lock:
+        with self._backlog.lock:
             self._backlog.samples -= 1
             self._backlog.bytes -= len(payload)
         if self._refused:
@@ -493,7 +495,7 @@ class ZenohBus(BusCore):
 
     def _fold_refused(self) -> None:
         """Count, in this thread, what zenoh's threads refused to queue."""
-        with self._backlog_lock:
+        with self._backlog.lock:
             refused = dict(self._refused)
             self._refused.clear()
         for name, n in refused.items():
